@@ -1,0 +1,102 @@
+cmake_minimum_required(VERSION 3.24)
+
+# Take the CUDA compiler from /usr/local/cuda when nothing else names one (never required).
+if(NOT DEFINED CMAKE_CUDA_COMPILER AND NOT DEFINED ENV{CUDACXX} AND EXISTS /usr/local/cuda/bin/nvcc)
+  set(CMAKE_CUDA_COMPILER /usr/local/cuda/bin/nvcc CACHE FILEPATH "CUDA compiler")
+endif()
+
+project(nrslam VERSION 0.1.0 LANGUAGES CXX
+        DESCRIPTION "Real-time non-rigid SLAM and reconstruction of deforming surfaces")
+
+if(PROJECT_IS_TOP_LEVEL AND NOT CMAKE_BUILD_TYPE AND NOT CMAKE_CONFIGURATION_TYPES)
+  set(CMAKE_BUILD_TYPE Release CACHE STRING "Build type" FORCE)
+endif()
+
+set(NRSLAM_WITH_CUDA AUTO CACHE STRING "CUDA backend: AUTO (when a CUDA compiler is found), ON or OFF")
+set_property(CACHE NRSLAM_WITH_CUDA PROPERTY STRINGS AUTO ON OFF)
+option(NRSLAM_BUILD_TESTS "Build the tests" ${PROJECT_IS_TOP_LEVEL})
+option(NRSLAM_BUILD_EXAMPLES "Build the example programs" ${PROJECT_IS_TOP_LEVEL})
+option(NRSLAM_BUILD_BENCHMARKS "Build nrslam_bench" ${PROJECT_IS_TOP_LEVEL})
+option(NRSLAM_INSTALL "Generate the install target" ${PROJECT_IS_TOP_LEVEL})
+option(NRSLAM_WERROR "Treat warnings as errors" OFF)
+
+set(CMAKE_CXX_STANDARD 20)
+set(CMAKE_CXX_STANDARD_REQUIRED ON)
+set(CMAKE_CXX_EXTENSIONS OFF)
+set(CMAKE_RUNTIME_OUTPUT_DIRECTORY ${PROJECT_BINARY_DIR}/bin)
+set(CMAKE_LIBRARY_OUTPUT_DIRECTORY ${PROJECT_BINARY_DIR}/lib)
+set(CMAKE_ARCHIVE_OUTPUT_DIRECTORY ${PROJECT_BINARY_DIR}/lib)
+
+find_program(NRSLAM_CCACHE ccache)
+if(NRSLAM_CCACHE)
+  set(CMAKE_CXX_COMPILER_LAUNCHER ${NRSLAM_CCACHE})
+  set(CMAKE_CUDA_COMPILER_LAUNCHER ${NRSLAM_CCACHE})
+endif()
+
+# ---- CUDA ---------------------------------------------------------------------------------------
+set(NRSLAM_CUDA_ENABLED OFF)
+if(NOT NRSLAM_WITH_CUDA MATCHES "^(AUTO|ON|OFF)$")
+  message(FATAL_ERROR "NRSLAM_WITH_CUDA must be AUTO, ON or OFF (got '${NRSLAM_WITH_CUDA}')")
+endif()
+if(NOT NRSLAM_WITH_CUDA STREQUAL "OFF")
+  include(CheckLanguage)
+  check_language(CUDA)
+  if(CMAKE_CUDA_COMPILER)
+    if(NOT DEFINED CMAKE_CUDA_ARCHITECTURES)
+      # Turing..Hopper: real code for 75, 80, 90 plus PTX for 90 (JIT for newer parts).
+      set(CMAKE_CUDA_ARCHITECTURES "75-real;80-real;90" CACHE STRING "CUDA architectures")
+    endif()
+    enable_language(CUDA)
+    find_package(CUDAToolkit REQUIRED)
+    # CMake 3.25 does not know that nvcc >= 12 accepts C++20; tell it the flag.
+    if(NOT CMAKE_CUDA20_STANDARD_COMPILE_OPTION)
+      set(CMAKE_CUDA20_STANDARD_COMPILE_OPTION "-std=c++20")
+      set(CMAKE_CUDA20_EXTENSION_COMPILE_OPTION "-std=c++20")
+    endif()
+    set(CMAKE_CUDA_STANDARD 20)
+    set(CMAKE_CUDA_STANDARD_REQUIRED ON)
+    set(NRSLAM_CUDA_ENABLED ON)
+  elseif(NRSLAM_WITH_CUDA STREQUAL "ON")
+    message(FATAL_ERROR "NRSLAM_WITH_CUDA=ON but no CUDA compiler was found: install the CUDA toolkit "
+                        "(nvcc in /usr/local/cuda/bin or on PATH) or configure with -DNRSLAM_WITH_CUDA=AUTO|OFF")
+  endif()
+endif()
+if(NRSLAM_CUDA_ENABLED)
+  set(NRSLAM_CUDA_ENABLED_01 1)
+  string(REPLACE ";" " " NRSLAM_CUDA_ARCHS_STRING "${CMAKE_CUDA_ARCHITECTURES}")
+else()
+  set(NRSLAM_CUDA_ENABLED_01 0)
+  set(NRSLAM_CUDA_ARCHS_STRING "")
+endif()
+message(STATUS "nrslam ${PROJECT_VERSION}: CUDA backend ${NRSLAM_CUDA_ENABLED} (NRSLAM_WITH_CUDA=${NRSLAM_WITH_CUDA})"
+               " architectures '${NRSLAM_CUDA_ARCHS_STRING}'")
+
+# ---- dependencies (Debian packages; scripts/setup installs them) --------------------------------
+find_package(Eigen3 3.4 REQUIRED NO_MODULE)
+find_package(OpenCV 4 REQUIRED COMPONENTS core imgproc imgcodecs features2d calib3d videoio)
+find_package(Ceres 2 REQUIRED)
+find_package(TBB REQUIRED)
+
+# External test data location (tests and benchmarks read it; skip with a message when absent).
+if(DEFINED ENV{NRSLAM_DATA_DIR})
+  set(_nrslam_data_default "$ENV{NRSLAM_DATA_DIR}")
+else()
+  get_filename_component(_nrslam_data_default "${PROJECT_SOURCE_DIR}/../shared/data" ABSOLUTE)
+endif()
+set(NRSLAM_DATA_DIR "${_nrslam_data_default}" CACHE PATH "External test data (NRSLAM_DATA_DIR at run time wins)")
+
+include(cmake/CompilerFlags.cmake)
+add_subdirectory(src)
+if(NRSLAM_BUILD_TESTS)
+  enable_testing()
+  add_subdirectory(tests)
+endif()
+if(NRSLAM_BUILD_EXAMPLES)
+  add_subdirectory(examples)
+endif()
+if(NRSLAM_BUILD_BENCHMARKS)
+  add_subdirectory(benchmarks)
+endif()
+if(NRSLAM_INSTALL)
+  include(cmake/Install.cmake)
+endif()

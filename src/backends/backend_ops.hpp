@@ -1,0 +1,73 @@
+// Internal: the per-backend entry points that src/core dispatches to. One coarse call per stage.
+// Pointers are in the memory of the context's backend (host for cpu::, device for cuda::).
+#pragma once
+
+#include <cstddef>
+#include <cstdint>
+#include <string>
+#include <vector>
+
+#include "kernels/graph_kernels.hpp"
+#include "nrslam/config.hpp"
+#include "nrslam/core/backend.hpp"
+#include "nrslam/core/status.hpp"
+
+namespace nrslam::backends {
+
+struct SkinningArgs {
+  kernels::NodeGridView grid;
+  const Float3* points = nullptr;
+  std::size_t num_points = 0;
+  int k = 0;
+  float max_d2 = 0;
+  float inv_two_sigma2 = 0;
+  float min_weight = 0;
+  std::int32_t* out_ids = nullptr;
+  float* out_w = nullptr;
+};
+struct SkinningResult {
+  std::size_t num_unbound = 0;
+  std::int64_t first_nonfinite = -1;  // index of the first non-finite point, -1 if none
+};
+
+struct WarpArgs {
+  const Float3* points = nullptr;
+  const Float3* normals = nullptr;  // may be null (dual-quaternion warp only)
+  std::size_t num_points = 0;
+  const std::int32_t* ids = nullptr;
+  const float* w = nullptr;
+  int k = 0;
+  const Float3* displacements = nullptr;         // WarpPoints
+  const DualQuaternion* transforms = nullptr;    // WarpDualQuaternion
+  Float3* out_points = nullptr;
+  Float3* out_normals = nullptr;
+};
+
+namespace cpu {
+Status ComputeSkinning(const Context& ctx, const SkinningArgs& a, SkinningResult* r);
+Status WarpPoints(const Context& ctx, const WarpArgs& a);
+Status WarpDualQuaternion(const Context& ctx, const WarpArgs& a);
+}  // namespace cpu
+
+#if NRSLAM_WITH_CUDA
+namespace cuda {
+// Runtime and memory.
+int DeviceCount(std::string* why_none);
+std::vector<CudaDeviceInfo> Devices(std::string* why_none);
+Status CreateStream(int device, void** stream);
+void DestroyStream(int device, void* stream) noexcept;
+Status Synchronize(int device, void* stream);
+Status Allocate(int device, std::size_t bytes, void** ptr);
+void Free(int device, void* ptr) noexcept;
+Status CopyHostToDevice(int device, void* stream, void* dst, const void* src, std::size_t bytes);
+Status CopyDeviceToHost(int device, void* stream, void* dst, const void* src, std::size_t bytes);
+Status CopyDeviceToDevice(int device, void* stream, void* dst, const void* src, std::size_t bytes);
+
+// Deformation graph.
+Status ComputeSkinning(const Context& ctx, const SkinningArgs& a, SkinningResult* r);
+Status WarpPoints(const Context& ctx, const WarpArgs& a);
+Status WarpDualQuaternion(const Context& ctx, const WarpArgs& a);
+}  // namespace cuda
+#endif
+
+}  // namespace nrslam::backends

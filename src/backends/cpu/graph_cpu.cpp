@@ -1,0 +1,70 @@
+// CPU (TBB) backend of the deformation graph: the shared element functions in parallel loops.
+#include <tbb/parallel_for.h>
+
+#include <atomic>
+#include <limits>
+
+#include "backends/backend_ops.hpp"
+#include "context_impl.hpp"
+
+namespace nrslam::backends::cpu {
+
+Status ComputeSkinning(const Context& ctx, const SkinningArgs& a, SkinningResult* r) {
+  std::atomic<std::size_t> unbound{0};
+  std::atomic<std::int64_t> first_bad{std::numeric_limits<std::int64_t>::max()};
+  ctx.impl().Run([&] {
+    tbb::parallel_for(tbb::blocked_range<std::size_t>(0, a.num_points, 2048), [&](const auto& range) {
+      std::int32_t ids[kernels::kMaxK];
+      float d2[kernels::kMaxK];
+      std::size_t local_unbound = 0;
+      for (std::size_t i = range.begin(); i < range.end(); ++i) {
+        const Float3 p = a.points[i];
+        std::int32_t* oi = a.out_ids + i * a.k;
+        float* ow = a.out_w + i * a.k;
+        if (!kernels::IsFinite(p.x) || !kernels::IsFinite(p.y) || !kernels::IsFinite(p.z)) {
+          std::int64_t cur = first_bad.load();
+          const auto ii = static_cast<std::int64_t>(i);
+          while (ii < cur && !first_bad.compare_exchange_weak(cur, ii)) {
+          }
+          kernels::SkinningWeights(0, a.k, d2, ids, a.inv_two_sigma2, a.min_weight, oi, ow);
+          continue;
+        }
+        const int c = kernels::KnnQuery(a.grid, p, a.k, a.max_d2, -1, ids, d2);
+        if (c == 0) ++local_unbound;
+        kernels::SkinningWeights(c, a.k, d2, ids, a.inv_two_sigma2, a.min_weight, oi, ow);
+      }
+      unbound += local_unbound;
+    });
+  });
+  r->num_unbound = unbound.load();
+  const std::int64_t fb = first_bad.load();
+  r->first_nonfinite = fb == std::numeric_limits<std::int64_t>::max() ? -1 : fb;
+  return Status::Ok();
+}
+
+Status WarpPoints(const Context& ctx, const WarpArgs& a) {
+  ctx.impl().Run([&] {
+    tbb::parallel_for(tbb::blocked_range<std::size_t>(0, a.num_points, 8192), [&](const auto& range) {
+      const int k = a.k;
+      for (std::size_t i = range.begin(); i < range.end(); ++i)
+        a.out_points[i] = kernels::WarpByDisplacement(a.points[i], a.ids + i * k, a.w + i * k, k, a.displacements);
+    });
+  });
+  return Status::Ok();
+}
+
+Status WarpDualQuaternion(const Context& ctx, const WarpArgs& a) {
+  ctx.impl().Run([&] {
+    tbb::parallel_for(tbb::blocked_range<std::size_t>(0, a.num_points, 4096), [&](const auto& range) {
+      const int k = a.k;
+      for (std::size_t i = range.begin(); i < range.end(); ++i) {
+        Float3 dummy;
+        kernels::WarpByDualQuaternions(a.points[i], a.normals ? a.normals + i : nullptr, a.ids + i * k, a.w + i * k,
+                                       k, a.transforms, a.out_points + i, a.out_normals ? a.out_normals + i : &dummy);
+      }
+    });
+  });
+  return Status::Ok();
+}
+
+}  // namespace nrslam::backends::cpu
