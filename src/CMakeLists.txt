@@ -1,15 +1,9 @@
 include(GenerateExportHeader)
 
-set(NRSLAM_CORE_SOURCES
-  core/status.cpp
-  core/context.cpp
-  core/types.cpp
-  core/deformation_graph.cpp)
-set(NRSLAM_CPU_SOURCES
-  backends/cpu/graph_cpu.cpp)
-set(NRSLAM_CUDA_SOURCES
-  backends/cuda/cuda_runtime.cu
-  backends/cuda/graph_cuda.cu)
+# Every module adds its files under these folders; no list to edit.
+file(GLOB_RECURSE NRSLAM_CORE_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/core/*.cpp)
+file(GLOB_RECURSE NRSLAM_CPU_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/backends/cpu/*.cpp)
+file(GLOB_RECURSE NRSLAM_CUDA_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/backends/cuda/*.cu)
 
 add_library(nrslam SHARED ${NRSLAM_CORE_SOURCES} ${NRSLAM_CPU_SOURCES})
 add_library(nrslam::nrslam ALIAS nrslam)

@@ -1,0 +1,28 @@
+// Test helpers shared by the host and CUDA test executables.
+#pragma once
+
+#include <Eigen/Core>
+#include <optional>
+#include <random>
+#include <string>
+#include <vector>
+
+#include "nrslam/nrslam.hpp"
+
+namespace nrslam::test {
+
+// NRSLAM_DATA_DIR (environment) or the configured default; nullopt when the folder is absent.
+std::optional<std::string> DataDir();
+// A subfolder of the data dir; nullopt (and a WARN naming what is skipped) when absent.
+std::optional<std::string> DataPath(const std::string& relative, const std::string& skipping);
+
+// A CPU context with 2 threads (CI has 2 cores).
+Context CpuContext();
+// A CUDA context; only call in nrslam_cuda_tests (which exits 77 when no device is visible).
+Context CudaContext();
+
+// Points on a smooth bumpy sheet z = z0 + a sin(x/l) cos(y/l) over [0,wx] x [0,wy], jittered.
+std::vector<Eigen::Vector3f> SheetPoints(std::size_t n, float wx, float wy, std::uint64_t seed,
+                                         std::vector<Eigen::Vector3f>* normals = nullptr);
+
+}  // namespace nrslam::test
