@@ -116,8 +116,9 @@ class NRSLAM_EXPORT TissueScene {
   // Renders frame `index` (>= 0): left/right BGR images, gt_depth, gt_canonical (left and right),
   // gt_T_world_camera, timestamp. Marks what both cameras saw for CanonicalSurface().
   Expected<io::Frame> Render(int index, RenderStats* stats = nullptr);
-  // Dense points (spacing 0.2 mm) of the canonical surface on every 0.4 mm mesh cell seen so far by
-  // either camera, frame-0 world frame, metres, with normals and albedo colours.
+  // Dense points of the canonical surface on every 0.4 mm mesh cell seen so far by either camera
+  // (3 x 3 per cell: 0.133 mm apart in the scene plane, <= 0.2 mm along the surface for slopes up
+  // to 1.1), frame-0 world frame, metres, with normals and albedo colours.
   PointCloud CanonicalSurface() const;
 
  private:

@@ -128,10 +128,27 @@ struct TissueScene::Impl : public detail::HeightField {
     Eigen::Vector3d eye, target;
     switch (o.trajectory) {
       case Trajectory::kScan: {
-        const double a = 0.015;
-        const double q = std::fmod(travelled + a, 4 * a);
-        const double x = q < 2 * a ? q - a : 3 * a - q;
-        const double y = 0.004 * std::sin(kTwoPi * travelled / 0.06);
+        // A stadium-shaped sweep at constant speed: straight passes along x (length 2a) at
+        // y = -r and y = +r, joined by half circles of radius r.
+        const double a = 0.015, r = 0.005;
+        const double straight = 2 * a, turn = 3.141592653589793 * r;
+        const double q = std::fmod(travelled, 2 * straight + 2 * turn);
+        double x, y;
+        if (q < straight) {
+          x = -a + q;
+          y = -r;
+        } else if (q < straight + turn) {
+          const double phi = (q - straight) / r;
+          x = a + r * std::sin(phi);
+          y = -r * std::cos(phi);
+        } else if (q < 2 * straight + turn) {
+          x = a - (q - straight - turn);
+          y = r;
+        } else {
+          const double phi = (q - 2 * straight - turn) / r;
+          x = -a - r * std::sin(phi);
+          y = r * std::cos(phi);
+        }
         eye = {x, y, D};
         target = {x + 0.15 * D, y, 0};
         break;
@@ -394,10 +411,10 @@ PointCloud TissueScene::CanonicalSurface() const {
   for (int j = 0; j < ny; ++j) {
     for (int i = 0; i < nx; ++i) {
       if (!m.seen[static_cast<std::size_t>(j) * nx + i]) continue;
-      for (int b = 0; b < 2; ++b) {
-        for (int a = 0; a < 2; ++a) {
-          const double x = m.domain.x0 + (i + 0.25 + 0.5 * a) * kCell;
-          const double y = m.domain.y0 + (j + 0.25 + 0.5 * b) * kCell;
+      for (int b = 0; b < 3; ++b) {
+        for (int a = 0; a < 3; ++a) {
+          const double x = m.domain.x0 + (i + (a + 0.5) / 3.0) * kCell;
+          const double y = m.domain.y0 + (j + (b + 0.5) / 3.0) * kCell;
           double gx, gy;
           const double z = m.Canonical(x, y, &gx, &gy);
           cloud.positions.push_back((m.T_world_scene * Eigen::Vector3d(x, y, z)).cast<float>());
