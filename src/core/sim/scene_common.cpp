@@ -13,7 +13,9 @@
 namespace nrslam::sim::detail {
 
 cv::Mat ShadeLinear(const Context& ctx, const Hits& hits, const Eigen::Vector3d& eye, const Eigen::Vector3d& light,
-                    const cv::Mat& albedo, const ShadingParams& p, RenderStats* stats) {
+                    const cv::Mat& albedo, const ShadingParams& p, RenderStats* stats, const MaterialFn* material,
+                    std::vector<float>* specular_levels) {
+  if (specular_levels) specular_levels->assign(static_cast<std::size_t>(hits.width) * hits.height, 0.0f);
   const int w = hits.width, h = hits.height;
   cv::Mat out(h, w, CV_32FC3);
   const double cx = (w - 1) * 0.5, cy = (h - 1) * 0.5;
@@ -42,11 +44,18 @@ cv::Mat ShadeLinear(const Context& ctx, const Hits& hits, const Eigen::Vector3d&
           const double ndl = std::max(0.0, N.dot(l));
           const double ndh = std::max(0.0, N.dot(hv));
           const double falloff = (p.reference_distance * p.reference_distance) / (dist * dist);
-          const double spec = ndl > 0 ? p.specular * std::pow(ndh, p.shininess) : 0.0;
-          const cv::Vec3f a = SampleBilinear(albedo, (hits.sx[k] - p.tex_x0) / p.texel, (hits.sy[k] - p.tex_y0) / p.texel);
+          cv::Vec3f a;
+          double ks = p.specular, shin = p.shininess;
+          if (material) {
+            (*material)(k, &a, &ks, &shin);
+          } else {
+            a = SampleBilinear(albedo, (hits.sx[k] - p.tex_x0) / p.texel, (hits.sy[k] - p.tex_y0) / p.texel);
+          }
+          const double spec = ndl > 0 ? ks * std::pow(ndh, shin) : 0.0;
           const double diffuse = p.ambient + (1.0 - p.ambient) * ndl;
           const double s255 = 255.0 * spec * falloff * vig;
           if (s255 >= 40.0) ++hl;
+          if (specular_levels) (*specular_levels)[static_cast<std::size_t>(k)] = static_cast<float>(s255);
           for (int c = 0; c < 3; ++c) row[x][c] = static_cast<float>(255.0 * a[c] * diffuse * falloff * vig + s255);
         }
       }

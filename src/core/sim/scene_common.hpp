@@ -3,7 +3,10 @@
 
 #include <Eigen/Core>
 #include <cstdint>
+#include <functional>
+#include <vector>
 #include <opencv2/core/mat.hpp>
+#include <opencv2/core/matx.hpp>
 
 #include "nrslam/core/backend.hpp"
 #include "nrslam/sim/common.hpp"
@@ -27,8 +30,11 @@ struct ShadingParams {
 // Noise-free image (CV_32FC3 BGR grey levels, unclamped): point light at `light` (scene frame),
 // viewer at `eye`, Blinn-Phong with light fall-off 1/r^2 and vignetting. Fills the specular part of
 // `stats` (highlight_fraction, valid_fraction) when given.
+// Per-pixel material override: albedo (BGR in [0, 1]), specular strength and exponent of pixel k.
+using MaterialFn = std::function<void(int k, cv::Vec3f* albedo, double* specular, double* shininess)>;
 cv::Mat ShadeLinear(const Context& ctx, const Hits& hits, const Eigen::Vector3d& eye, const Eigen::Vector3d& light,
-                    const cv::Mat& albedo, const ShadingParams& p, RenderStats* stats);
+                    const cv::Mat& albedo, const ShadingParams& p, RenderStats* stats,
+                    const MaterialFn* material = nullptr, std::vector<float>* specular_levels = nullptr);
 // Adds Gaussian sensor noise (seeded by seed, frame, view, pixel), rounds and clamps to CV_8UC3;
 // fills stats->mean_grey when given.
 cv::Mat Finish(const Context& ctx, const cv::Mat& linear, const ShadingParams& p, RenderStats* stats);
