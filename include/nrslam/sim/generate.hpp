@@ -25,8 +25,8 @@ struct GenerateSummary {
   double total_seconds = 0;            // rendering and writing
 };
 
-// Renders frames 0 .. frames-1 (frames >= 1) into `dir` (created; existing sequence files are
-// overwritten). Errors name the frame and what failed.
+// Renders frames 0 .. frames-1 (frames >= 1) into `dir` (created; a folder that already holds a
+// sequence is refused by io::SequenceWriter). Errors name the frame and what failed.
 NRSLAM_EXPORT Expected<GenerateSummary> GenerateTissueSequence(const Context& ctx, const TissueSceneOptions& options,
                                                                int frames, const std::string& dir,
                                                                const ProgressFn& progress = {});

@@ -57,6 +57,7 @@ struct CastingScene::Impl : public detail::HeightField {
   cv::Mat sand, melt;  // albedo textures over the domain
   std::vector<std::uint8_t> seen;
   SE3 T_world_scene;
+  detail::Hits hits;  // reused between frames
 
   double Mould(double x, double y, double* gx, double* gy) const {
     const double dx = std::abs(x) - o.mould_width_m / 2, dy = std::abs(y) - o.mould_length_m / 2;
@@ -287,7 +288,7 @@ Expected<io::Frame> CastingScene::Render(int index, RenderStats* stats) {
   view.K = m.K;
   view.R_scene_camera = T_sc.rotation_matrix();
   view.c_scene = T_sc.translation();
-  detail::Hits hits;
+  detail::Hits& hits = m.hits;
   detail::CastHeightField(m.ctx, m, m.domain, t, view, &hits);
   const int w = m.o.width, h = m.o.height;
   const std::size_t npix = static_cast<std::size_t>(w) * h;

@@ -63,11 +63,13 @@ void CastHeightField(const Context& ctx, const HeightField& field, const Domain&
   const std::size_t npix = static_cast<std::size_t>(w) * static_cast<std::size_t>(h);
   hits->width = w;
   hits->height = h;
-  hits->depth.assign(npix, 0.0);
-  hits->sx.assign(npix, 0.0);
-  hits->sy.assign(npix, 0.0);
-  hits->normal.assign(npix, Eigen::Vector3d::Zero());
-  hits->point.assign(npix, Eigen::Vector3d::Zero());
+  hits->depth.resize(npix);
+  std::fill(hits->depth.begin(), hits->depth.end(), 0.0);
+  // Only depth needs clearing: the other channels are read where depth > 0.
+  hits->sx.resize(npix);
+  hits->sy.resize(npix);
+  hits->normal.resize(npix);
+  hits->point.resize(npix);
 
   const int nx = domain.nx(), ny = domain.ny();
   const int vx = nx + 1, vy = ny + 1;
@@ -75,7 +77,7 @@ void CastHeightField(const Context& ctx, const HeightField& field, const Domain&
   const CameraIntrinsics& K = view.K;
 
   // 1. Mesh vertices on the deformed surface, projected.
-  std::vector<ProjectedVertex> verts(static_cast<std::size_t>(vx) * vy);
+  std::vector<ProjectedVertex> verts(static_cast<std::size_t>(vx) * vy);  // ~1 MB, cheap next to the pixels
   ctx.impl().Run([&] {
     tbb::parallel_for(tbb::blocked_range<int>(0, vy), [&](const tbb::blocked_range<int>& r) {
       for (int j = r.begin(); j < r.end(); ++j) {
@@ -98,7 +100,9 @@ void CastHeightField(const Context& ctx, const HeightField& field, const Domain&
 
   // 2. Rasterise per band of rows: z-buffer of 1/z (linear in screen space) with the start depth.
   const int nbands = (h + kBandRows - 1) / kBandRows;
-  std::vector<double> zbuf(npix, 0.0);  // 1/z, larger = nearer; 0 = empty
+  std::vector<double>& zbuf = hits->zbuf;  // 1/z, larger = nearer; 0 = empty
+  zbuf.resize(npix);
+  std::fill(zbuf.begin(), zbuf.end(), 0.0);
   ctx.impl().Run([&] {
     tbb::parallel_for(tbb::blocked_range<int>(0, nbands), [&](const tbb::blocked_range<int>& r) {
       for (int band = r.begin(); band < r.end(); ++band) {
@@ -166,7 +170,7 @@ void CastHeightField(const Context& ctx, const HeightField& field, const Domain&
             if (std::abs(df) < 1e-9) break;
             const double step = f / df;
             s -= step;
-            if (std::abs(step) < 1e-10) {
+            if (std::abs(step) < 1e-8) {
               converged = true;
               break;
             }

@@ -39,6 +39,7 @@ struct Hits {
   std::vector<double> sx, sy;     // scene-plane coordinates of the surface point
   std::vector<Eigen::Vector3d> normal;  // unit scene-frame normal (towards +z)
   std::vector<Eigen::Vector3d> point;   // scene-frame point
+  std::vector<double> zbuf;  // scratch z-buffer; keeping a Hits between calls avoids reallocation
   bool valid(int i) const { return depth[static_cast<std::size_t>(i)] > 0; }
 };
 

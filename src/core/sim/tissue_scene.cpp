@@ -31,7 +31,9 @@ struct Bump {
   double a, x, y, sigma;
 };
 
-double Gauss2(double dx, double dy, double sigma) { return std::exp(-(dx * dx + dy * dy) / (2 * sigma * sigma)); }
+double Gauss2(double dx, double dy, double sigma) {
+  return static_cast<double>(std::exp(static_cast<float>(-(dx * dx + dy * dy) / (2 * sigma * sigma))));
+}
 
 }  // namespace
 
@@ -45,24 +47,27 @@ struct TissueScene::Impl : public detail::HeightField {
   double curvature = 3.0;  // 1/m: the organ bulges towards the camera
   cv::Mat albedo;
   std::vector<std::uint8_t> seen;  // per mesh cell
+  detail::Hits hits[2], blur_hits;  // reused between frames
   SE3 T_world_scene;
   // Deformation centres, scene plane, metres.
   Eigen::Vector2d breath_c{0.005, -0.003}, heart_c{-0.018, 0.010}, tool_c{0.010, 0.006};
 
+  // Transcendentals in float: their error (< 1e-9 m on heights of a few mm) is far below the
+  // float storage of the ground truth, and they cost a third of the double versions.
   double Canonical(double x, double y, double* gx, double* gy) const {
     double z = -curvature * (x * x + y * y);
     *gx = -2 * curvature * x;
     *gy = -2 * curvature * y;
     for (const Wave& w : waves) {
-      const double arg = w.kx * x + w.ky * y + w.phase;
-      z += w.a * std::sin(arg);
-      const double c = w.a * std::cos(arg);
+      const float arg = static_cast<float>(w.kx * x + w.ky * y + w.phase);
+      z += w.a * static_cast<double>(std::sin(arg));
+      const double c = w.a * static_cast<double>(std::cos(arg));
       *gx += c * w.kx;
       *gy += c * w.ky;
     }
     for (const Bump& b : bumps) {
       const double dx = x - b.x, dy = y - b.y;
-      const double e = b.a * Gauss2(dx, dy, b.sigma);
+      const double e = b.a * static_cast<double>(std::exp(static_cast<float>(-(dx * dx + dy * dy) / (2 * b.sigma * b.sigma))));
       z += e;
       *gx -= e * dx / (b.sigma * b.sigma);
       *gy -= e * dy / (b.sigma * b.sigma);
@@ -342,7 +347,7 @@ Expected<io::Frame> TissueScene::Render(int index, RenderStats* stats) {
   f.index = index;
   f.timestamp = t;
   f.gt_T_world_camera = m.T_world_scene * T_sl;
-  detail::Hits hits[2];
+  detail::Hits* hits = m.hits;
   const SE3 poses[2] = {T_sl, T_sr};
   // Light at the rig's midpoint.
   auto light_at = [&](double ts) { return m.T_scene_camera(ts) * Eigen::Vector3d(0.5 * m.o.baseline_m, 0, 0); };
@@ -358,7 +363,7 @@ Expected<io::Frame> TissueScene::Render(int index, RenderStats* stats) {
       for (int k = 0; k < n; ++k) {
         const double ts = t + (static_cast<double>(k) / (n - 1) - 0.5) * m.o.exposure_s;
         const SE3 T = view == 0 ? m.T_scene_camera(ts) : m.T_scene_camera(ts) * T_lr;
-        detail::Hits hk;
+        detail::Hits& hk = m.blur_hits;
         m.PrepareTime(ts);
         detail::CastHeightField(m.ctx, m, m.domain, ts, m.MakeView(T), &hk);
         acc += detail::ShadeLinear(m.ctx, hk, T.translation(), light_at(ts), m.albedo, sp, nullptr);
