@@ -7,12 +7,14 @@
 //   f(x, y, t) = L(t) + M(t) exp(-r^2 / (2 s(t)^2)),   r = |(x, y) - pour point|,
 // with a rising level L(t) (volume poured at a constant rate), a mound M(t) that builds up under
 // the stream and a spreading width s(t) = s0 + k sqrt(t) (viscous spreading). f increases with t at
-// every point, so each point has one arrival time t_a(x, y). The visible surface is the smooth
-// maximum of B and f (0.3 mm blend). Surface material at (x, y) is melt where f >= B.
+// every point (the melt only grows). The visible surface is the smooth maximum of B and f (0.3 mm
+// blend). Surface material at (x, y) is melt where f >= B.
 //
 // Temperature (deg C): the mould stays at ambient. Melt surface material cools by Newton's law
-//   T = T_amb + (T_pour - T_amb) exp(-age / tau),   age = min(t - t_a(x, y), r / u_flow),
-// i.e. the material at distance r left the stream r / u_flow ago (or arrived later than that).
+//   T = T_amb + (T_pour - T_amb) exp(-age / tau),   age = min(r / u_flow, t),
+// i.e. the material at distance r from the stream left it r / u_flow ago (and no earlier than the
+// start of pouring): hottest under the stream, cooler towards the walls; early on all of it cools
+// with time, later the field is steady where fresh melt keeps flowing in.
 //
 // Ground truth (see docs/simulator.md): gt depth, gt temperature per pixel, poses; canonical
 // coordinates here are the *last-frame* configuration (the surface does not exist at frame 0):

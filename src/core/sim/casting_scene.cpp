@@ -98,23 +98,10 @@ struct CastingScene::Impl : public detail::HeightField {
     return Melt(x, y, t, &a, &b) >= Mould(x, y, &a, &b);
   }
 
-  // First time the melt covers (x, y); +inf when it never does by t_max.
-  double ArrivalTime(double x, double y, double t_max) const {
-    if (!IsMelt(x, y, t_max)) return std::numeric_limits<double>::infinity();
-    double lo = 0, hi = t_max;
-    if (IsMelt(x, y, 0)) return 0;
-    for (int i = 0; i < 22; ++i) {
-      const double mid = 0.5 * (lo + hi);
-      (IsMelt(x, y, mid) ? hi : lo) = mid;
-    }
-    return hi;
-  }
-
   double TemperatureAt(double x, double y, double t) const {
-    const double ta = ArrivalTime(x, y, t);
-    if (!std::isfinite(ta)) return o.ambient_temperature_c;
+    if (!IsMelt(x, y, t)) return o.ambient_temperature_c;
     const double r = (Eigen::Vector2d(x, y) - pour).norm();
-    const double age = std::min(t - ta, r / o.flow_speed_m_per_s);
+    const double age = std::min(r / o.flow_speed_m_per_s, std::max(t, 0.0));
     return o.ambient_temperature_c + (o.pour_temperature_c - o.ambient_temperature_c) * std::exp(-age / o.cooling_tau_s);
   }
 
