@@ -3,6 +3,7 @@
 #include <cstdio>
 #include <filesystem>
 #include <opencv2/imgcodecs.hpp>
+#include <vector>
 
 namespace nrslam::io {
 
@@ -14,7 +15,11 @@ std::string FrameName(int index) {
 
 Status WriteImage(const std::string& path, const cv::Mat& image) {
   try {
-    if (!cv::imwrite(path, image)) return IoError("cannot write image " + path);
+    std::vector<int> params;
+    const std::string ext = std::filesystem::path(path).extension().string();
+    // OpenCV's default for float32 3-channel TIFF is lossy SGILOG; LZW keeps every bit.
+    if (ext == ".tiff" || ext == ".tif") params = {cv::IMWRITE_TIFF_COMPRESSION, 5};
+    if (!cv::imwrite(path, image, params)) return IoError("cannot write image " + path);
   } catch (const cv::Exception& e) {
     return IoError("cannot write image " + path + ": " + e.what());
   }
