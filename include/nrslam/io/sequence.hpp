@@ -3,11 +3,15 @@
 // The nrslam sequence format (docs/sequence_format.md) is a folder with
 //   calibration.yaml           OpenCV FileStorage: image_width, image_height and either rectified
 //                              fx fy cx cy (pixels) + baseline (metres), or full K1 D1 K2 D2 R T
-//                              (T in metres); RGB-D: fx fy cx cy + depth_scale (metres per unit)
+//                              (T in metres, x_right = R x_left + T; M1/M2 accepted for K1/K2;
+//                              optional translation_unit "m" or "mm"); RGB-D: fx fy cx cy +
+//                              depth_scale (metres per unit). Full calibrations are rectified on
+//                              load (cv::stereoRectify, alpha = 0).
 //   left/NNNNNN.png, right/NNNNNN.png      stereo, numbered from 000000
 //   color/NNNNNN.png, depth/NNNNNN.png     RGB-D (depth uint16)
 //   thermal/NNNNNN.tiff        optional, float32 degrees Celsius registered to the depth image
 //   timestamps.txt             optional, one time in seconds per line, one line per frame
+//                              (without it frame i has time i / 30 s)
 //   gt/depth/NNNNNN.tiff       optional, float32 z-depth (metres) of the left/colour image, 0 = none
 //   gt/canonical/NNNNNN.tiff   optional, float32 3-channel canonical (frame-0 configuration) world
 //                              coordinates (metres) of the surface point seen at each left/colour
@@ -17,7 +21,8 @@
 //   gt/poses.txt               optional, TUM lines of T_world_camera (world = left camera at frame 0)
 //   gt/canonical_surface.ply   optional, dense points on the seen true surface, canonical frame-0
 //                              configuration, world frame, metres (casting: `temperature` property)
-// Readers ignore files and folders they do not know.
+// Frames are numbered from 000000 without gaps; every channel present has one file per frame;
+// TIFFs are float32, LZW-compressed (lossless). Readers ignore files and folders they do not know.
 #pragma once
 
 #include <memory>
