@@ -8,6 +8,7 @@
 #include <cstdint>
 #include <cstring>
 #include <fstream>
+#include <iterator>
 #include <optional>
 #include <sstream>
 #include <string_view>
@@ -98,14 +99,26 @@ enum class Encoding { kAscii, kLittle, kBig };
 // Reads typed values from a binary or ascii body.
 class BodyReader {
  public:
-  BodyReader(std::istream& in, Encoding enc) : in_(in), enc_(enc) {}
+  BodyReader(std::istream& in, Encoding enc) : in_(in), enc_(enc) {
+    // Binary bodies are read into memory at once; values are then decoded from the buffer.
+    if (enc_ != Encoding::kAscii) {
+      const std::streampos start = in_.tellg();
+      in_.seekg(0, std::ios::end);
+      const std::streamoff size = in_.tellg() - start;
+      in_.seekg(start);
+      buf_.resize(size > 0 ? static_cast<std::size_t>(size) : 0);
+      if (!buf_.empty() && !in_.read(buf_.data(), static_cast<std::streamsize>(buf_.size()))) buf_.clear();
+    }
+  }
 
   // false on truncation or a malformed ascii token.
   bool Read(PlyType t, double* out) {
     if (enc_ == Encoding::kAscii) return ReadAscii(out);
     char b[8];
-    const int n = TypeSize(t);
-    if (!in_.read(b, n)) return false;
+    const std::size_t n = static_cast<std::size_t>(TypeSize(t));
+    if (buf_.size() - off_ < n) return false;
+    std::memcpy(b, buf_.data() + off_, n);
+    off_ += n;
     if (enc_ == Encoding::kBig) std::reverse(b, b + n);
     switch (t) {
       case PlyType::kInt8: { std::int8_t v; std::memcpy(&v, b, 1); *out = v; break; }
@@ -148,6 +161,8 @@ class BodyReader {
   Encoding enc_;
   std::string line_;
   std::size_t pos_ = 0;
+  std::string buf_;
+  std::size_t off_ = 0;
 };
 
 }  // namespace
