@@ -425,3 +425,99 @@ TEST_CASE("side-by-side stereo video", "[io][sequence]") {
                  Catch::Contains("pair.yaml") && Catch::Contains("size mismatch"));
   }
 }
+
+TEST_CASE("Redwood and TUM layouts: bad inputs name the file", "[io][sequence]") {
+  test::TempDir tmp("rgbd");
+  const std::string dir = tmp / "r";
+  std::filesystem::create_directories(dir + "/color");
+  std::filesystem::create_directories(dir + "/depth");
+  for (int i = 0; i < 2; ++i) {
+    cv::imwrite(dir + "/color/0000" + std::to_string(i) + ".jpg", RandomImage(40, 30, CV_8UC3, i, 0, 256));
+    cv::imwrite(dir + "/depth/0000" + std::to_string(i) + ".png", RandomImage(40, 30, CV_16UC1, i, 0, 3000));
+  }
+  const std::string pose = "1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n";
+  SECTION("good folder with camera json and log") {
+    test::WriteText(dir + "/camera_intrinsic.json",
+                    "{\"width\": 40, \"height\": 30, \"intrinsic_matrix\": [30.0, 0, 0, 0, 31.0, 0, 19.5, 14.5, 1]}");
+    test::WriteText(dir + "/odometry.log", "0 0 1\n" + pose + "1 1 2\n" + pose);
+    auto r = io::OpenSequence(dir);
+    REQUIRE(r.ok());
+    REQUIRE((*r)->info().format == io::SequenceFormat::kRedwood);
+    REQUIRE((*r)->info().intrinsics.fy == 31.0);
+    REQUIRE((*r)->info().intrinsics.cx == 19.5);
+    auto f = (*r)->Read(1);
+    REQUIRE(f.ok());
+    REQUIRE(f->gt_T_world_camera.has_value());
+  }
+  SECTION("unequal colour/depth counts") {
+    std::filesystem::remove(dir + "/depth/00001.png");
+    REQUIRE_THAT(io::OpenSequence(dir).status().message(), Catch::Contains("unequal") && Catch::Contains("depth"));
+  }
+  SECTION("camera json for another size") {
+    test::WriteText(dir + "/camera_primesense.json",
+                    "{\"width\": 640, \"height\": 480, \"intrinsic_matrix\": [525, 0, 0, 0, 525, 0, 319.5, 239.5, 1]}");
+    REQUIRE_THAT(io::OpenSequence(dir).status().message(),
+                 Catch::Contains("camera_primesense.json") && Catch::Contains("size mismatch"));
+  }
+  SECTION("bad camera json") {
+    test::WriteText(dir + "/camera.json", "{\"width\": 40, \"height\": ");
+    REQUIRE_THAT(io::OpenSequence(dir).status().message(), Catch::Contains("camera.json"));
+  }
+  SECTION("log with a pose per frame missing") {
+    test::WriteText(dir + "/trajectory.log", "0 0 1\n" + pose);
+    REQUIRE_THAT(io::OpenSequence(dir).status().message(),
+                 Catch::Contains("trajectory.log has 1 poses for 2 frames"));
+  }
+  SECTION("log with a non-rigid matrix") {
+    test::WriteText(dir + "/trajectory.log", "0 0 1\n" + pose + "1 1 2\n2 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n");
+    REQUIRE_THAT(io::OpenSequence(dir).status().message(),
+                 Catch::Contains("trajectory.log") && Catch::Contains("line 6") && Catch::Contains("rigid"));
+  }
+  SECTION("8-bit depth in the frame") {
+    cv::imwrite(dir + "/depth/00001.png", RandomImage(40, 30, CV_8UC1, 1, 0, 255));
+    auto r = io::OpenSequence(dir);
+    REQUIRE(r.ok());
+    REQUIRE_THAT((*r)->Read(1).status().message(), Catch::Contains("00001.png") && Catch::Contains("CV_16UC1"));
+  }
+  SECTION("TUM associations file") {
+    const std::string t = tmp / "t";
+    std::filesystem::create_directories(t + "/rgb");
+    std::filesystem::create_directories(t + "/depth");
+    cv::imwrite(t + "/rgb/1.5.png", RandomImage(40, 30, CV_8UC3, 1, 0, 256));
+    cv::imwrite(t + "/depth/1.49.png", RandomImage(40, 30, CV_16UC1, 1, 0, 3000));
+    test::WriteText(t + "/associations.txt", "1.5 rgb/1.5.png 1.49 depth/1.49.png\n");
+    auto r = io::OpenSequence(t);
+    REQUIRE(r.ok());
+    REQUIRE((*r)->info().num_frames == 1);
+    auto f = (*r)->Read(0);
+    REQUIRE(f.ok());
+    REQUIRE(f->timestamp == 1.5);
+    test::WriteText(t + "/associations.txt", "1.5 rgb/1.5.png\n");
+    REQUIRE_THAT(io::OpenSequence(t).status().message(),
+                 Catch::Contains("associations.txt") && Catch::Contains("line 1"));
+  }
+}
+
+TEST_CASE("full calibration with a missing key is an error naming the key", "[io][sequence]") {
+  test::TempDir tmp("cal");
+  const std::string dir = tmp / "s";
+  std::filesystem::create_directories(dir + "/left_image");
+  std::filesystem::create_directories(dir + "/right_image");
+  cv::imwrite(dir + "/left_image/frame_00001.png", RandomImage(64, 48, CV_8UC3, 1, 0, 256));
+  cv::imwrite(dir + "/right_image/frame_00001.png", RandomImage(64, 48, CV_8UC3, 2, 0, 256));
+  test::WriteText(dir + "/endoscope_calibration.yaml",
+                  "%YAML:1.0\nM1: [50, 0, 32, 0, 50, 24, 0, 0, 1]\nM2: [50, 0, 32, 0, 50, 24, 0, 0, 1]\n"
+                  "D1: [0, 0, 0, 0, 0]\nR: [1, 0, 0, 0, 1, 0, 0, 0, 1]\nT: [-4.5, 0, 0]\n");
+  REQUIRE_THAT(io::OpenSequence(dir).status().message(),
+               Catch::Contains("endoscope_calibration.yaml") && Catch::Contains("D2 is missing"));
+  test::WriteText(dir + "/endoscope_calibration.yaml",
+                  "%YAML:1.0\nM1: [50, 0, 32, 0, 50, 24, 0, 0, 1]\nM2: [50, 0, 32, 0, 50, 24, 0, 0, 1]\n"
+                  "D1: [0, 0, 0, 0, 0]\nD2: [0, 0, 0]\nR: [1, 0, 0, 0, 1, 0, 0, 0, 1]\nT: [-4.5, 0, 0]\n");
+  REQUIRE_THAT(io::OpenSequence(dir).status().message(), Catch::Contains("D2 has 3 coefficients"));
+  test::WriteText(dir + "/endoscope_calibration.yaml",
+                  "%YAML:1.0\nM1: [50, 0, 32, 0, 50, 24, 0, 0, 1]\nM2: [50, 0, 32, 0, 50, 24, 0, 0, 1]\n"
+                  "D1: [0, 0, 0, 0, 0]\nD2: [0, 0, 0, 0, 0]\nR: [1, 0, 0, 0, 1, 0, 0, 0, 1]\nT: [-4.5, 0, 0]\n");
+  auto r = io::OpenSequence(dir);
+  REQUIRE(r.ok());
+  REQUIRE((*r)->info().rig.baseline == Approx(0.0045));  // millimetres converted
+}
