@@ -223,3 +223,21 @@ TEST_CASE("PLY bad inputs are typed errors naming the file", "[io][ply]") {
     REQUIRE(io::WritePly(tmp / "no_dir/w.ply", cloud).code() == StatusCode::kIoError);
   }
 }
+
+TEST_CASE("PLY with an absurd element count is a truncation error, not an allocation", "[io][ply]") {
+  test::TempDir tmp("ply");
+  test::WriteText(tmp / "big.ply",
+                  "ply\nformat binary_little_endian 1.0\nelement vertex 4000000000\nproperty float x\n"
+                  "property float y\nproperty float z\nend_header\n0123456789ab");
+  auto r = io::ReadPly(tmp / "big.ply");
+  REQUIRE(r.status().code() == StatusCode::kIoError);
+  REQUIRE_THAT(r.status().message(), Catch::Contains("big.ply") && Catch::Contains("truncated"));
+  test::WriteText(tmp / "biga.ply",
+                  "ply\nformat ascii 1.0\nelement vertex 4000000000\nproperty float x\n"
+                  "property float y\nproperty float z\nend_header\n0 0 0\n");
+  REQUIRE_THAT(io::ReadPly(tmp / "biga.ply").status().message(), Catch::Contains("truncated"));
+  test::WriteText(tmp / "list.ply",
+                  "ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\n"
+                  "element face 1\nproperty list uint int vertex_indices\nend_header\n0 0 0\n4000000000 0 0 0\n");
+  REQUIRE(io::ReadPly(tmp / "list.ply").status().code() == StatusCode::kIoError);
+}

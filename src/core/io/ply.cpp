@@ -7,6 +7,9 @@
 #include <cmath>
 #include <cstdint>
 #include <cstring>
+#include <new>
+#include <stdexcept>
+#include <cstdint>
 #include <fstream>
 #include <iterator>
 #include <optional>
@@ -132,7 +135,8 @@ class BodyReader {
     }
     return true;
   }
-  bool at_line_end_ascii() const { return pos_ >= line_.size(); }
+  // Bytes left in a binary body (ascii: unknown, returns SIZE_MAX).
+  std::size_t remaining() const { return enc_ == Encoding::kAscii ? SIZE_MAX : buf_.size() - off_; }
   // ascii: each element instance is one line.
   bool NextLine() {
     if (enc_ != Encoding::kAscii) return true;
@@ -281,7 +285,22 @@ Status WritePly(const std::string& path, const PointCloud& cloud, const PlyWrite
   return Status::Ok();
 }
 
+namespace {
+Expected<PointCloud> ReadPlyImpl(const std::string& path, std::vector<Triangle>* faces);
+}  // namespace
+
 Expected<PointCloud> ReadPly(const std::string& path, std::vector<Triangle>* faces) {
+  try {
+    return ReadPlyImpl(path, faces);
+  } catch (const std::bad_alloc&) {
+    return Status(StatusCode::kOutOfMemory, "ReadPly(" + path + "): out of memory");
+  } catch (const std::length_error&) {
+    return Status(StatusCode::kOutOfMemory, "ReadPly(" + path + "): out of memory");
+  }
+}
+
+namespace {
+Expected<PointCloud> ReadPlyImpl(const std::string& path, std::vector<Triangle>* faces) {
   const std::string where = "ReadPly(" + path + ")";
   std::ifstream in(path, std::ios::binary);
   if (!in) return NotFound(where + ": cannot open the file");
@@ -351,9 +370,23 @@ Expected<PointCloud> ReadPly(const std::string& path, std::vector<Triangle>* fac
 
   PointCloud cloud;
   std::vector<Triangle> tris;
+  const std::streampos body_start = in.tellg();
+  in.seekg(0, std::ios::end);
+  const std::size_t body_bytes =
+      in.tellg() > body_start ? static_cast<std::size_t>(in.tellg() - body_start) : std::size_t{0};
+  in.seekg(body_start);
   BodyReader body(in, *enc);
   bool have_vertex = false;
   for (const Element& el : elements) {
+    // A count larger than the body can hold is a truncated (or corrupt) file: say so before
+    // allocating for it.
+    std::size_t min_bytes = 0;
+    for (const Property& p : el.properties) min_bytes += static_cast<std::size_t>(TypeSize(p.is_list ? p.count_type : p.type));
+    const std::size_t avail = body.remaining() == SIZE_MAX ? body_bytes : body.remaining();
+    const std::size_t per = *enc == Encoding::kAscii ? 2 : std::max<std::size_t>(min_bytes, 1);
+    if (el.count > avail / per)
+      return IoError(where + ": truncated: header says " + std::to_string(el.count) + " " + el.name +
+                     " elements but only " + std::to_string(avail) + " bytes follow");
     const bool is_vertex = el.name == "vertex";
     const bool is_face = el.name == "face";
     if (is_vertex) {
@@ -444,6 +477,9 @@ Expected<PointCloud> ReadPly(const std::string& path, std::vector<Triangle>* fac
           double cnt = 0;
           if (!body.Read(p.count_type, &cnt) || cnt < 0)
             return IoError(where + ": truncated or malformed " + el.name + " " + std::to_string(i));
+          if (cnt > static_cast<double>(std::min(body.remaining(), body_bytes)))
+            return IoError(where + ": truncated or malformed " + el.name + " " + std::to_string(i) +
+                           " (list of " + std::to_string(static_cast<long long>(cnt)) + " entries)");
           std::vector<int> idx(static_cast<std::size_t>(cnt));
           for (auto& id : idx) {
             if (!body.Read(p.type, &v))
@@ -465,5 +501,6 @@ Expected<PointCloud> ReadPly(const std::string& path, std::vector<Triangle>* fac
   if (faces) *faces = std::move(tris);
   return cloud;
 }
+}  // namespace
 
 }  // namespace nrslam::io
