@@ -271,6 +271,12 @@ TEST_CASE("sequence bad inputs are typed errors naming the file", "[io][sequence
     fs::remove(dir + "/gt/depth/000002.tiff");
     REQUIRE_THAT(io::OpenSequence(dir).status().message(), Catch::Contains("unequal") && Catch::Contains("gt/depth"));
   }
+  SECTION("missing right folder") {
+    std::filesystem::remove_all(dir + "/right");
+    auto r = io::OpenSequence(dir, io::SequenceFormat::kNrslam);
+    REQUIRE(r.status().code() == StatusCode::kNotFound);
+    REQUIRE_THAT(r.status().message(), Catch::Contains("right") && Catch::Contains("missing"));
+  }
   SECTION("unknown layout and missing path") {
     fs::create_directories(tmp / "empty");
     REQUIRE_THAT(io::OpenSequence(tmp / "empty").status().message(), Catch::Contains("not recognised"));
@@ -417,6 +423,19 @@ TEST_CASE("side-by-side stereo video", "[io][sequence]") {
       REQUIRE(f->timestamp == Approx(i / 25.0));
     }
     REQUIRE((*r)->Read(5).status().code() == StatusCode::kOutOfRange);
+  }
+  SECTION("full calibration: halves rectified on load") {
+    cv::FileStorage fsw(tmp / "pair.yaml", cv::FileStorage::WRITE);
+    const cv::Mat K = (cv::Mat_<double>(3, 3) << 50, 0, 32, 0, 50, 24, 0, 0, 1);
+    fsw << "K1" << K << "D1" << cv::Mat::zeros(1, 5, CV_64F) << "K2" << K << "D2" << cv::Mat::zeros(1, 5, CV_64F)
+        << "R" << cv::Mat::eye(3, 3, CV_64F) << "T" << (cv::Mat_<double>(3, 1) << -0.004, 0, 0);
+    fsw.release();
+    auto r = io::OpenSequence(video);
+    REQUIRE(r.ok());
+    REQUIRE((*r)->info().rig.baseline == Approx(0.004));
+    auto f = (*r)->Read(0);
+    REQUIRE(f.ok());
+    REQUIRE(f->left.size() == cv::Size(64, 48));
   }
   SECTION("calibration for another size") {
     test::WriteText(tmp / "pair.yaml",
