@@ -114,12 +114,15 @@ TEST_CASE("Redwood sample: sizes, intrinsics, millimetre depth and log poses", "
   REQUIRE(mn == 0);  // holes stay 0
   REQUIRE(mx < 3.0);  // README: max ~2.7 m
   REQUIRE(mx > 1.0);
-  // trajectory.log frame 0 is identity rotation with translation (2, 2, -0.3) in the odometry log;
-  // both logs start near there.
+  // Poses come from trajectory.log (preferred over odometry.log); its first pose, as stored:
   auto f0 = (*r)->Read(0);
   REQUIRE(f0->gt_T_world_camera.has_value());
-  REQUIRE(std::abs(f0->gt_T_world_camera->translation().z()) < 5.0);
-  // The camera moves less than 10 cm between consecutive frames of this sample.
+  const Eigen::Vector3d t0 = f0->gt_T_world_camera->translation();
+  REQUIRE(t0.x() == Approx(-0.31057997014702826));
+  REQUIRE(t0.y() == Approx(0.5730122438481298));
+  REQUIRE(t0.z() == Approx(2.1264800183565487));
+  REQUIRE(f0->gt_T_world_camera->rotation_matrix()(0, 0) == Approx(-0.2739592186924325).margin(1e-9));
+  // The camera moves little between frames of this sample.
   REQUIRE(f0->gt_T_world_camera->DistanceTo(*f->gt_T_world_camera) < 0.2);
 }
 
