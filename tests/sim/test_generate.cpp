@@ -8,7 +8,10 @@
 #include <string>
 #include <unistd.h>
 
+#include <opencv2/core.hpp>
+
 #include "nrslam/io/ply.hpp"
+#include "nrslam/io/sequence.hpp"
 #include "nrslam/io/trajectory.hpp"
 #include "nrslam/sim/generate.hpp"
 #include "support/test_support.hpp"
@@ -117,4 +120,69 @@ TEST_CASE("sim generate: bad arguments are typed errors", "[sim]") {
   auto again = sim::GenerateTissueSequence(ctx, Tiny(), 1, a.path.string());
   REQUIRE_FALSE(again.ok());
   CHECK(again.status().message().find(a.path.string()) != std::string::npos);
+}
+
+TEST_CASE("sim generate: generated sequences read back through io::OpenSequence", "[sim]") {
+  const Context ctx = test::CpuContext();
+  SECTION("tissue (stereo)") {
+    TempDir a("read_tissue");
+    auto o = Tiny();
+    auto scene = sim::TissueScene::Create(ctx, o);
+    REQUIRE(scene.ok());
+    REQUIRE(sim::GenerateTissueSequence(ctx, o, 3, a.path.string()).ok());
+    auto reader = io::OpenSequence(a.path.string());
+    REQUIRE(reader.ok());
+    const io::SequenceInfo& info = (*reader)->info();
+    CHECK(info.kind == io::SequenceKind::kStereo);
+    CHECK(info.format == io::SequenceFormat::kNrslam);
+    CHECK(info.num_frames == 3);
+    CHECK(info.width == o.width);
+    CHECK(info.height == o.height);
+    CHECK(info.rig.left.fx == Approx(o.focal_px));
+    CHECK(info.rig.baseline == Approx(o.baseline_m));
+    CHECK(info.has_ground_truth);
+    for (int i = 0; i < 3; ++i) {
+      auto expected = scene->Render(i);
+      auto f = (*reader)->Read(i);
+      REQUIRE(expected.ok());
+      REQUIRE(f.ok());
+      CHECK(cv::norm(f->left, expected->left, cv::NORM_INF) == 0);
+      CHECK(cv::norm(f->right, expected->right, cv::NORM_INF) == 0);
+      CHECK(cv::norm(f->gt_depth, expected->gt_depth, cv::NORM_INF) == 0);
+      CHECK(cv::norm(f->gt_canonical, expected->gt_canonical, cv::NORM_INF) == 0);
+      CHECK(cv::norm(f->gt_canonical_right, expected->gt_canonical_right, cv::NORM_INF) == 0);
+      REQUIRE(f->gt_T_world_camera.has_value());
+      CHECK(f->gt_T_world_camera->DistanceTo(*expected->gt_T_world_camera) < 1e-6);
+      CHECK(f->timestamp == Approx(scene->FrameTime(i)).margin(1e-6));
+    }
+    auto surface = (*reader)->ReadCanonicalSurface();
+    REQUIRE(surface.ok());
+    CHECK(surface->size() == scene->CanonicalSurface().size());
+  }
+  SECTION("casting (RGB-D)") {
+    TempDir a("read_cast");
+    sim::CastingSceneOptions o;
+    o.width = 160;
+    o.height = 120;
+    o.focal_px = 131.25;
+    auto scene = sim::CastingScene::Create(ctx, o, 2);
+    REQUIRE(scene.ok());
+    REQUIRE(sim::GenerateCastingSequence(ctx, o, 3, a.path.string()).ok());
+    auto reader = io::OpenSequence(a.path.string());
+    REQUIRE(reader.ok());
+    const io::SequenceInfo& info = (*reader)->info();
+    CHECK(info.kind == io::SequenceKind::kRgbd);
+    CHECK(info.num_frames == 3);
+    CHECK(info.intrinsics.fx == Approx(o.focal_px));
+    CHECK(info.depth_scale == Approx(o.depth_scale));
+    CHECK(info.has_thermal);
+    auto expected = scene->Render(2);
+    auto f = (*reader)->Read(2);
+    REQUIRE(expected.ok());
+    REQUIRE(f.ok());
+    CHECK(cv::norm(f->color, expected->color, cv::NORM_INF) == 0);
+    CHECK(cv::norm(f->depth, expected->depth, cv::NORM_INF) <= 0.5 * o.depth_scale + 1e-7);  // uint16 quantisation
+    CHECK(cv::norm(f->thermal, expected->thermal, cv::NORM_INF) == 0);
+    CHECK(cv::norm(f->gt_temperature, expected->gt_temperature, cv::NORM_INF) == 0);
+  }
 }
