@@ -22,6 +22,7 @@ struct SkinningArgs {
   float max_d2 = 0;
   float inv_two_sigma2 = 0;
   float min_weight = 0;
+  bool continuous = true;
   std::int32_t* out_ids = nullptr;
   float* out_w = nullptr;
 };

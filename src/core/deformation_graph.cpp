@@ -370,6 +370,7 @@ Expected<Skinning> DeformationGraph::ComputeSkinning(const Buffer<Float3>& point
   a.max_d2 = static_cast<float>(sup * sup);
   a.inv_two_sigma2 = static_cast<float>(1.0 / (2.0 * im.options.sigma() * im.options.sigma()));
   a.min_weight = static_cast<float>(im.options.min_weight);
+  a.continuous = im.options.continuous_weights;
   a.out_ids = s.node_index.data();
   a.out_w = s.weight.data();
   backends::SkinningResult r;

@@ -53,6 +53,11 @@ struct NRSLAM_EXPORT DeformationGraphOptions {
   double coverage_radius = 0.0;
   // Normalised weights below this are dropped and the rest renormalised. In [0, 1).
   double min_weight = 1e-3;
+  // true: w_i ∝ max(0, g_i - g_floor), g_floor the Gaussian of the (k+1)-th node or of the support
+  // radius, and min_weight applied as a soft threshold: weights fade to 0 where a node leaves the
+  // k nearest, so warps are continuous (no cracks between points bound to different nodes).
+  // false: the plain normalised Gaussian of the seed's eq. 2 with small weights cut.
+  bool continuous_weights = true;
   // Node-node edges: each node links to up to this many nearest nodes within edge_radius. >= 1.
   int edges_per_node = 8;
   // Metres; 0 = 2.5 * node_spacing.

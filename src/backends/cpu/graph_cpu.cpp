@@ -14,8 +14,8 @@ Status ComputeSkinning(const Context& ctx, const SkinningArgs& a, SkinningResult
   std::atomic<std::int64_t> first_bad{std::numeric_limits<std::int64_t>::max()};
   ctx.impl().Run([&] {
     tbb::parallel_for(tbb::blocked_range<std::size_t>(0, a.num_points, 2048), [&](const auto& range) {
-      std::int32_t ids[kernels::kMaxK];
-      float d2[kernels::kMaxK];
+      std::int32_t ids[kernels::kMaxK + 1];
+      float d2[kernels::kMaxK + 1];
       std::size_t local_unbound = 0;
       for (std::size_t i = range.begin(); i < range.end(); ++i) {
         const Float3 p = a.points[i];
@@ -26,12 +26,12 @@ Status ComputeSkinning(const Context& ctx, const SkinningArgs& a, SkinningResult
           const auto ii = static_cast<std::int64_t>(i);
           while (ii < cur && !first_bad.compare_exchange_weak(cur, ii)) {
           }
-          kernels::SkinningWeights(0, a.k, d2, ids, a.inv_two_sigma2, a.min_weight, oi, ow);
+          kernels::SkinningWeights(0, a.k, d2, ids, a.inv_two_sigma2, a.min_weight, a.continuous, a.max_d2, oi, ow);
           continue;
         }
-        const int c = kernels::KnnQuery(a.grid, p, a.k, a.max_d2, -1, ids, d2);
+        const int c = kernels::KnnQuery(a.grid, p, a.continuous ? a.k + 1 : a.k, a.max_d2, -1, ids, d2);
         if (c == 0) ++local_unbound;
-        kernels::SkinningWeights(c, a.k, d2, ids, a.inv_two_sigma2, a.min_weight, oi, ow);
+        kernels::SkinningWeights(c, a.k, d2, ids, a.inv_two_sigma2, a.min_weight, a.continuous, a.max_d2, oi, ow);
       }
       unbound += local_unbound;
     });

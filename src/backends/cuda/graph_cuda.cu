@@ -21,19 +21,19 @@ struct SkinningCounters {
 __global__ void SkinningKernel(SkinningArgs a, SkinningCounters* counters) {
   const std::size_t i = blockIdx.x * static_cast<std::size_t>(blockDim.x) + threadIdx.x;
   if (i >= a.num_points) return;
-  std::int32_t ids[kernels::kMaxK];
-  float d2[kernels::kMaxK];
+  std::int32_t ids[kernels::kMaxK + 1];
+  float d2[kernels::kMaxK + 1];
   const Float3 p = a.points[i];
   std::int32_t* oi = a.out_ids + i * a.k;
   float* ow = a.out_w + i * a.k;
   if (!kernels::IsFinite(p.x) || !kernels::IsFinite(p.y) || !kernels::IsFinite(p.z)) {
     atomicMin(&counters->first_bad, static_cast<unsigned long long>(i));
-    kernels::SkinningWeights(0, a.k, d2, ids, a.inv_two_sigma2, a.min_weight, oi, ow);
+    kernels::SkinningWeights(0, a.k, d2, ids, a.inv_two_sigma2, a.min_weight, a.continuous, a.max_d2, oi, ow);
     return;
   }
-  const int c = kernels::KnnQuery(a.grid, p, a.k, a.max_d2, -1, ids, d2);
+  const int c = kernels::KnnQuery(a.grid, p, a.continuous ? a.k + 1 : a.k, a.max_d2, -1, ids, d2);
   if (c == 0) atomicAdd(&counters->unbound, 1ull);
-  kernels::SkinningWeights(c, a.k, d2, ids, a.inv_two_sigma2, a.min_weight, oi, ow);
+  kernels::SkinningWeights(c, a.k, d2, ids, a.inv_two_sigma2, a.min_weight, a.continuous, a.max_d2, oi, ow);
 }
 
 // Fixed-K warp: vectorised loads of the K indices and weights of a point.

@@ -88,27 +88,56 @@ NRSLAM_HD int KnnQuery(const NodeGridView& g, const Float3& p, int k, float max_
   return count;
 }
 
-// Gaussian weights from squared distances, normalised, small ones dropped and renormalised.
+// Skinning weights of the `count` nearest nodes (ascending squared distances d2s; when
+// count == k + 1 the last entry is only the (k+1)-th neighbour, used as a floor).
+//  plain (continuous = false): w_j ∝ g_j = exp(-d_j^2 / 2 sigma^2), normalised, weights below
+//    min_weight dropped (the nearest is always kept), renormalised — the seed's eq. 2.
+//  continuous: w_j ∝ max(0, g_j - g_floor) with g_floor = max(g_{k+1}, g(support radius)), then
+//    soft-thresholded by min_weight, so weights reach 0 exactly where a node leaves the k nearest
+//    or the support radius: the warp is continuous in the point position (no cracks).
 // Writes k slots: used ones (ids, w) first, unused ones (-1, 0).
 NRSLAM_HD void SkinningWeights(int count, int k, const float* d2s, const std::int32_t* ids,
-                               float inv_two_sigma2, float min_weight, std::int32_t* out_ids,
-                               float* out_w) {
-  float w[kMaxK];
-  float sum = 0.f;
-  for (int j = 0; j < count; ++j) {
+                               float inv_two_sigma2, float min_weight, bool continuous, float support_d2,
+                               std::int32_t* out_ids, float* out_w) {
+  float w[kMaxK + 1];
+  const int n = count < k ? count : k;
+  float floor_g = 0.f;
+  if (continuous && count > 0) {
     // Relative to the nearest node, so that far points do not underflow to all-zero weights.
-    w[j] = expf(-(d2s[j] - d2s[0]) * inv_two_sigma2);
+    const float g_support = expf(-(support_d2 - d2s[0]) * inv_two_sigma2);
+    const float g_next = count > k ? expf(-(d2s[k] - d2s[0]) * inv_two_sigma2) : 0.f;
+    floor_g = g_next > g_support ? g_next : g_support;
+  }
+  float sum = 0.f;
+  for (int j = 0; j < n; ++j) {
+    float g = expf(-(d2s[j] - d2s[0]) * inv_two_sigma2) - floor_g;
+    w[j] = g > 0.f ? g : 0.f;
     sum += w[j];
+  }
+  if (n > 0 && !(sum > 0.f)) {  // degenerate tie with the floor: bind to the nearest node
+    for (int j = 0; j < n; ++j) w[j] = j == 0 ? 1.f : 0.f;
+    sum = 1.f;
   }
   float sum2 = 0.f;
   int used = 0;
-  for (int j = 0; j < count; ++j) {
-    const float wn = w[j] / sum;
-    if (wn < min_weight && j > 0) continue;  // the nearest node is always kept
+  for (int j = 0; j < n; ++j) {
+    float wn = w[j] / sum;
+    if (continuous) {
+      wn -= min_weight;
+      if (wn <= 0.f) continue;
+    } else if (wn < min_weight && j > 0) {
+      continue;
+    }
     w[used] = wn;
     out_ids[used] = ids[j];
     sum2 += wn;
     ++used;
+  }
+  if (used == 0 && n > 0) {  // soft threshold removed everything: keep the nearest
+    w[0] = 1.f;
+    out_ids[0] = ids[0];
+    sum2 = 1.f;
+    used = 1;
   }
   for (int j = 0; j < used; ++j) out_w[j] = w[j] / sum2;
   for (int j = used; j < k; ++j) {
