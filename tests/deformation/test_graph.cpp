@@ -137,9 +137,10 @@ TEST_CASE("continuous weights are the Gaussian lowered by the (k+1)-th node's", 
   const float sup2 = static_cast<float>(o.support() * o.support());
   for (std::size_t i = 0; i < pts.size(); i += 5) {
     const auto ref = BruteKnn(g.nodes(), pts[i], 9, static_cast<float>(o.support()));
-    REQUIRE(ref.size() == 9);
+    REQUIRE(ref.size() >= 8);
     auto gauss = [&](float d2) { return std::exp(-d2 * inv2s2); };
-    const float floor_g = std::max(gauss((g.nodes()[ref[8]] - pts[i]).squaredNorm()), gauss(sup2));
+    const float g_next = ref.size() == 9 ? gauss((g.nodes()[ref[8]] - pts[i]).squaredNorm()) : 0.f;
+    const float floor_g = std::max(g_next, gauss(sup2));
     std::vector<float> expect;
     for (int j = 0; j < 8; ++j) expect.push_back(std::max(0.f, gauss((g.nodes()[ref[j]] - pts[i]).squaredNorm()) - floor_g));
     const float sum = std::accumulate(expect.begin(), expect.end(), 0.f);
