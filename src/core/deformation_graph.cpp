@@ -208,8 +208,9 @@ std::vector<Eigen::Vector3f> SamplePoissonDisk(std::span<const Eigen::Vector3f> 
 
 Status DeformationGraph::Impl::Rebuild() {
   const std::size_t m = nodes.size();
-  // Spatial hash, cell = node spacing.
-  cell = static_cast<float>(options.node_spacing);
+  // Spatial hash with cells of twice the node spacing: the 8-9 nearest nodes of a surface point
+  // then usually lie within the first ring (27 cells).
+  cell = static_cast<float>(2.0 * options.node_spacing);
   std::uint32_t table = 64;
   while (table < 2 * m) table <<= 1;
   table_mask = table - 1;

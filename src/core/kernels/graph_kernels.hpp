@@ -65,11 +65,11 @@ NRSLAM_HD int KnnQuery(const NodeGridView& g, const Float3& p, int k, float max_
   const int max_ring = static_cast<int>(ceilf(reach * g.inv_cell));
   for (int ring = 0; ring <= max_ring; ++ring) {
     for (int dz = -ring; dz <= ring; ++dz)
-      for (int dy = -ring; dy <= ring; ++dy)
-        for (int dx = -ring; dx <= ring; ++dx) {
-          const int adx = dx < 0 ? -dx : dx, ady = dy < 0 ? -dy : dy, adz = dz < 0 ? -dz : dz;
-          const int cheb = adx > ady ? (adx > adz ? adx : adz) : (ady > adz ? ady : adz);
-          if (cheb != ring) continue;  // only the shell of this ring
+      for (int dy = -ring; dy <= ring; ++dy) {
+        // On the shell of this ring: all of the row when |dz| or |dy| is the ring, else its two ends.
+        const bool full = dz == -ring || dz == ring || dy == -ring || dy == ring;
+        const int step = full || ring == 0 ? 1 : 2 * ring;
+        for (int dx = -ring; dx <= ring; dx += step) {
           const std::uint32_t b = HashCell(cx + dx, cy + dy, cz + dz, g.table_mask);
           for (std::int32_t s = g.bucket_start[b]; s < g.bucket_start[b + 1]; ++s) {
             const std::int32_t id = g.bucket_items[s];
@@ -80,6 +80,7 @@ NRSLAM_HD int KnnQuery(const NodeGridView& g, const Float3& p, int k, float max_
             InsertSorted(d2, id, k, d2s, ids, &count);
           }
         }
+      }
     // Every node not yet visited lies at least ring * cell away from p.
     const float bound = static_cast<float>(ring) * g.cell;
     if (count == k && d2s[k - 1] <= bound * bound) break;
