@@ -13,3 +13,7 @@
 #include "nrslam/core/types.hpp"
 #include "nrslam/core/version.hpp"
 #include "nrslam/deformation/deformation_graph.hpp"
+#include "nrslam/io/ply.hpp"
+#include "nrslam/io/sequence.hpp"
+#include "nrslam/io/trajectory.hpp"
+#include "nrslam/io/visualize.hpp"
