@@ -1,0 +1,181 @@
+// nrslam: EMDQ mismatch removal and smooth deformation field (expectation maximisation over dual
+// quaternions), in 2D (pixels) and 3D (metres). Specification: design/EMDQ.md.
+//
+// Input: N putative matches (x1_i, x2_i). Every match carries a similarity (sigma_i, mu_i), a dual
+// quaternion plus a scale, with x1 ~= mu_i * (R_i x2 + t_i): the field maps X2 coordinates into X1
+// coordinates. Stages:
+//   A. R1P-RANSAC: re-weighted one-point RANSAC trials give a piecewise-rigid initialisation.
+//   B. Neighbour graph (once): the M nearest matches of each match in X1 and, separately, in X2
+//      (kd-tree, O(N log N)), raw weight exp(-d^2 / r^2) + 1e-8, self weight 0 (leave-one-out).
+//   C. EM: blend neighbours' (sigma, mu) with weights p_j K_ij, leave-one-out residual e_i, posterior
+//      p_i under a Gaussian inlier / uniform outlier mixture, update sigma^2 and gamma, re-anchor each
+//      sigma_i so that it reproduces its own match exactly; stop when mean |p - p_prev| < tolerance.
+//   Inliers: p_i > 0.5 and e_i^2 < H^2.
+// The dense field is evaluated at arbitrary X2 points from the nearest EMDQ inliers (kd-tree), with
+// the uncertainty estimate of the authors' C++ code.
+//
+// Dual quaternions are stored as 8 doubles [r_w r_x r_y r_z | d_w d_x d_y d_z] (Hamilton
+// convention, sigma = r + eps * 1/2 (0,t) r). In 2D the motion is a rotation about z plus an in-plane
+// translation: only [r_w, r_z | d_x, d_y] are non-zero (the 4-number 2D layout of the spec).
+#pragma once
+
+#include <Eigen/Core>
+#include <array>
+#include <cstdint>
+#include <memory>
+#include <span>
+#include <string>
+#include <vector>
+
+#include "nrslam/core/backend.hpp"
+#include "nrslam/core/status.hpp"
+#include "nrslam/export.hpp"
+
+namespace nrslam {
+
+// [r_w r_x r_y r_z | d_w d_x d_y d_z]; not necessarily unit (warps divide by |r|^2).
+using EmdqDualQuaternion = std::array<double, 8>;
+
+// Which Gaussian normaliser the posterior uses.
+enum class EmdqNormaliser {
+  kGaussianDOver2,  // a * (2 pi sigma^2)^(D/2) in the initialisation and the loop (correct density)
+  kAuthorsCpp,      // a * sigma^2 at the initialisation and a * (2 pi sigma^2) in the loop, any D
+};
+NRSLAM_EXPORT std::string_view ToString(EmdqNormaliser n);
+
+struct NRSLAM_EXPORT EmdqOptions {
+  // ---- 2D scale (pixels) --------------------------------------------------------------------------
+  // Image scale factor of the pixel thresholds. > 0: used as is. 0: from image_width/height when both
+  // are set, 1/2 (W / scale_ref_width + H / scale_ref_height), else the same formula on the bounding
+  // box of all points (X1 and X2 together). Ignored in 3D.
+  double scale = 0.0;
+  int image_width = 0;   // pixels; 0 = unknown. >= 0
+  int image_height = 0;  // pixels; 0 = unknown. >= 0
+  // Reference frame size of scale = 1, pixels. Authors' C++ demo 480 x 270 (default), MATLAB 800 x 600.
+  double scale_ref_width = 480.0;
+  double scale_ref_height = 270.0;
+  // Inlier threshold H at scale 1, pixels (H = 20 px * scale). > 0
+  double threshold_px = 20.0;
+  // EM neighbour kernel radius r at scale 1, pixels (K = exp(-d^2 / r^2)). > 0
+  double kernel_radius_px = 80.0;
+  // Outlier density a at scale 1, per px^2 (a = 1e-5 / scale^2). > 0
+  double outlier_density_px = 1e-5;
+  // Dense-field kernel exp(-beta2 d^2), beta2 at scale 1, per px^2 (beta2 = 0.001 / scale^2). > 0
+  double field_beta_px = 0.001;
+
+  // ---- 3D scale (metres) --------------------------------------------------------------------------
+  // Scene size s, metres. > 0: used as is; 0: mean RMS radius of X1 and X2 about their centroids.
+  double scale_3d = 0.0;
+  double threshold_rel_3d = 0.1;       // H = threshold_rel_3d * s. > 0
+  double kernel_radius_rel_3d = 0.3;   // r = kernel_radius_rel_3d * s. > 0
+  double outlier_density_rel_3d = 20;  // a = outlier_density_rel_3d / s^3 (per m^3). > 0
+  // Dense-field kernel in 3D: beta2 = field_beta_rel_3d / r^2 (6.4 keeps the 2D ratio beta2 r^2). > 0
+  double field_beta_rel_3d = 6.4;
+
+  // ---- R1P-RANSAC ---------------------------------------------------------------------------------
+  int max_r1p_trials = 100;        // T = min(max_r1p_trials, N). >= 1
+  double r1p_confidence = 0.95;    // adaptive stop. In (0, 1)
+  int irls_iterations = 3;         // re-weighting passes per trial. >= 1
+  int min_inliers = 15;            // n_min per trial (authors' C++ 15, MATLAB 5). >= 2; also the minimum N
+  bool check_scale = true;         // reject trials with mu outside [min_scale, max_scale]
+  double min_scale = 0.2;          // > 0
+  double max_scale = 5.0;          // > min_scale
+  double min_r1p_ratio = 0.05;     // abort (kNotConverged) when the R1P inlier ratio is below. In [0, 1)
+
+  // ---- Neighbour graph and EM ---------------------------------------------------------------------
+  int neighbours = 50;             // M per space (X1 and X2): 2M candidates. >= 1 (capped at N)
+  bool leave_one_out = true;       // self weight 0 (authors' C++ too); false: self keeps its raw weight
+  bool weight_by_r1p_mask = false; // MATLAB: raw weight * (mask_r1p + 0.1)
+  int max_iterations = 15;         // >= 1
+  double stop_tolerance = 0.005;   // mean |p - p_prev|, checked from the 2nd iteration on. >= 0
+  double p_floor = 1e-5;           // posterior floor. In [0, 0.5)
+  double gamma_min = 0.05, gamma_max = 0.95;  // inlier-ratio clamp. 0 < min <= max < 1
+  EmdqNormaliser normaliser = EmdqNormaliser::kGaussianDOver2;
+  // Align each neighbour's quaternion to the hemisphere of the largest-weight neighbour before
+  // blending (authors: no alignment) and divide the blend by |r| (does not change the transform).
+  bool align_signs = true;
+
+  // ---- Dense field --------------------------------------------------------------------------------
+  // Field queries blend the k nearest EMDQ inliers (authors: all N). >= 1
+  int field_neighbours = 32;
+  // The uncertainty min_i [e_i^2 + exp(0.003 d_i^2 / scale^2)] is taken over the k nearest matches. >= 1
+  int uncertainty_neighbours = 16;
+
+  // Seed of the R1P trial order; results are deterministic for a seed.
+  std::uint64_t seed = 0;
+
+  // The authors' C++ behaviour (EMDQ_C): (2 pi sigma^2) normaliser, no sign alignment.
+  static EmdqOptions AuthorsCpp();
+  // The authors' MATLAB parameters: 800 x 600 scale reference, n_min 5, no mu check, R1P mask in the kernel.
+  static EmdqOptions AuthorsMatlab();
+
+  // Names the first bad field, e.g. "EmdqOptions.threshold_px = -1: must be > 0".
+  Status Validate() const;
+};
+
+struct NRSLAM_EXPORT EmdqResult {
+  int dims = 2;                            // 2 or 3
+  std::vector<std::uint8_t> inlier;        // mask_EMDQ: p > 0.5 and e^2 < H^2
+  std::vector<std::uint8_t> r1p_inlier;    // mask after R1P-RANSAC
+  std::vector<double> p;                   // posterior inlier probability
+  std::vector<double> error2;              // e_m^2: squared leave-one-out residual (px^2 or m^2)
+  std::vector<double> error2_normalised;   // e_m^2 / H^2 (unit-free)
+  std::vector<EmdqDualQuaternion> dq;      // per match, anchored (mu W(dq, x2) = x1)
+  std::vector<double> mu;                  // per-match scale
+  int num_inliers = 0;
+  int num_r1p_inliers = 0;
+  double r1p_ratio = 0;
+  int r1p_trials = 0;                      // trials actually scored
+  int iterations = 0;                      // EM iterations run
+  bool converged = false;                  // stopped by the tolerance, not the iteration cap
+  double sigma2 = 0;                       // final mixture variance
+  double gamma = 0;                        // final inlier ratio (clamped)
+  // Parameters in effect (after the scale rules).
+  double scale = 1;                        // 2D scale factor, or the 3D scene size s (metres)
+  double threshold = 0;                    // H
+  double kernel_radius = 0;                // r
+  double outlier_density = 0;              // a
+};
+
+// One field evaluation at an X2 point.
+struct EmdqFieldSample {
+  Eigen::Vector3d x_mapped = Eigen::Vector3d::Zero();  // mu W(dq, x): the point in X1 coordinates (z = 0 in 2D)
+  EmdqDualQuaternion dq{1, 0, 0, 0, 0, 0, 0, 0};         // blended, r normalised to unit length
+  double mu = 1;
+  double uncertainty = 0;  // sigma^2(x) (px^2 or m^2)
+};
+
+class NRSLAM_EXPORT Emdq {
+ public:
+  Emdq();
+  ~Emdq();
+  Emdq(Emdq&&) noexcept;
+  Emdq& operator=(Emdq&&) noexcept;
+  Emdq(const Emdq&) = delete;
+  Emdq& operator=(const Emdq&) = delete;
+
+  // Errors: empty context, invalid options.
+  static Expected<Emdq> Create(const Context& ctx, const EmdqOptions& options = {});
+
+  // Runs EMDQ on matches (x1[i], x2[i]). Errors (kInvalidArgument): size mismatch, fewer matches than
+  // options.min_inliers, non-finite coordinates (index named), all points identical (zero extent).
+  // kNotConverged: no consistent motion (R1P inlier ratio below options.min_r1p_ratio, e.g. 100 %
+  // outliers). On success the result is kept for field queries.
+  Expected<EmdqResult> Compute2D(std::span<const Eigen::Vector2d> x1, std::span<const Eigen::Vector2d> x2);
+  Expected<EmdqResult> Compute3D(std::span<const Eigen::Vector3d> x1, std::span<const Eigen::Vector3d> x2);
+
+  // The field at X2 points (2D: z ignored). kFailedPrecondition before a successful Compute;
+  // kInvalidArgument on non-finite queries (index named).
+  Expected<std::vector<EmdqFieldSample>> EvaluateField(std::span<const Eigen::Vector3d> x) const;
+  Expected<std::vector<EmdqFieldSample>> EvaluateField2D(std::span<const Eigen::Vector2d> x) const;
+
+  const EmdqOptions& options() const;
+  const Context& context() const;
+
+  class Impl;
+
+ private:
+  std::unique_ptr<Impl> impl_;
+};
+
+}  // namespace nrslam

@@ -1,0 +1,69 @@
+// nrslam: feature detection, description and matching on OpenCV (ORB by default, SIFT and AKAZE as
+// options), with the ratio test, a mutual (cross) check and caps on features and matches; and
+// lifting of 2D matches to 3D with depth maps and intrinsics.
+#pragma once
+
+#include <Eigen/Core>
+#include <opencv2/core.hpp>
+#include <string_view>
+#include <vector>
+
+#include "nrslam/core/camera.hpp"
+#include "nrslam/core/status.hpp"
+#include "nrslam/export.hpp"
+
+namespace nrslam {
+
+enum class FeatureType { kOrb, kSift, kAkaze };
+NRSLAM_EXPORT std::string_view ToString(FeatureType t);                 // "orb", "sift", "akaze"
+NRSLAM_EXPORT Expected<FeatureType> ParseFeatureType(std::string_view text);
+
+struct NRSLAM_EXPORT FeatureMatcherOptions {
+  FeatureType type = FeatureType::kOrb;
+  int max_features = 1500;      // per image (strongest kept). >= 1
+  int max_matches = 500;        // best (smallest descriptor distance) kept. >= 1
+  // Lowe ratio test: best / second-best distance must be below this. In (0, 1]; 1 = off.
+  double ratio = 0.8;
+  bool mutual_check = true;     // keep a -> b only when b's best match is a
+  Status Validate() const;
+};
+
+struct FeatureMatches {
+  std::vector<Eigen::Vector2d> xa, xb;  // pixel coordinates of each match in image A and image B
+  std::vector<float> distance;          // descriptor distance
+  std::vector<int> index_a, index_b;    // keypoint indices
+  int num_features_a = 0, num_features_b = 0;
+  int rejected_ratio = 0;               // matches removed by the ratio test
+  int rejected_mutual = 0;              // by the mutual check
+  int capped = 0;                       // by max_matches
+};
+
+class NRSLAM_EXPORT FeatureMatcher {
+ public:
+  static Expected<FeatureMatcher> Create(const FeatureMatcherOptions& options = {});
+
+  // Detects, describes and matches two images (8-bit gray or BGR). Errors: empty image, wrong type
+  // (which image is named). No features is not an error: the result is empty.
+  Expected<FeatureMatches> Match(const cv::Mat& image_a, const cv::Mat& image_b) const;
+
+  const FeatureMatcherOptions& options() const { return options_; }
+
+ private:
+  FeatureMatcherOptions options_;
+};
+
+struct LiftedMatches {
+  std::vector<Eigen::Vector3d> pa, pb;  // camera-frame points, metres
+  std::vector<int> match_index;         // index into the FeatureMatches kept
+  int dropped_no_depth = 0;             // matches with an invalid depth in A or B (0, NaN, inf, out of range)
+};
+
+// Lifts matches to 3D with depth maps (CV_32F metres, or CV_16U scaled by depth_scale metres per
+// unit) read at the nearest pixel. Depths outside (min_depth, max_depth) are invalid. Errors: empty
+// or wrongly typed depth, depth size not matching the intrinsics, invalid intrinsics.
+NRSLAM_EXPORT Expected<LiftedMatches> LiftMatchesTo3D(const FeatureMatches& matches, const cv::Mat& depth_a,
+                                                      const cv::Mat& depth_b, const CameraIntrinsics& camera_a,
+                                                      const CameraIntrinsics& camera_b, double depth_scale = 0.001,
+                                                      double min_depth = 0.0, double max_depth = 1e9);
+
+}  // namespace nrslam

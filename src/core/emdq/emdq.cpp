@@ -1,0 +1,565 @@
+#include "nrslam/emdq/emdq.hpp"
+
+#include <Eigen/Dense>
+#include <tbb/parallel_for.h>
+
+#include <algorithm>
+#include <cmath>
+#include <limits>
+#include <random>
+#include <sstream>
+
+#include "context_impl.hpp"
+#include "emdq/emdq_kernels.hpp"
+#include "emdq/kdtree.hpp"
+#include "validate.hpp"
+
+namespace nrslam {
+
+namespace ke = kernels::emdq;
+
+std::string_view ToString(EmdqNormaliser n) {
+  switch (n) {
+    case EmdqNormaliser::kGaussianDOver2: return "gaussian_d_over_2";
+    case EmdqNormaliser::kAuthorsCpp: return "authors_cpp";
+  }
+  return "unknown";
+}
+
+EmdqOptions EmdqOptions::AuthorsCpp() {
+  EmdqOptions o;
+  o.normaliser = EmdqNormaliser::kAuthorsCpp;
+  o.align_signs = false;
+  return o;
+}
+
+EmdqOptions EmdqOptions::AuthorsMatlab() {
+  EmdqOptions o;
+  o.scale_ref_width = 800;
+  o.scale_ref_height = 600;
+  o.min_inliers = 5;
+  o.check_scale = false;
+  o.weight_by_r1p_mask = true;
+  o.neighbours = 30;
+  o.align_signs = false;
+  return o;
+}
+
+Status EmdqOptions::Validate() const {
+  constexpr const char* kOwner = "EmdqOptions";
+  NRSLAM_OPTION_FINITE(kOwner, scale);
+  NRSLAM_OPTION_GE(kOwner, scale, 0);
+  NRSLAM_OPTION_GE(kOwner, image_width, 0);
+  NRSLAM_OPTION_GE(kOwner, image_height, 0);
+  NRSLAM_OPTION_GT(kOwner, scale_ref_width, 0);
+  NRSLAM_OPTION_GT(kOwner, scale_ref_height, 0);
+  NRSLAM_OPTION_GT(kOwner, threshold_px, 0);
+  NRSLAM_OPTION_FINITE(kOwner, threshold_px);
+  NRSLAM_OPTION_GT(kOwner, kernel_radius_px, 0);
+  NRSLAM_OPTION_FINITE(kOwner, kernel_radius_px);
+  NRSLAM_OPTION_GT(kOwner, outlier_density_px, 0);
+  NRSLAM_OPTION_GT(kOwner, field_beta_px, 0);
+  NRSLAM_OPTION_FINITE(kOwner, scale_3d);
+  NRSLAM_OPTION_GE(kOwner, scale_3d, 0);
+  NRSLAM_OPTION_GT(kOwner, threshold_rel_3d, 0);
+  NRSLAM_OPTION_GT(kOwner, kernel_radius_rel_3d, 0);
+  NRSLAM_OPTION_GT(kOwner, outlier_density_rel_3d, 0);
+  NRSLAM_OPTION_GT(kOwner, field_beta_rel_3d, 0);
+  NRSLAM_OPTION_GE(kOwner, max_r1p_trials, 1);
+  NRSLAM_OPTION_GT(kOwner, r1p_confidence, 0);
+  NRSLAM_OPTION_LT(kOwner, r1p_confidence, 1);
+  NRSLAM_OPTION_GE(kOwner, irls_iterations, 1);
+  NRSLAM_OPTION_GE(kOwner, min_inliers, 2);
+  NRSLAM_OPTION_GT(kOwner, min_scale, 0);
+  NRSLAM_CHECK_OPTION(kOwner, max_scale, max_scale > min_scale, "> min_scale");
+  NRSLAM_OPTION_GE(kOwner, min_r1p_ratio, 0);
+  NRSLAM_OPTION_LT(kOwner, min_r1p_ratio, 1);
+  NRSLAM_OPTION_GE(kOwner, neighbours, 1);
+  NRSLAM_OPTION_GE(kOwner, max_iterations, 1);
+  NRSLAM_OPTION_GE(kOwner, stop_tolerance, 0);
+  NRSLAM_OPTION_GE(kOwner, p_floor, 0);
+  NRSLAM_OPTION_LT(kOwner, p_floor, 0.5);
+  NRSLAM_OPTION_GT(kOwner, gamma_min, 0);
+  NRSLAM_CHECK_OPTION(kOwner, gamma_max, gamma_max >= gamma_min && gamma_max < 1, ">= gamma_min and < 1");
+  NRSLAM_OPTION_GE(kOwner, field_neighbours, 1);
+  NRSLAM_OPTION_GE(kOwner, uncertainty_neighbours, 1);
+  return Status::Ok();
+}
+
+// ---- implementation -----------------------------------------------------------------------------
+
+class Emdq::Impl {
+ public:
+  Context ctx;
+  EmdqOptions opt;
+  bool have_result = false;
+  int dims = 2;
+  double scale = 1;       // 2D scale or 3D scene size
+  double beta2 = 0;       // field kernel
+  // Uncertainty e^2 + unc_mult * exp(0.003 d^2 / unc_len2): 2D (authors) 1 and scale^2;
+  // 3D u^2 and u^2 with u = H / threshold_px (the frame's length per "pixel").
+  double unc_mult = 1, unc_len2 = 1;
+  std::vector<ke::V3> x2;
+  std::vector<ke::V3> x2_inliers;
+  std::vector<std::int32_t> inlier_ids;
+  std::vector<ke::Dq> dq;
+  std::vector<double> mu, err2;
+  emdq_detail::KdTree tree_all, tree_inl;
+
+  Expected<EmdqResult> Run(std::vector<ke::V3> p1, std::vector<ke::V3> p2, int d);
+};
+
+namespace {
+
+constexpr double kBigDistance = 1e8;
+
+Status CheckInputs(const std::vector<ke::V3>& a, const std::vector<ke::V3>& b, int min_n, int dims) {
+  if (a.size() != b.size())
+    return InvalidArgument("Emdq: x1 has " + std::to_string(a.size()) + " points but x2 has " +
+                           std::to_string(b.size()));
+  if (static_cast<int>(a.size()) < min_n)
+    return InvalidArgument("Emdq: " + std::to_string(a.size()) + " match(es), fewer than the minimum " +
+                           std::to_string(min_n) + " (EmdqOptions.min_inliers)");
+  for (std::size_t i = 0; i < a.size(); ++i) {
+    const bool fa = std::isfinite(a[i].x) && std::isfinite(a[i].y) && std::isfinite(a[i].z);
+    const bool fb = std::isfinite(b[i].x) && std::isfinite(b[i].y) && std::isfinite(b[i].z);
+    if (!fa || !fb)
+      return InvalidArgument("Emdq: match " + std::to_string(i) + " has non-finite coordinates in " +
+                             (fa ? "x2" : "x1"));
+  }
+  auto extent = [&](const std::vector<ke::V3>& v) {
+    double lo[3] = {1e300, 1e300, 1e300}, hi[3] = {-1e300, -1e300, -1e300};
+    for (const auto& p : v) {
+      const double c[3] = {p.x, p.y, p.z};
+      for (int k = 0; k < 3; ++k) {
+        lo[k] = std::min(lo[k], c[k]);
+        hi[k] = std::max(hi[k], c[k]);
+      }
+    }
+    double e = 0;
+    for (int k = 0; k < dims; ++k) e = std::max(e, hi[k] - lo[k]);
+    return e;
+  };
+  if (extent(a) <= 0) return InvalidArgument("Emdq: all x1 points are identical (zero extent)");
+  if (extent(b) <= 0) return InvalidArgument("Emdq: all x2 points are identical (zero extent)");
+  return Status::Ok();
+}
+
+// Weighted Procrustes S1 ~ R S2: 2D closed form (rotation about z), 3D SVD with det(R) = +1.
+void FitRotation(const std::vector<ke::V3>& s1, const std::vector<ke::V3>& s2, const std::vector<double>& w2,
+                 int dims, double* R) {
+  if (dims == 2) {
+    double c = 0, s = 0;
+    for (std::size_t j = 0; j < s1.size(); ++j) {
+      c += w2[j] * (s2[j].x * s1[j].x + s2[j].y * s1[j].y);
+      s += w2[j] * (s2[j].x * s1[j].y - s2[j].y * s1[j].x);
+    }
+    const double th = std::atan2(s, c);
+    const double ct = std::cos(th), st = std::sin(th);
+    const double r[9] = {ct, -st, 0, st, ct, 0, 0, 0, 1};
+    std::copy(r, r + 9, R);
+    return;
+  }
+  Eigen::Matrix3d A = Eigen::Matrix3d::Zero();
+  for (std::size_t j = 0; j < s1.size(); ++j) {
+    const Eigen::Vector3d a(s1[j].x, s1[j].y, s1[j].z), b(s2[j].x, s2[j].y, s2[j].z);
+    A.noalias() += w2[j] * a * b.transpose();
+  }
+  Eigen::JacobiSVD<Eigen::Matrix3d> svd(A, Eigen::ComputeFullU | Eigen::ComputeFullV);
+  Eigen::Matrix3d U = svd.matrixU();
+  const Eigen::Matrix3d V = svd.matrixV();
+  if ((U * V.transpose()).determinant() < 0) U.col(2) *= -1;
+  const Eigen::Matrix3d Rm = U * V.transpose();
+  for (int r = 0; r < 3; ++r)
+    for (int c = 0; c < 3; ++c) R[r * 3 + c] = Rm(r, c);
+}
+
+ke::V3 Rot(const double* R, ke::V3 v) {
+  return {R[0] * v.x + R[1] * v.y + R[2] * v.z, R[3] * v.x + R[4] * v.y + R[5] * v.z,
+          R[6] * v.x + R[7] * v.y + R[8] * v.z};
+}
+
+}  // namespace
+
+Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3> p2, int d) {
+  have_result = false;
+  NRSLAM_RETURN_IF_ERROR(CheckInputs(p1, p2, opt.min_inliers, d));
+  const int n = static_cast<int>(p1.size());
+  dims = d;
+
+  // ---- parameters ----
+  double H, r_kernel, a_density;
+  if (d == 2) {
+    if (opt.scale > 0) {
+      scale = opt.scale;
+    } else if (opt.image_width > 0 && opt.image_height > 0) {
+      scale = 0.5 * (opt.image_width / opt.scale_ref_width + opt.image_height / opt.scale_ref_height);
+    } else {
+      double lo[2] = {1e300, 1e300}, hi[2] = {-1e300, -1e300};
+      for (const auto* v : {&p1, &p2})
+        for (const auto& p : *v) {
+          lo[0] = std::min(lo[0], p.x);
+          hi[0] = std::max(hi[0], p.x);
+          lo[1] = std::min(lo[1], p.y);
+          hi[1] = std::max(hi[1], p.y);
+        }
+      scale = 0.5 * ((hi[0] - lo[0]) / opt.scale_ref_width + (hi[1] - lo[1]) / opt.scale_ref_height);
+    }
+    H = opt.threshold_px * scale;
+    r_kernel = opt.kernel_radius_px * scale;
+    a_density = opt.outlier_density_px / (scale * scale);
+    beta2 = opt.field_beta_px / (scale * scale);
+    unc_mult = 1.0;
+    unc_len2 = scale * scale;
+  } else {
+    if (opt.scale_3d > 0) {
+      scale = opt.scale_3d;
+    } else {
+      double s = 0;
+      for (const auto* v : {&p1, &p2}) {
+        ke::V3 c{0, 0, 0};
+        for (const auto& p : *v) {
+          c.x += p.x;
+          c.y += p.y;
+          c.z += p.z;
+        }
+        c.x /= n;
+        c.y /= n;
+        c.z /= n;
+        double acc = 0;
+        for (const auto& p : *v) acc += ke::Norm2(ke::Sub(p, c));
+        s += 0.5 * std::sqrt(acc / n);
+      }
+      scale = s;
+    }
+    H = opt.threshold_rel_3d * scale;
+    r_kernel = opt.kernel_radius_rel_3d * scale;
+    a_density = opt.outlier_density_rel_3d / (scale * scale * scale);
+    beta2 = opt.field_beta_rel_3d / (r_kernel * r_kernel);
+    const double unit = H / opt.threshold_px;  // "scale" of the 3D frame in threshold units
+    unc_mult = unit * unit;
+    unc_len2 = unit * unit;
+  }
+  if (!(H > 0) || !std::isfinite(H))
+    return InvalidArgument("Emdq: the inlier threshold H = " + std::to_string(H) +
+                           " is not positive (scale from degenerate points?)");
+  const double H2 = H * H;
+  const double beta = 1.0 / (r_kernel * r_kernel);
+
+  EmdqResult res;
+  res.dims = d;
+  res.scale = scale;
+  res.threshold = H;
+  res.kernel_radius = r_kernel;
+  res.outlier_density = a_density;
+
+  // ---- Stage A: R1P-RANSAC ----
+  std::vector<std::uint8_t> mask(n, 0);
+  std::vector<double> best_d(n, kBigDistance), consensus(n, 1.0), mu_v(n, 1.0);
+  std::vector<ke::Dq> dq_v(n);
+  std::vector<std::int32_t> order(n);
+  for (int i = 0; i < n; ++i) order[i] = i;
+  {
+    std::mt19937_64 rng(opt.seed);
+    for (int i = n; i > 1; --i) std::swap(order[i - 1], order[static_cast<int>(rng() % static_cast<std::uint64_t>(i))]);
+  }
+  const int trials = std::min(opt.max_r1p_trials, n);
+  double stop_t = std::numeric_limits<double>::infinity();
+  double ratio = 0;
+  int scored = 0;
+  std::vector<ke::V3> s1(n), s2(n);
+  std::vector<double> dist(n), w2(n);
+  const double log_fail = std::log(1.0 - opt.r1p_confidence);
+  for (int k = 0; k < trials; ++k) {
+    const int b = order[k];
+    if (mask[b]) continue;
+    if (stop_t < k) break;
+    ++scored;
+    for (int j = 0; j < n; ++j) {
+      s1[j] = ke::Sub(p1[j], p1[b]);
+      s2[j] = ke::Sub(p2[j], p2[b]);
+    }
+    double R[9] = {1, 0, 0, 0, 1, 0, 0, 0, 1};
+    double m = 1;
+    for (int it = 0; it < opt.irls_iterations; ++it) {
+      double num = 0, den = 0;
+      for (int j = 0; j < n; ++j) {
+        const ke::V3 rs = Rot(R, s2[j]);
+        const ke::V3 e{s1[j].x - m * rs.x, s1[j].y - m * rs.y, s1[j].z - m * rs.z};
+        dist[j] = std::sqrt(ke::Norm2(e));
+        const double w = dist[j] > 0 ? std::clamp(H / dist[j], 1e-8, 1.0) : 1.0;
+        w2[j] = w * w;
+        num += w2[j] * ke::Norm2(s1[j]);
+        den += w2[j] * ke::Norm2(s2[j]);
+      }
+      FitRotation(s1, s2, w2, d, R);
+      m = den > 0 ? std::sqrt(num / den) : 1.0;
+    }
+    if (opt.check_scale && (m < opt.min_scale || m > opt.max_scale)) continue;
+    if (!std::isfinite(m) || m <= 0) continue;
+    int count = 0;
+    double score = 0;
+    for (int j = 0; j < n; ++j) {
+      if (dist[j] < H) ++count;
+      score += std::exp(-dist[j] * dist[j] / (2 * H2));
+    }
+    if (count < opt.min_inliers) continue;
+    double q[4];
+    ke::QuatFromRotation(R, q);
+    const ke::V3 rx = Rot(R, p2[b]);
+    const ke::V3 t{p1[b].x / m - rx.x, p1[b].y / m - rx.y, p1[b].z / m - rx.z};
+    const ke::Dq trial = ke::DqFromRt(q, t);
+    for (int j = 0; j < n; ++j) {
+      if (dist[j] < H && dist[j] < best_d[j]) {
+        dq_v[j] = trial;
+        mu_v[j] = m;
+        best_d[j] = dist[j];
+        mask[j] = 1;
+        consensus[j] = score;
+      }
+    }
+    int nm = 0;
+    for (int j = 0; j < n; ++j) nm += mask[j];
+    ratio = static_cast<double>(nm) / n;
+    const double qf = std::max(0.01, 1.0 - opt.min_inliers / ((1.0 - ratio) * n + 1e-8));
+    stop_t = log_fail / std::log(qf);
+  }
+  res.r1p_trials = scored;
+  res.r1p_ratio = ratio;
+  res.r1p_inlier = mask;
+  res.num_r1p_inliers = 0;
+  for (auto v : mask) res.num_r1p_inliers += v;
+  if (ratio < opt.min_r1p_ratio || res.num_r1p_inliers == 0) {
+    std::ostringstream os;
+    os << "Emdq: R1P-RANSAC inlier ratio " << ratio << " is below EmdqOptions.min_r1p_ratio = " << opt.min_r1p_ratio
+       << " after " << scored << " trial(s) on " << n << " matches (no consistent motion: all outliers?)";
+    return Status(StatusCode::kNotConverged, os.str());
+  }
+
+  // ---- Stage B: neighbour graph ----
+  const int m_nb = std::min(opt.neighbours, n - 1) + 1;  // + self slot
+  const int m2 = 2 * m_nb;
+  std::vector<std::int32_t> nb_ids(static_cast<std::size_t>(n) * m2, -1);
+  std::vector<double> nb_w(static_cast<std::size_t>(n) * m2, 0.0);
+  emdq_detail::KdTree tree1;
+  tree1.Build(p1.data(), n, d);
+  tree_all.Build(p2.data(), n, d);  // p2 is moved into this->x2 below; the tree is rebuilt there
+  ctx.impl().Run([&] {
+    tbb::parallel_for(tbb::blocked_range<int>(0, n, 64), [&](const tbb::blocked_range<int>& rg) {
+      std::vector<std::int32_t> ids(m_nb);
+      std::vector<double> dd(m_nb);
+      for (int i = rg.begin(); i < rg.end(); ++i) {
+        for (int space = 0; space < 2; ++space) {
+          const auto& tree = space == 0 ? tree1 : tree_all;
+          const int c = tree.Knn(space == 0 ? p1[i] : p2[i], m_nb, ids.data(), dd.data());
+          for (int t = 0; t < c; ++t) {
+            const std::size_t slot = static_cast<std::size_t>(i) * m2 + space * m_nb + t;
+            const int j = ids[t];
+            double w = std::exp(-beta * dd[t]) + 1e-8;
+            if (opt.weight_by_r1p_mask) w *= mask[j] + 0.1;
+            if (j == i && opt.leave_one_out) w = 0.0;
+            nb_ids[slot] = j;
+            nb_w[slot] = w;
+          }
+        }
+      }
+    });
+  });
+
+  // ---- Stage C: EM ----
+  const double D = d;
+  double sigma2 = H2;
+  double gamma = std::clamp(ratio, opt.gamma_min, opt.gamma_max);
+  const bool authors = opt.normaliser == EmdqNormaliser::kAuthorsCpp;
+  auto outlier_term = [&](double s2, double g, bool init) {
+    double norm;
+    if (authors)
+      norm = init ? s2 : 2 * M_PI * s2;
+    else
+      norm = std::pow(2 * M_PI * s2, D / 2);
+    return a_density * norm * (1 - g) / g;
+  };
+  std::vector<double> p(n), p_prev(n), e2(n, 0.0);
+  {
+    const double c = outlier_term(sigma2, gamma, true);
+    for (int i = 0; i < n; ++i) {
+      const double g0 = std::exp(-best_d[i] * best_d[i] / (2 * sigma2));
+      p[i] = std::max(opt.p_floor, g0 / (g0 + c) * consensus[i]);
+    }
+  }
+  std::vector<ke::Dq> dq_new(n);
+  std::vector<double> mu_new(n);
+  std::vector<ke::V3> ev(n);
+  int iter = 0;
+  bool converged = false;
+  for (iter = 1; iter <= opt.max_iterations; ++iter) {
+    p_prev = p;
+    const double c = outlier_term(sigma2, gamma, false);
+    const double s2_now = sigma2;
+    ctx.impl().Run([&] {
+      tbb::parallel_for(tbb::blocked_range<int>(0, n, 128), [&](const tbb::blocked_range<int>& rg) {
+        for (int i = rg.begin(); i < rg.end(); ++i) {
+          ke::BlendOne(nb_ids.data() + static_cast<std::size_t>(i) * m2, nb_w.data() + static_cast<std::size_t>(i) * m2,
+                       m2, p_prev.data(), dq_v.data(), mu_v.data(), opt.align_signs, &dq_new[i], &mu_new[i]);
+          const ke::V3 w = ke::Warp(dq_new[i], p2[i]);
+          const ke::V3 e{p1[i].x - mu_new[i] * w.x, p1[i].y - mu_new[i] * w.y, p1[i].z - mu_new[i] * w.z};
+          ev[i] = e;
+          e2[i] = ke::Norm2(e);
+          p[i] = ke::Posterior(e2[i], s2_now, c, opt.p_floor);
+        }
+      });
+    });
+    // Deterministic serial reductions.
+    double sp = 0, spe = 0, dp = 0;
+    int good = 0;
+    for (int i = 0; i < n; ++i) {
+      sp += p[i];
+      spe += p[i] * e2[i];
+      dp += std::abs(p[i] - p_prev[i]);
+      if (p[i] > 0.5 && e2[i] < H2) ++good;
+    }
+    sigma2 = std::max(spe / std::max(sp, 1e-300), 1e-12 * H2);
+    gamma = std::clamp(static_cast<double>(good) / n, opt.gamma_min, opt.gamma_max);
+    // Re-anchoring: mu_i W(sigma_i, x2_i) = x1_i exactly.
+    for (int i = 0; i < n; ++i) {
+      ke::Reanchor(dq_new[i], {ev[i].x / mu_new[i], ev[i].y / mu_new[i], ev[i].z / mu_new[i]});
+    }
+    dq_v.swap(dq_new);
+    mu_v.swap(mu_new);
+    if (iter >= 2 && dp / n < opt.stop_tolerance) {
+      converged = true;
+      break;
+    }
+  }
+  res.iterations = std::min(iter, opt.max_iterations);
+  res.converged = converged;
+  res.sigma2 = sigma2;
+  res.gamma = gamma;
+  res.inlier.assign(n, 0);
+  res.p = p;
+  res.error2 = e2;
+  res.error2_normalised.resize(n);
+  res.dq.resize(n);
+  res.mu = mu_v;
+  for (int i = 0; i < n; ++i) {
+    res.inlier[i] = p[i] > 0.5 && e2[i] < H2;
+    res.num_inliers += res.inlier[i];
+    res.error2_normalised[i] = e2[i] / H2;
+    std::copy(dq_v[i].v, dq_v[i].v + 8, res.dq[i].begin());
+  }
+
+  // Keep the field.
+  x2 = std::move(p2);
+  tree_all.Build(x2.data(), n, d);
+  dq = std::move(dq_v);
+  mu = std::move(mu_v);
+  err2 = e2;
+  inlier_ids.clear();
+  x2_inliers.clear();
+  for (int i = 0; i < n; ++i)
+    if (res.inlier[i]) {
+      inlier_ids.push_back(i);
+      x2_inliers.push_back(x2[i]);
+    }
+  tree_inl.Build(x2_inliers.data(), x2_inliers.size(), d);
+  if (res.num_inliers < opt.min_inliers)
+    return Status(StatusCode::kNotConverged, "Emdq: the EM loop kept " + std::to_string(res.num_inliers) +
+                                                 " inlier(s) out of " + std::to_string(n) +
+                                                 " matches, fewer than EmdqOptions.min_inliers = " +
+                                                 std::to_string(opt.min_inliers) + " (no consistent motion)");
+  have_result = true;
+  return res;
+}
+
+Emdq::Emdq() : impl_(std::make_unique<Impl>()) {}
+Emdq::~Emdq() = default;
+Emdq::Emdq(Emdq&&) noexcept = default;
+Emdq& Emdq::operator=(Emdq&&) noexcept = default;
+
+Expected<Emdq> Emdq::Create(const Context& ctx, const EmdqOptions& options) {
+  if (!ctx.valid()) return InvalidArgument("Emdq::Create: empty Context");
+  NRSLAM_RETURN_IF_ERROR(options.Validate());
+  if (ctx.is_cuda())
+    return Unavailable("Emdq::Create: the CUDA backend of EMDQ is not implemented yet; use a CPU context");
+  Emdq e;
+  e.impl_->ctx = ctx;
+  e.impl_->opt = options;
+  return e;
+}
+
+const EmdqOptions& Emdq::options() const { return impl_->opt; }
+const Context& Emdq::context() const { return impl_->ctx; }
+
+Expected<EmdqResult> Emdq::Compute2D(std::span<const Eigen::Vector2d> x1, std::span<const Eigen::Vector2d> x2) {
+  std::vector<ke::V3> a(x1.size()), b(x2.size());
+  for (std::size_t i = 0; i < x1.size(); ++i) a[i] = {x1[i].x(), x1[i].y(), 0.0};
+  for (std::size_t i = 0; i < x2.size(); ++i) b[i] = {x2[i].x(), x2[i].y(), 0.0};
+  return impl_->Run(std::move(a), std::move(b), 2);
+}
+
+Expected<EmdqResult> Emdq::Compute3D(std::span<const Eigen::Vector3d> x1, std::span<const Eigen::Vector3d> x2) {
+  std::vector<ke::V3> a(x1.size()), b(x2.size());
+  for (std::size_t i = 0; i < x1.size(); ++i) a[i] = {x1[i].x(), x1[i].y(), x1[i].z()};
+  for (std::size_t i = 0; i < x2.size(); ++i) b[i] = {x2[i].x(), x2[i].y(), x2[i].z()};
+  return impl_->Run(std::move(a), std::move(b), 3);
+}
+
+Expected<std::vector<EmdqFieldSample>> Emdq::EvaluateField(std::span<const Eigen::Vector3d> x) const {
+  const Impl& im = *impl_;
+  if (!im.have_result) return FailedPrecondition("Emdq::EvaluateField: no successful Compute2D/Compute3D yet");
+  for (std::size_t i = 0; i < x.size(); ++i)
+    if (!x[i].allFinite())
+      return InvalidArgument("Emdq::EvaluateField: query " + std::to_string(i) + " has non-finite coordinates");
+  std::vector<EmdqFieldSample> out(x.size());
+  const int kf = std::min<int>(im.opt.field_neighbours, static_cast<int>(im.x2_inliers.size()));
+  const int ku = std::min<int>(im.opt.uncertainty_neighbours, static_cast<int>(im.x2.size()));
+  const bool align = im.opt.align_signs;
+  im.ctx.impl().Run([&] {
+    tbb::parallel_for(tbb::blocked_range<std::size_t>(0, x.size(), 256), [&](const auto& rg) {
+      std::vector<std::int32_t> ids(std::max(kf, ku));
+      std::vector<double> dd(std::max(kf, ku));
+      for (std::size_t q = rg.begin(); q < rg.end(); ++q) {
+        const ke::V3 pq{x[q].x(), x[q].y(), im.dims == 3 ? x[q].z() : 0.0};
+        const int c = im.tree_inl.Knn(pq, kf, ids.data(), dd.data());
+        // Weights relative to the nearest inlier: same after normalisation, no underflow far away.
+        double b[8] = {0, 0, 0, 0, 0, 0, 0, 0};
+        double wsum = 0, m = 0;
+        const double* r0 = im.dq[im.inlier_ids[ids[0]]].v;
+        for (int t = 0; t < c; ++t) {
+          const int j = im.inlier_ids[ids[t]];
+          double w = std::exp(-im.beta2 * (dd[t] - dd[0]));
+          wsum += w;
+          m += w * im.mu[j];
+          const double* rj = im.dq[j].v;
+          if (align && r0[0] * rj[0] + r0[1] * rj[1] + r0[2] * rj[2] + r0[3] * rj[3] < 0) w = -w;
+          for (int k = 0; k < 8; ++k) b[k] += w * im.dq[j].v[k];
+        }
+        ke::Dq s;
+        const double nr = std::sqrt(b[0] * b[0] + b[1] * b[1] + b[2] * b[2] + b[3] * b[3]);
+        for (int k = 0; k < 8; ++k) s.v[k] = nr > 0 ? b[k] / nr : (k == 0 ? 1.0 : 0.0);
+        m /= wsum;
+        const ke::V3 w = ke::Warp(s, pq);
+        EmdqFieldSample& o = out[q];
+        o.x_mapped = Eigen::Vector3d(m * w.x, m * w.y, m * w.z);
+        std::copy(s.v, s.v + 8, o.dq.begin());
+        o.mu = m;
+        const int cu = im.tree_all.Knn(pq, ku, ids.data(), dd.data());
+        double best = std::numeric_limits<double>::infinity();
+        for (int t = 0; t < cu; ++t) {
+          const double v = im.err2[ids[t]] + im.unc_mult * std::exp(0.003 * dd[t] / im.unc_len2);
+          best = std::min(best, v);
+        }
+        o.uncertainty = best;
+      }
+    });
+  });
+  return out;
+}
+
+Expected<std::vector<EmdqFieldSample>> Emdq::EvaluateField2D(std::span<const Eigen::Vector2d> x) const {
+  std::vector<Eigen::Vector3d> q(x.size());
+  for (std::size_t i = 0; i < x.size(); ++i) q[i] = Eigen::Vector3d(x[i].x(), x[i].y(), 0.0);
+  return EvaluateField(q);
+}
+
+}  // namespace nrslam

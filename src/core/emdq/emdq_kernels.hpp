@@ -1,0 +1,176 @@
+// Internal: EMDQ element functions shared by the CPU loops and the CUDA kernels (plain structs,
+// double precision; no Eigen). Dual quaternions are 8 doubles [r_w r_x r_y r_z | d_w d_x d_y d_z].
+#pragma once
+
+#include <cmath>
+#include <cstdint>
+
+#include "../kernels/hd.hpp"
+
+namespace nrslam::kernels::emdq {
+
+struct V3 {
+  double x = 0, y = 0, z = 0;
+};
+struct Dq {
+  double v[8] = {1, 0, 0, 0, 0, 0, 0, 0};
+};
+
+NRSLAM_HD V3 Sub(V3 a, V3 b) { return {a.x - b.x, a.y - b.y, a.z - b.z}; }
+NRSLAM_HD double Dot(V3 a, V3 b) { return a.x * b.x + a.y * b.y + a.z * b.z; }
+NRSLAM_HD double Norm2(V3 a) { return Dot(a, a); }
+
+// Hamilton product of quaternions (w, x, y, z).
+NRSLAM_HD void QMul(const double* a, const double* b, double* o) {
+  const double w = a[0] * b[0] - a[1] * b[1] - a[2] * b[2] - a[3] * b[3];
+  const double x = a[0] * b[1] + b[0] * a[1] + a[2] * b[3] - a[3] * b[2];
+  const double y = a[0] * b[2] + b[0] * a[2] + a[3] * b[1] - a[1] * b[3];
+  const double z = a[0] * b[3] + b[0] * a[3] + a[1] * b[2] - a[2] * b[1];
+  o[0] = w;
+  o[1] = x;
+  o[2] = y;
+  o[3] = z;
+}
+
+// Rotation matrix (row-major) to a unit quaternion, Shepperd's method (stable near 180 degrees).
+NRSLAM_HD void QuatFromRotation(const double* R, double* q) {
+  const double tr = R[0] + R[4] + R[8];
+  if (tr >= R[0] && tr >= R[4] && tr >= R[8]) {
+    const double s = 2.0 * sqrt(1.0 + tr);
+    q[0] = 0.25 * s;
+    q[1] = (R[7] - R[5]) / s;
+    q[2] = (R[2] - R[6]) / s;
+    q[3] = (R[3] - R[1]) / s;
+  } else if (R[0] >= R[4] && R[0] >= R[8]) {
+    const double s = 2.0 * sqrt(1.0 + R[0] - R[4] - R[8]);
+    q[0] = (R[7] - R[5]) / s;
+    q[1] = 0.25 * s;
+    q[2] = (R[1] + R[3]) / s;
+    q[3] = (R[2] + R[6]) / s;
+  } else if (R[4] >= R[8]) {
+    const double s = 2.0 * sqrt(1.0 + R[4] - R[0] - R[8]);
+    q[0] = (R[2] - R[6]) / s;
+    q[1] = (R[1] + R[3]) / s;
+    q[2] = 0.25 * s;
+    q[3] = (R[5] + R[7]) / s;
+  } else {
+    const double s = 2.0 * sqrt(1.0 + R[8] - R[0] - R[4]);
+    q[0] = (R[3] - R[1]) / s;
+    q[1] = (R[2] + R[6]) / s;
+    q[2] = (R[5] + R[7]) / s;
+    q[3] = 0.25 * s;
+  }
+  if (q[0] < 0)
+    for (int k = 0; k < 4; ++k) q[k] = -q[k];
+}
+
+// Rotation matrix of a (possibly non-unit) quaternion r, divided by |r|^2.
+NRSLAM_HD void RotationOf(const double* r, double* R) {
+  const double w = r[0], x = r[1], y = r[2], z = r[3];
+  const double n = w * w + x * x + y * y + z * z;
+  const double s = n > 0 ? 1.0 / n : 0.0;
+  R[0] = (w * w + x * x - y * y - z * z) * s;
+  R[1] = 2 * (x * y - w * z) * s;
+  R[2] = 2 * (x * z + w * y) * s;
+  R[3] = 2 * (x * y + w * z) * s;
+  R[4] = (w * w - x * x + y * y - z * z) * s;
+  R[5] = 2 * (y * z - w * x) * s;
+  R[6] = 2 * (x * z - w * y) * s;
+  R[7] = 2 * (y * z + w * x) * s;
+  R[8] = (w * w - x * x - y * y + z * z) * s;
+}
+
+// sigma = r + eps 1/2 (0, t) r.
+NRSLAM_HD Dq DqFromRt(const double* q, V3 t) {
+  Dq o;
+  for (int k = 0; k < 4; ++k) o.v[k] = q[k];
+  const double tq[4] = {0, t.x, t.y, t.z};
+  double d[4];
+  QMul(tq, q, d);
+  for (int k = 0; k < 4; ++k) o.v[4 + k] = 0.5 * d[k];
+  return o;
+}
+
+// Translation of sigma: vec(2 d r*) / |r|^2.
+NRSLAM_HD V3 TranslationOf(const Dq& s) {
+  const double* r = s.v;
+  const double* d = s.v + 4;
+  const double n = r[0] * r[0] + r[1] * r[1] + r[2] * r[2] + r[3] * r[3];
+  const double inv = n > 0 ? 2.0 / n : 0.0;
+  // vec(d r*) = r_w d_v - d_w r_v + r_v x d_v
+  V3 t;
+  t.x = (r[0] * d[1] - d[0] * r[1] + (r[2] * d[3] - r[3] * d[2])) * inv;
+  t.y = (r[0] * d[2] - d[0] * r[2] + (r[3] * d[1] - r[1] * d[3])) * inv;
+  t.z = (r[0] * d[3] - d[0] * r[3] + (r[1] * d[2] - r[2] * d[1])) * inv;
+  return t;
+}
+
+// W(sigma, x) = R x + t, valid for a non-unit sigma (divides by |r|^2; the dual scalar part of d
+// along r is ignored).
+NRSLAM_HD V3 Warp(const Dq& s, V3 x) {
+  double R[9];
+  RotationOf(s.v, R);
+  const V3 t = TranslationOf(s);
+  return {R[0] * x.x + R[1] * x.y + R[2] * x.z + t.x, R[3] * x.x + R[4] * x.y + R[5] * x.z + t.y,
+          R[6] * x.x + R[7] * x.y + R[8] * x.z + t.z};
+}
+
+// T(delta) (x) sigma with T(delta) = 1 + eps (0, delta / 2): adds delta to the output of sigma.
+NRSLAM_HD void Reanchor(Dq& s, V3 delta) {
+  const double tq[4] = {0, delta.x, delta.y, delta.z};
+  double e[4];
+  QMul(tq, s.v, e);
+  for (int k = 0; k < 4; ++k) s.v[4 + k] += 0.5 * e[k];
+}
+
+// Gaussian-inlier / uniform-outlier posterior: exp(-e2 / 2 s2) / (exp(-e2 / 2 s2) + c), with
+// c = a * normaliser * (1 - gamma) / gamma precomputed by the caller.
+NRSLAM_HD double Posterior(double e2, double sigma2, double c, double floor_p) {
+  const double g = exp(-e2 / (2.0 * sigma2));
+  double p = g / (g + c);
+  if (!(p >= floor_p)) p = floor_p;
+  return p;
+}
+
+// Blends the neighbours' (sigma, mu) of match i. ids/kraw: 2M entries (-1 = unused), p: previous
+// posteriors, dq/mu: previous per-match values. With `align`, quaternions are put in the hemisphere
+// of the largest-weight neighbour and the blend is divided by |r|.
+NRSLAM_HD void BlendOne(const std::int32_t* ids, const double* kraw, int m2, const double* p, const Dq* dq,
+                        const double* mu, bool align, Dq* out_dq, double* out_mu) {
+  double wsum = 0, wmax = -1;
+  int ref = -1;
+  for (int k = 0; k < m2; ++k) {
+    const int j = ids[k];
+    if (j < 0) continue;
+    const double w = p[j] * kraw[k];
+    wsum += w;
+    if (w > wmax) {
+      wmax = w;
+      ref = j;
+    }
+  }
+  const double inv = 1.0 / (wsum + 1e-9);
+  double b[8] = {0, 0, 0, 0, 0, 0, 0, 0};
+  double m = 0;
+  for (int k = 0; k < m2; ++k) {
+    const int j = ids[k];
+    if (j < 0) continue;
+    double w = p[j] * kraw[k] * inv;
+    m += w * mu[j];
+    if (align && ref >= 0) {
+      const double* r0 = dq[ref].v;
+      const double* rj = dq[j].v;
+      if (r0[0] * rj[0] + r0[1] * rj[1] + r0[2] * rj[2] + r0[3] * rj[3] < 0) w = -w;
+    }
+    for (int c = 0; c < 8; ++c) b[c] += w * dq[j].v[c];
+  }
+  if (align) {
+    const double n = sqrt(b[0] * b[0] + b[1] * b[1] + b[2] * b[2] + b[3] * b[3]);
+    if (n > 0)
+      for (int c = 0; c < 8; ++c) b[c] /= n;
+  }
+  for (int c = 0; c < 8; ++c) out_dq->v[c] = b[c];
+  *out_mu = m;
+}
+
+}  // namespace nrslam::kernels::emdq

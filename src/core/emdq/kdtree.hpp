@@ -1,0 +1,126 @@
+// Internal: a small static kd-tree over 2D or 3D double points for k-nearest-neighbour queries
+// (build O(N log N), query O(log N + k) on average). Host only.
+#pragma once
+
+#include <algorithm>
+#include <cstdint>
+#include <limits>
+#include <numeric>
+#include <vector>
+
+#include "emdq_kernels.hpp"
+
+namespace nrslam::emdq_detail {
+
+class KdTree {
+ public:
+  KdTree() = default;
+  // `pts` must outlive the tree. dims = 2 ignores z.
+  void Build(const kernels::emdq::V3* pts, std::size_t n, int dims) {
+    pts_ = pts;
+    dims_ = dims;
+    idx_.resize(n);
+    std::iota(idx_.begin(), idx_.end(), 0);
+    nodes_.clear();
+    nodes_.reserve(2 * n / kLeaf + 2);
+    if (n > 0) BuildRec(0, static_cast<std::int32_t>(n));
+  }
+
+  std::size_t size() const { return idx_.size(); }
+
+  // The k nearest points to q, nearest first (ties broken by index): ids and squared distances.
+  // Returns the count (min(k, n)). Scratch vectors are reused by the caller.
+  int Knn(const kernels::emdq::V3& q, int k, std::int32_t* ids, double* d2) const {
+    if (idx_.empty() || k <= 0) return 0;
+    int count = 0;
+    Search(0, q, k, ids, d2, count);
+    return count;
+  }
+
+ private:
+  static constexpr int kLeaf = 8;
+  struct Node {
+    std::int32_t begin, end;  // range in idx_
+    std::int32_t left = -1, right = -1;
+    int axis = -1;            // -1 = leaf
+    double split = 0;
+  };
+
+  double Coord(std::int32_t i, int a) const {
+    const auto& p = pts_[i];
+    return a == 0 ? p.x : (a == 1 ? p.y : p.z);
+  }
+  double Dist2(std::int32_t i, const kernels::emdq::V3& q) const {
+    const auto& p = pts_[i];
+    const double dx = p.x - q.x, dy = p.y - q.y, dz = dims_ == 3 ? p.z - q.z : 0.0;
+    return dx * dx + dy * dy + dz * dz;
+  }
+
+  std::int32_t BuildRec(std::int32_t b, std::int32_t e) {
+    const auto id = static_cast<std::int32_t>(nodes_.size());
+    nodes_.push_back(Node{b, e});
+    if (e - b <= kLeaf) return id;
+    double lo[3] = {1e300, 1e300, 1e300}, hi[3] = {-1e300, -1e300, -1e300};
+    for (std::int32_t k = b; k < e; ++k)
+      for (int a = 0; a < dims_; ++a) {
+        const double c = Coord(idx_[k], a);
+        lo[a] = std::min(lo[a], c);
+        hi[a] = std::max(hi[a], c);
+      }
+    int axis = 0;
+    for (int a = 1; a < dims_; ++a)
+      if (hi[a] - lo[a] > hi[axis] - lo[axis]) axis = a;
+    if (hi[axis] - lo[axis] <= 0) return id;  // all identical: keep as a leaf
+    const std::int32_t mid = b + (e - b) / 2;
+    std::nth_element(idx_.begin() + b, idx_.begin() + mid, idx_.begin() + e, [&](std::int32_t i, std::int32_t j) {
+      const double ci = Coord(i, axis), cj = Coord(j, axis);
+      return ci < cj || (ci == cj && i < j);
+    });
+    const double split = Coord(idx_[mid], axis);
+    const std::int32_t l = BuildRec(b, mid);
+    const std::int32_t r = BuildRec(mid, e);
+    nodes_[id].axis = axis;
+    nodes_[id].split = split;
+    nodes_[id].left = l;
+    nodes_[id].right = r;
+    return id;
+  }
+
+  static bool Better(double da, std::int32_t ia, double db, std::int32_t ib) {
+    return da < db || (da == db && ia < ib);
+  }
+
+  void Insert(std::int32_t i, double d, int k, std::int32_t* ids, double* d2, int& count) const {
+    if (count == k && !Better(d, i, d2[k - 1], ids[k - 1])) return;
+    int pos = count < k ? count++ : k - 1;
+    while (pos > 0 && Better(d, i, d2[pos - 1], ids[pos - 1])) {
+      ids[pos] = ids[pos - 1];
+      d2[pos] = d2[pos - 1];
+      --pos;
+    }
+    ids[pos] = i;
+    d2[pos] = d;
+  }
+
+  void Search(std::int32_t n, const kernels::emdq::V3& q, int k, std::int32_t* ids, double* d2, int& count) const {
+    const Node& nd = nodes_[n];
+    if (nd.axis < 0) {
+      for (std::int32_t t = nd.begin; t < nd.end; ++t) Insert(idx_[t], Dist2(idx_[t], q), k, ids, d2, count);
+      return;
+    }
+    const double qc = nd.axis == 0 ? q.x : (nd.axis == 1 ? q.y : q.z);
+    const double diff = qc - nd.split;
+    const std::int32_t first = diff < 0 ? nd.left : nd.right;
+    const std::int32_t second = diff < 0 ? nd.right : nd.left;
+    Search(first, q, k, ids, d2, count);
+    // <= so that equal-distance points across the plane are still visited (deterministic ties).
+    if (count < k || diff * diff <= d2[count - 1]) Search(second, q, k, ids, d2, count);
+  }
+
+  const kernels::emdq::V3* pts_ = nullptr;
+  int dims_ = 3;
+  std::vector<std::int32_t> idx_;
+  std::vector<Node> nodes_;
+};
+
+}  // namespace nrslam::emdq_detail

@@ -1,0 +1,169 @@
+#include "nrslam/features/feature_matcher.hpp"
+
+#include <algorithm>
+#include <cctype>
+#include <cmath>
+#include <numeric>
+#include <opencv2/features2d.hpp>
+#include <opencv2/imgproc.hpp>
+#include <string>
+
+#include "validate.hpp"
+
+namespace nrslam {
+
+std::string_view ToString(FeatureType t) {
+  switch (t) {
+    case FeatureType::kOrb: return "orb";
+    case FeatureType::kSift: return "sift";
+    case FeatureType::kAkaze: return "akaze";
+  }
+  return "unknown";
+}
+
+Expected<FeatureType> ParseFeatureType(std::string_view text) {
+  std::string s(text);
+  for (char& c : s) c = static_cast<char>(std::tolower(static_cast<unsigned char>(c)));
+  if (s == "orb") return FeatureType::kOrb;
+  if (s == "sift") return FeatureType::kSift;
+  if (s == "akaze") return FeatureType::kAkaze;
+  return InvalidArgument("unknown feature type '" + std::string(text) + "' (expected orb, sift or akaze)");
+}
+
+Status FeatureMatcherOptions::Validate() const {
+  constexpr const char* kOwner = "FeatureMatcherOptions";
+  NRSLAM_OPTION_GE(kOwner, max_features, 1);
+  NRSLAM_OPTION_GE(kOwner, max_matches, 1);
+  NRSLAM_OPTION_GT(kOwner, ratio, 0);
+  NRSLAM_OPTION_LE(kOwner, ratio, 1);
+  return Status::Ok();
+}
+
+Expected<FeatureMatcher> FeatureMatcher::Create(const FeatureMatcherOptions& options) {
+  NRSLAM_RETURN_IF_ERROR(options.Validate());
+  FeatureMatcher m;
+  m.options_ = options;
+  return m;
+}
+
+namespace {
+
+Status CheckImage(const cv::Mat& im, const char* name) {
+  if (im.empty()) return InvalidArgument(std::string("FeatureMatcher::Match: image ") + name + " is empty");
+  if (im.depth() != CV_8U || (im.channels() != 1 && im.channels() != 3))
+    return InvalidArgument(std::string("FeatureMatcher::Match: image ") + name +
+                           " must be 8-bit gray or BGR, got type " + std::to_string(im.type()));
+  return Status::Ok();
+}
+
+void Detect(const FeatureMatcherOptions& o, const cv::Mat& gray, std::vector<cv::KeyPoint>& kp, cv::Mat& desc) {
+  cv::Ptr<cv::Feature2D> f;
+  switch (o.type) {
+    case FeatureType::kOrb: f = cv::ORB::create(o.max_features); break;
+    case FeatureType::kSift: f = cv::SIFT::create(o.max_features); break;
+    case FeatureType::kAkaze: f = cv::AKAZE::create(); break;
+  }
+  f->detect(gray, kp);
+  if (static_cast<int>(kp.size()) > o.max_features) cv::KeyPointsFilter::retainBest(kp, o.max_features);
+  if (static_cast<int>(kp.size()) > o.max_features) kp.resize(o.max_features);
+  f->compute(gray, kp, desc);
+}
+
+}  // namespace
+
+Expected<FeatureMatches> FeatureMatcher::Match(const cv::Mat& image_a, const cv::Mat& image_b) const {
+  NRSLAM_RETURN_IF_ERROR(CheckImage(image_a, "A"));
+  NRSLAM_RETURN_IF_ERROR(CheckImage(image_b, "B"));
+  cv::Mat ga, gb;
+  if (image_a.channels() == 3) cv::cvtColor(image_a, ga, cv::COLOR_BGR2GRAY); else ga = image_a;
+  if (image_b.channels() == 3) cv::cvtColor(image_b, gb, cv::COLOR_BGR2GRAY); else gb = image_b;
+  std::vector<cv::KeyPoint> ka, kb;
+  cv::Mat da, db;
+  Detect(options_, ga, ka, da);
+  Detect(options_, gb, kb, db);
+  FeatureMatches out;
+  out.num_features_a = static_cast<int>(ka.size());
+  out.num_features_b = static_cast<int>(kb.size());
+  if (ka.size() < 2 || kb.size() < 2 || da.empty() || db.empty()) return out;
+  const int norm = da.type() == CV_8U ? cv::NORM_HAMMING : cv::NORM_L2;
+  cv::BFMatcher bf(norm, false);
+  std::vector<std::vector<cv::DMatch>> ab, ba;
+  bf.knnMatch(da, db, ab, 2);
+  if (options_.mutual_check) bf.knnMatch(db, da, ba, 1);
+  std::vector<cv::DMatch> kept;
+  for (const auto& m : ab) {
+    if (m.empty()) continue;
+    if (options_.ratio < 1 && m.size() >= 2 && !(m[0].distance < options_.ratio * m[1].distance)) {
+      ++out.rejected_ratio;
+      continue;
+    }
+    if (options_.mutual_check) {
+      const auto& back = ba[m[0].trainIdx];
+      if (back.empty() || back[0].trainIdx != m[0].queryIdx) {
+        ++out.rejected_mutual;
+        continue;
+      }
+    }
+    kept.push_back(m[0]);
+  }
+  std::stable_sort(kept.begin(), kept.end(), [](const cv::DMatch& a, const cv::DMatch& b) { return a.distance < b.distance; });
+  if (static_cast<int>(kept.size()) > options_.max_matches) {
+    out.capped = static_cast<int>(kept.size()) - options_.max_matches;
+    kept.resize(options_.max_matches);
+  }
+  for (const auto& m : kept) {
+    out.xa.emplace_back(ka[m.queryIdx].pt.x, ka[m.queryIdx].pt.y);
+    out.xb.emplace_back(kb[m.trainIdx].pt.x, kb[m.trainIdx].pt.y);
+    out.distance.push_back(m.distance);
+    out.index_a.push_back(m.queryIdx);
+    out.index_b.push_back(m.trainIdx);
+  }
+  return out;
+}
+
+namespace {
+Status CheckDepth(const cv::Mat& d, const CameraIntrinsics& c, const char* name) {
+  if (d.empty()) return InvalidArgument(std::string("LiftMatchesTo3D: depth ") + name + " is empty");
+  if (d.type() != CV_32F && d.type() != CV_16U)
+    return InvalidArgument(std::string("LiftMatchesTo3D: depth ") + name + " must be CV_32F or CV_16U");
+  Status s = c.Validate();
+  if (!s.ok()) return s.Prepend(std::string("LiftMatchesTo3D: camera ") + name);
+  if (d.cols != c.width || d.rows != c.height)
+    return InvalidArgument(std::string("LiftMatchesTo3D: depth ") + name + " is " + std::to_string(d.cols) + "x" +
+                           std::to_string(d.rows) + " but the camera is " + std::to_string(c.width) + "x" +
+                           std::to_string(c.height));
+  return Status::Ok();
+}
+double DepthAt(const cv::Mat& d, const Eigen::Vector2d& x, double scale) {
+  const int u = static_cast<int>(std::lround(x.x())), v = static_cast<int>(std::lround(x.y()));
+  if (u < 0 || v < 0 || u >= d.cols || v >= d.rows) return std::nan("");
+  if (d.type() == CV_32F) return d.at<float>(v, u);
+  return d.at<std::uint16_t>(v, u) * scale;
+}
+}  // namespace
+
+Expected<LiftedMatches> LiftMatchesTo3D(const FeatureMatches& m, const cv::Mat& depth_a, const cv::Mat& depth_b,
+                                        const CameraIntrinsics& ca, const CameraIntrinsics& cb, double depth_scale,
+                                        double min_depth, double max_depth) {
+  NRSLAM_RETURN_IF_ERROR(CheckDepth(depth_a, ca, "A"));
+  NRSLAM_RETURN_IF_ERROR(CheckDepth(depth_b, cb, "B"));
+  if (!(depth_scale > 0) || !std::isfinite(depth_scale))
+    return InvalidArgument("LiftMatchesTo3D: depth_scale = " + std::to_string(depth_scale) + ": must be > 0");
+  if (m.xa.size() != m.xb.size()) return InvalidArgument("LiftMatchesTo3D: xa and xb differ in size");
+  LiftedMatches out;
+  for (std::size_t i = 0; i < m.xa.size(); ++i) {
+    const double za = DepthAt(depth_a, m.xa[i], depth_scale), zb = DepthAt(depth_b, m.xb[i], depth_scale);
+    const bool ok = std::isfinite(za) && std::isfinite(zb) && za > min_depth && zb > min_depth && za < max_depth &&
+                    zb < max_depth && za > 0 && zb > 0;
+    if (!ok) {
+      ++out.dropped_no_depth;
+      continue;
+    }
+    out.pa.push_back(ca.Unproject(m.xa[i].x(), m.xa[i].y(), za));
+    out.pb.push_back(cb.Unproject(m.xb[i].x(), m.xb[i].y(), zb));
+    out.match_index.push_back(static_cast<int>(i));
+  }
+  return out;
+}
+
+}  // namespace nrslam

@@ -1,0 +1,105 @@
+#include <catch2/catch.hpp>
+#include <fstream>
+#include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
+
+#include "nrslam/features/feature_matcher.hpp"
+#include "support/test_support.hpp"
+
+using namespace nrslam;
+
+namespace {
+cv::Mat Texture(int w, int h, unsigned seed) {
+  cv::Mat m(h, w, CV_8U);
+  cv::RNG rng(seed);
+  rng.fill(m, cv::RNG::UNIFORM, 0, 255);
+  cv::GaussianBlur(m, m, cv::Size(0, 0), 2.0);
+  cv::normalize(m, m, 0, 255, cv::NORM_MINMAX);
+  return m;
+}
+}  // namespace
+
+TEST_CASE("features: ORB matches of a shifted texture follow the shift", "[features]") {
+  const cv::Mat a = Texture(640, 480, 1);
+  const cv::Mat M = (cv::Mat_<double>(2, 3) << 1, 0, 12, 0, 1, -7);
+  cv::Mat b;
+  cv::warpAffine(a, b, M, a.size());
+  for (FeatureType t : {FeatureType::kOrb, FeatureType::kAkaze, FeatureType::kSift}) {
+    FeatureMatcherOptions o;
+    o.type = t;
+    auto fm = FeatureMatcher::Create(o);
+    REQUIRE(fm.ok());
+    auto m = fm->Match(a, b);
+    REQUIRE(m.ok());
+    INFO(ToString(t) << ": " << m->xa.size() << " matches of " << m->num_features_a << " features");
+    REQUIRE(m->xa.size() >= 50);
+    CHECK(static_cast<int>(m->xa.size()) <= o.max_matches);
+    CHECK(m->num_features_a <= o.max_features);
+    int good = 0;
+    for (std::size_t i = 0; i < m->xa.size(); ++i)
+      if ((m->xb[i] - m->xa[i] - Eigen::Vector2d(12, -7)).norm() < 2.0) ++good;
+    CHECK(good >= 0.9 * m->xa.size());
+  }
+}
+
+TEST_CASE("features: caps, options and bad images", "[features]") {
+  FeatureMatcherOptions o;
+  o.max_matches = 20;
+  auto fm = FeatureMatcher::Create(o).value();
+  const cv::Mat a = Texture(320, 240, 2);
+  auto m = fm.Match(a, a);
+  REQUIRE(m.ok());
+  CHECK(m->xa.size() == 20u);
+  CHECK(m->capped > 0);
+  auto bad = fm.Match(cv::Mat(), a);
+  REQUIRE(!bad.ok());
+  CHECK_THAT(bad.status().message(), Catch::Contains("image A is empty"));
+  bad = fm.Match(a, cv::Mat(10, 10, CV_32F));
+  REQUIRE(!bad.ok());
+  CHECK_THAT(bad.status().message(), Catch::Contains("image B"));
+  // A flat image has no features: empty result, not an error.
+  auto flat = fm.Match(cv::Mat(100, 100, CV_8U, cv::Scalar(7)), a);
+  REQUIRE(flat.ok());
+  CHECK(flat->xa.empty());
+  o.ratio = 0;
+  CHECK(!FeatureMatcher::Create(o).ok());
+  CHECK(ParseFeatureType("AKAZE").value() == FeatureType::kAkaze);
+  CHECK(!ParseFeatureType("surf").ok());
+}
+
+TEST_CASE("features: lifting to 3D drops and counts matches without depth", "[features]") {
+  FeatureMatches m;
+  m.xa = {{10, 10}, {20, 20}, {30, 30}, {-5, 3}};
+  m.xb = {{11, 10}, {21, 20}, {31, 30}, {1, 1}};
+  CameraIntrinsics c;
+  c.width = 64;
+  c.height = 48;
+  c.fx = c.fy = 50;
+  c.cx = 32;
+  c.cy = 24;
+  cv::Mat da(48, 64, CV_32F, cv::Scalar(2.0f)), db(48, 64, CV_16U, cv::Scalar(1500));
+  da.at<float>(20, 20) = 0;                                        // invalid in A
+  db.at<std::uint16_t>(30, 31) = 0;                                // invalid in B
+  auto l = LiftMatchesTo3D(m, da, db, c, c, 0.001);
+  REQUIRE(l.ok());
+  CHECK(l->dropped_no_depth == 3);  // two zero depths + one outside the image
+  REQUIRE(l->pa.size() == 1u);
+  CHECK(l->pa[0].z() == Approx(2.0));
+  CHECK(l->pb[0].z() == Approx(1.5));
+  CHECK(l->pa[0].x() == Approx((10 - 32) / 50.0 * 2.0));
+  cv::Mat wrong(10, 10, CV_32F, cv::Scalar(1));
+  CHECK(!LiftMatchesTo3D(m, wrong, db, c, c).ok());
+  da.at<float>(10, 10) = std::numeric_limits<float>::quiet_NaN();
+  CHECK(LiftMatchesTo3D(m, da, db, c, c).value().dropped_no_depth == 4);
+}
+
+TEST_CASE("features: ORB on the graf pair gives many matches", "[features][data]") {
+  auto dir = test::DataPath("oxford_affine_graf", "graf ORB matching");
+  if (!dir) return;
+  const cv::Mat a = cv::imread(*dir + "/img1.png", cv::IMREAD_GRAYSCALE);
+  const cv::Mat b = cv::imread(*dir + "/img2.png", cv::IMREAD_GRAYSCALE);
+  REQUIRE(!a.empty());
+  auto m = FeatureMatcher::Create().value().Match(a, b);
+  REQUIRE(m.ok());
+  CHECK(m->xa.size() >= 100u);
+}
