@@ -348,10 +348,11 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
     tbb::parallel_for(tbb::blocked_range<int>(0, n, 64), [&](const tbb::blocked_range<int>& rg) {
       std::vector<std::int32_t> ids(m_nb);
       std::vector<double> dd(m_nb);
+      emdq_detail::KdTree::Heap heap;
       for (int i = rg.begin(); i < rg.end(); ++i) {
         for (int space = 0; space < 2; ++space) {
           const auto& tree = space == 0 ? tree1 : tree_all;
-          const int c = tree.Knn(space == 0 ? p1[i] : p2[i], m_nb, ids.data(), dd.data());
+          const int c = tree.Knn(space == 0 ? p1[i] : p2[i], m_nb, ids.data(), dd.data(), heap);
           for (int t = 0; t < c; ++t) {
             const std::size_t slot = static_cast<std::size_t>(i) * m2 + space * m_nb + t;
             const int j = ids[t];
@@ -518,9 +519,10 @@ Expected<std::vector<EmdqFieldSample>> Emdq::EvaluateField(std::span<const Eigen
     tbb::parallel_for(tbb::blocked_range<std::size_t>(0, x.size(), 256), [&](const auto& rg) {
       std::vector<std::int32_t> ids(std::max(kf, ku));
       std::vector<double> dd(std::max(kf, ku));
+      emdq_detail::KdTree::Heap heap;
       for (std::size_t q = rg.begin(); q < rg.end(); ++q) {
         const ke::V3 pq{x[q].x(), x[q].y(), im.dims == 3 ? x[q].z() : 0.0};
-        const int c = im.tree_inl.Knn(pq, kf, ids.data(), dd.data());
+        const int c = im.tree_inl.Knn(pq, kf, ids.data(), dd.data(), heap);
         // Weights relative to the nearest inlier: same after normalisation, no underflow far away.
         double b[8] = {0, 0, 0, 0, 0, 0, 0, 0};
         double wsum = 0, m = 0;
@@ -543,7 +545,7 @@ Expected<std::vector<EmdqFieldSample>> Emdq::EvaluateField(std::span<const Eigen
         o.x_mapped = Eigen::Vector3d(m * w.x, m * w.y, m * w.z);
         std::copy(s.v, s.v + 8, o.dq.begin());
         o.mu = m;
-        const int cu = im.tree_all.Knn(pq, ku, ids.data(), dd.data());
+        const int cu = im.tree_all.Knn(pq, ku, ids.data(), dd.data(), heap);
         double best = std::numeric_limits<double>::infinity();
         for (int t = 0; t < cu; ++t) {
           const double v = im.err2[ids[t]] + im.unc_mult * std::exp(0.003 * dd[t] / im.unc_len2);

@@ -6,6 +6,7 @@
 #include <cstdint>
 #include <limits>
 #include <numeric>
+#include <utility>
 #include <vector>
 
 #include "emdq_kernels.hpp"
@@ -30,10 +31,18 @@ class KdTree {
 
   // The k nearest points to q, nearest first (ties broken by index): ids and squared distances.
   // Returns the count (min(k, n)). Scratch vectors are reused by the caller.
-  int Knn(const kernels::emdq::V3& q, int k, std::int32_t* ids, double* d2) const {
+  // `scratch` is per caller (queries may run concurrently).
+  using Heap = std::vector<std::pair<double, std::int32_t>>;
+  int Knn(const kernels::emdq::V3& q, int k, std::int32_t* ids, double* d2, Heap& heap_) const {
     if (idx_.empty() || k <= 0) return 0;
-    int count = 0;
-    Search(0, q, k, ids, d2, count);
+    heap_.clear();
+    Search(0, q, k, heap_);
+    std::sort_heap(heap_.begin(), heap_.end());
+    const int count = static_cast<int>(heap_.size());
+    for (int t = 0; t < count; ++t) {
+      d2[t] = heap_[t].first;
+      ids[t] = heap_[t].second;
+    }
     return count;
   }
 
@@ -86,35 +95,32 @@ class KdTree {
     return id;
   }
 
-  static bool Better(double da, std::int32_t ia, double db, std::int32_t ib) {
-    return da < db || (da == db && ia < ib);
-  }
-
-  void Insert(std::int32_t i, double d, int k, std::int32_t* ids, double* d2, int& count) const {
-    if (count == k && !Better(d, i, d2[k - 1], ids[k - 1])) return;
-    int pos = count < k ? count++ : k - 1;
-    while (pos > 0 && Better(d, i, d2[pos - 1], ids[pos - 1])) {
-      ids[pos] = ids[pos - 1];
-      d2[pos] = d2[pos - 1];
-      --pos;
+  // Max-heap of (d2, id) of the best k so far (lexicographic order breaks ties by index).
+  static void Insert(std::int32_t i, double d, int k, Heap& heap_) {
+    const std::pair<double, std::int32_t> e(d, i);
+    if (static_cast<int>(heap_.size()) < k) {
+      heap_.push_back(e);
+      std::push_heap(heap_.begin(), heap_.end());
+    } else if (e < heap_.front()) {
+      std::pop_heap(heap_.begin(), heap_.end());
+      heap_.back() = e;
+      std::push_heap(heap_.begin(), heap_.end());
     }
-    ids[pos] = i;
-    d2[pos] = d;
   }
 
-  void Search(std::int32_t n, const kernels::emdq::V3& q, int k, std::int32_t* ids, double* d2, int& count) const {
+  void Search(std::int32_t n, const kernels::emdq::V3& q, int k, Heap& heap_) const {
     const Node& nd = nodes_[n];
     if (nd.axis < 0) {
-      for (std::int32_t t = nd.begin; t < nd.end; ++t) Insert(idx_[t], Dist2(idx_[t], q), k, ids, d2, count);
+      for (std::int32_t t = nd.begin; t < nd.end; ++t) Insert(idx_[t], Dist2(idx_[t], q), k, heap_);
       return;
     }
     const double qc = nd.axis == 0 ? q.x : (nd.axis == 1 ? q.y : q.z);
     const double diff = qc - nd.split;
     const std::int32_t first = diff < 0 ? nd.left : nd.right;
     const std::int32_t second = diff < 0 ? nd.right : nd.left;
-    Search(first, q, k, ids, d2, count);
+    Search(first, q, k, heap_);
     // <= so that equal-distance points across the plane are still visited (deterministic ties).
-    if (count < k || diff * diff <= d2[count - 1]) Search(second, q, k, ids, d2, count);
+    if (static_cast<int>(heap_.size()) < k || diff * diff <= heap_.front().first) Search(second, q, k, heap_);
   }
 
   const kernels::emdq::V3* pts_ = nullptr;
