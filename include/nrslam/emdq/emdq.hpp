@@ -68,7 +68,10 @@ struct NRSLAM_EXPORT EmdqOptions {
   double scale_3d = 0.0;
   double threshold_rel_3d = 0.1;       // H = threshold_rel_3d * s. > 0
   double kernel_radius_rel_3d = 0.3;   // r = kernel_radius_rel_3d * s. > 0
-  double outlier_density_rel_3d = 20;  // a = outlier_density_rel_3d / s^3 (per m^3). > 0
+  // a = outlier_density_rel_3d / s^3 (per m^3). > 0. The authors use 20; with the (2 pi sigma^2)^(3/2)
+  // normaliser and the count-based gamma that value makes every posterior < 0.5 at 85 % outliers
+  // (gamma collapses to its floor), so nrslam defaults to 1 (docs/emdq.md). The presets keep 20.
+  double outlier_density_rel_3d = 1.0;
   // Dense-field kernel in 3D: beta2 = field_beta_rel_3d / r^2 (6.4 keeps the 2D ratio beta2 r^2). > 0
   double field_beta_rel_3d = 6.4;
 

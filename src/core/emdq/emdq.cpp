@@ -30,6 +30,7 @@ EmdqOptions EmdqOptions::AuthorsCpp() {
   EmdqOptions o;
   o.normaliser = EmdqNormaliser::kAuthorsCpp;
   o.align_signs = false;
+  o.outlier_density_rel_3d = 20;
   return o;
 }
 
@@ -42,6 +43,7 @@ EmdqOptions EmdqOptions::AuthorsMatlab() {
   o.weight_by_r1p_mask = true;
   o.neighbours = 30;
   o.align_signs = false;
+  o.outlier_density_rel_3d = 20;
   return o;
 }
 
