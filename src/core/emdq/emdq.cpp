@@ -9,6 +9,8 @@
 #include <random>
 #include <sstream>
 
+#include "backends/emdq_ops.hpp"
+#include "nrslam/config.hpp"
 #include "context_impl.hpp"
 #include "emdq/emdq_kernels.hpp"
 #include "emdq/kdtree.hpp"
@@ -254,6 +256,7 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
   res.threshold = H;
   res.kernel_radius = r_kernel;
   res.outlier_density = a_density;
+  res.backend = ctx.backend();
 
   // ---- Stage A: R1P-RANSAC ----
   std::vector<std::uint8_t> mask(n, 0);
@@ -374,15 +377,12 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
   double sigma2 = H2;
   double gamma = std::clamp(ratio, opt.gamma_min, opt.gamma_max);
   const bool authors = opt.normaliser == EmdqNormaliser::kAuthorsCpp;
-  auto outlier_term = [&](double s2, double g, bool init) {
-    double norm;
-    if (authors)
-      norm = init ? s2 : 2 * M_PI * s2;
-    else
-      norm = std::pow(2 * M_PI * s2, D / 2);
+  // Initial posterior: the authors' C++ uses a * sigma^2 here (a factor-2 pi inconsistency).
+  auto outlier_term = [&](double s2, double g, bool /*init*/) {
+    const double norm = authors ? s2 : std::pow(2 * M_PI * s2, D / 2);
     return a_density * norm * (1 - g) / g;
   };
-  std::vector<double> p(n), p_prev(n), e2(n, 0.0);
+  std::vector<double> p(n), e2(n, 0.0);
   {
     const double c = outlier_term(sigma2, gamma, true);
     for (int i = 0; i < n; ++i) {
@@ -390,51 +390,41 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
       p[i] = std::max(opt.p_floor, g0 / (g0 + c) * consensus[i]);
     }
   }
-  std::vector<ke::Dq> dq_new(n);
-  std::vector<double> mu_new(n);
-  std::vector<ke::V3> ev(n);
-  int iter = 0;
-  bool converged = false;
-  for (iter = 1; iter <= opt.max_iterations; ++iter) {
-    p_prev = p;
-    const double c = outlier_term(sigma2, gamma, false);
-    const double s2_now = sigma2;
-    ctx.impl().Run([&] {
-      tbb::parallel_for(tbb::blocked_range<int>(0, n, 128), [&](const tbb::blocked_range<int>& rg) {
-        for (int i = rg.begin(); i < rg.end(); ++i) {
-          ke::BlendOne(nb_ids.data() + static_cast<std::size_t>(i) * m2, nb_w.data() + static_cast<std::size_t>(i) * m2,
-                       m2, p_prev.data(), dq_v.data(), mu_v.data(), opt.align_signs, &dq_new[i], &mu_new[i]);
-          const ke::V3 w = ke::Warp(dq_new[i], p2[i]);
-          const ke::V3 e{p1[i].x - mu_new[i] * w.x, p1[i].y - mu_new[i] * w.y, p1[i].z - mu_new[i] * w.z};
-          ev[i] = e;
-          e2[i] = ke::Norm2(e);
-          p[i] = ke::Posterior(e2[i], s2_now, c, opt.p_floor);
-        }
-      });
-    });
-    // Deterministic serial reductions.
-    double sp = 0, spe = 0, dp = 0;
-    int good = 0;
-    for (int i = 0; i < n; ++i) {
-      sp += p[i];
-      spe += p[i] * e2[i];
-      dp += std::abs(p[i] - p_prev[i]);
-      if (p[i] > 0.5 && e2[i] < H2) ++good;
-    }
-    sigma2 = std::max(spe / std::max(sp, 1e-300), 1e-12 * H2);
-    gamma = std::clamp(static_cast<double>(good) / n, opt.gamma_min, opt.gamma_max);
-    // Re-anchoring: mu_i W(sigma_i, x2_i) = x1_i exactly.
-    for (int i = 0; i < n; ++i) {
-      ke::Reanchor(dq_new[i], {ev[i].x / mu_new[i], ev[i].y / mu_new[i], ev[i].z / mu_new[i]});
-    }
-    dq_v.swap(dq_new);
-    mu_v.swap(mu_new);
-    if (iter >= 2 && dp / n < opt.stop_tolerance) {
-      converged = true;
-      break;
-    }
-  }
-  res.iterations = std::min(iter, opt.max_iterations);
+  backends::emdq::EmArgs ea;
+  ea.n = n;
+  ea.m2 = m2;
+  ea.dims = d;
+  ea.x1 = p1.data();
+  ea.x2 = p2.data();
+  ea.nb_ids = nb_ids.data();
+  ea.nb_w = nb_w.data();
+  ea.p = p.data();
+  ea.dq = dq_v.data();
+  ea.mu = mu_v.data();
+  ea.e2 = e2.data();
+  ea.H2 = H2;
+  ea.outlier_density = a_density;
+  ea.sigma2 = sigma2;
+  ea.gamma = gamma;
+  ea.gamma_min = opt.gamma_min;
+  ea.gamma_max = opt.gamma_max;
+  ea.p_floor = opt.p_floor;
+  ea.stop_tolerance = opt.stop_tolerance;
+  ea.max_iterations = opt.max_iterations;
+  ea.authors_normaliser = authors;
+  ea.align_signs = opt.align_signs;
+  backends::emdq::EmStats st;
+#if NRSLAM_WITH_CUDA
+  if (ctx.is_cuda())
+    NRSLAM_RETURN_IF_ERROR(backends::emdq::cuda::RunEm(ctx, ea, &st));
+  else
+#endif
+    NRSLAM_RETURN_IF_ERROR(backends::emdq::cpu::RunEm(ctx, ea, &st));
+  const int iter = st.iterations;
+  const bool converged = st.converged;
+  sigma2 = st.sigma2;
+  gamma = st.gamma;
+  res.iterations = iter;
   res.converged = converged;
   res.sigma2 = sigma2;
   res.gamma = gamma;
@@ -482,8 +472,6 @@ Emdq& Emdq::operator=(Emdq&&) noexcept = default;
 Expected<Emdq> Emdq::Create(const Context& ctx, const EmdqOptions& options) {
   if (!ctx.valid()) return InvalidArgument("Emdq::Create: empty Context");
   NRSLAM_RETURN_IF_ERROR(options.Validate());
-  if (ctx.is_cuda())
-    return Unavailable("Emdq::Create: the CUDA backend of EMDQ is not implemented yet; use a CPU context");
   Emdq e;
   e.impl_->ctx = ctx;
   e.impl_->opt = options;
@@ -517,46 +505,61 @@ Expected<std::vector<EmdqFieldSample>> Emdq::EvaluateField(std::span<const Eigen
   const int kf = std::min<int>(im.opt.field_neighbours, static_cast<int>(im.x2_inliers.size()));
   const int ku = std::min<int>(im.opt.uncertainty_neighbours, static_cast<int>(im.x2.size()));
   const bool align = im.opt.align_signs;
-  im.ctx.impl().Run([&] {
-    tbb::parallel_for(tbb::blocked_range<std::size_t>(0, x.size(), 256), [&](const auto& rg) {
-      std::vector<std::int32_t> ids(std::max(kf, ku));
-      std::vector<double> dd(std::max(kf, ku));
-      emdq_detail::KdTree::Heap heap;
-      for (std::size_t q = rg.begin(); q < rg.end(); ++q) {
-        const ke::V3 pq{x[q].x(), x[q].y(), im.dims == 3 ? x[q].z() : 0.0};
-        const int c = im.tree_inl.Knn(pq, kf, ids.data(), dd.data(), heap);
-        // Weights relative to the nearest inlier: same after normalisation, no underflow far away.
-        double b[8] = {0, 0, 0, 0, 0, 0, 0, 0};
-        double wsum = 0, m = 0;
-        const double* r0 = im.dq[im.inlier_ids[ids[0]]].v;
-        for (int t = 0; t < c; ++t) {
-          const int j = im.inlier_ids[ids[t]];
-          double w = std::exp(-im.beta2 * (dd[t] - dd[0]));
-          wsum += w;
-          m += w * im.mu[j];
-          const double* rj = im.dq[j].v;
-          if (align && r0[0] * rj[0] + r0[1] * rj[1] + r0[2] * rj[2] + r0[3] * rj[3] < 0) w = -w;
-          for (int k = 0; k < 8; ++k) b[k] += w * im.dq[j].v[k];
+  std::vector<ke::V3> qs(x.size());
+  for (std::size_t i = 0; i < x.size(); ++i) qs[i] = {x[i].x(), x[i].y(), im.dims == 3 ? x[i].z() : 0.0};
+  std::vector<ke::V3> ox(x.size());
+  std::vector<ke::Dq> odq(x.size());
+  std::vector<double> omu(x.size()), ounc(x.size());
+#if NRSLAM_WITH_CUDA
+  if (im.ctx.is_cuda()) {
+    backends::emdq::FieldArgs fa;
+    fa.num_queries = x.size();
+    fa.queries = qs.data();
+    fa.num_inliers = static_cast<int>(im.x2_inliers.size());
+    fa.x2_inliers = im.x2_inliers.data();
+    fa.inlier_ids = im.inlier_ids.data();
+    fa.n = static_cast<int>(im.x2.size());
+    fa.x2 = im.x2.data();
+    fa.dq = im.dq.data();
+    fa.mu = im.mu.data();
+    fa.e2 = im.err2.data();
+    fa.dims = im.dims;
+    fa.k_field = std::min(kf, backends::emdq::kMaxFieldK);
+    fa.k_unc = std::min(ku, backends::emdq::kMaxFieldK);
+    fa.beta2 = im.beta2;
+    fa.unc_mult = im.unc_mult;
+    fa.unc_len2 = im.unc_len2;
+    fa.align_signs = align;
+    fa.out_x = ox.data();
+    fa.out_dq = odq.data();
+    fa.out_mu = omu.data();
+    fa.out_unc = ounc.data();
+    NRSLAM_RETURN_IF_ERROR(backends::emdq::cuda::EvaluateField(im.ctx, fa));
+  } else
+#endif
+  {
+    im.ctx.impl().Run([&] {
+      tbb::parallel_for(tbb::blocked_range<std::size_t>(0, x.size(), 256), [&](const auto& rg) {
+        std::vector<std::int32_t> ids(std::max(kf, ku));
+        std::vector<double> dd(std::max(kf, ku));
+        emdq_detail::KdTree::Heap heap;
+        for (std::size_t q = rg.begin(); q < rg.end(); ++q) {
+          const int c = im.tree_inl.Knn(qs[q], kf, ids.data(), dd.data(), heap);
+          ke::FieldBlend(qs[q], ids.data(), dd.data(), c, im.inlier_ids.data(), im.dq.data(), im.mu.data(), im.beta2,
+                         align, &ox[q], &odq[q], &omu[q]);
+          const int cu = im.tree_all.Knn(qs[q], ku, ids.data(), dd.data(), heap);
+          ounc[q] = ke::FieldUncertainty(ids.data(), dd.data(), cu, im.err2.data(), im.unc_mult, im.unc_len2);
         }
-        ke::Dq s;
-        const double nr = std::sqrt(b[0] * b[0] + b[1] * b[1] + b[2] * b[2] + b[3] * b[3]);
-        for (int k = 0; k < 8; ++k) s.v[k] = nr > 0 ? b[k] / nr : (k == 0 ? 1.0 : 0.0);
-        m /= wsum;
-        const ke::V3 w = ke::Warp(s, pq);
-        EmdqFieldSample& o = out[q];
-        o.x_mapped = Eigen::Vector3d(m * w.x, m * w.y, m * w.z);
-        std::copy(s.v, s.v + 8, o.dq.begin());
-        o.mu = m;
-        const int cu = im.tree_all.Knn(pq, ku, ids.data(), dd.data(), heap);
-        double best = std::numeric_limits<double>::infinity();
-        for (int t = 0; t < cu; ++t) {
-          const double v = im.err2[ids[t]] + im.unc_mult * std::exp(0.003 * dd[t] / im.unc_len2);
-          best = std::min(best, v);
-        }
-        o.uncertainty = best;
-      }
+      });
     });
-  });
+  }
+  for (std::size_t q = 0; q < x.size(); ++q) {
+    EmdqFieldSample& o = out[q];
+    o.x_mapped = Eigen::Vector3d(ox[q].x, ox[q].y, ox[q].z);
+    std::copy(odq[q].v, odq[q].v + 8, o.dq.begin());
+    o.mu = omu[q];
+    o.uncertainty = ounc[q];
+  }
   return out;
 }
 

@@ -174,3 +174,50 @@ NRSLAM_HD void BlendOne(const std::int32_t* ids, const double* kraw, int m2, con
 }
 
 }  // namespace nrslam::kernels::emdq
+
+namespace nrslam::kernels::emdq {
+
+// One field evaluation from the c nearest inliers (ids into the inlier list, squared distances d2
+// sorted ascending): weights exp(-beta2 (d2 - d2[0])), sign alignment to the nearest, blend divided
+// by |r|, then x' = mu W(sigma, x).
+NRSLAM_HD void FieldBlend(V3 q, const std::int32_t* ids, const double* d2, int c, const std::int32_t* inlier_ids,
+                          const Dq* dq, const double* mu, double beta2, bool align, V3* out_x, Dq* out_dq,
+                          double* out_mu) {
+  double b[8] = {0, 0, 0, 0, 0, 0, 0, 0};
+  double wsum = 0, m = 0;
+  const double* r0 = dq[inlier_ids[ids[0]]].v;
+  for (int t = 0; t < c; ++t) {
+    const int j = inlier_ids[ids[t]];
+    double w = exp(-beta2 * (d2[t] - d2[0]));
+    wsum += w;
+    m += w * mu[j];
+    const double* rj = dq[j].v;
+    if (align && r0[0] * rj[0] + r0[1] * rj[1] + r0[2] * rj[2] + r0[3] * rj[3] < 0) w = -w;
+    for (int k = 0; k < 8; ++k) b[k] += w * dq[j].v[k];
+  }
+  const double nr = sqrt(b[0] * b[0] + b[1] * b[1] + b[2] * b[2] + b[3] * b[3]);
+  for (int k = 0; k < 8; ++k) out_dq->v[k] = nr > 0 ? b[k] / nr : (k == 0 ? 1.0 : 0.0);
+  m /= wsum;
+  const V3 w = Warp(*out_dq, q);
+  *out_x = {m * w.x, m * w.y, m * w.z};
+  *out_mu = m;
+}
+
+// min_t [e2_t + mult * exp(0.003 d2_t / len2)] over the given neighbours.
+NRSLAM_HD double FieldUncertainty(const std::int32_t* ids, const double* d2, int c, const double* e2, double mult,
+                                  double len2) {
+  double best = 1e300;
+  for (int t = 0; t < c; ++t) {
+    const double v = e2[ids[t]] + mult * exp(0.003 * d2[t] / len2);
+    if (v < best) best = v;
+  }
+  return best;
+}
+
+// Squared distance in 2D (z ignored) or 3D.
+NRSLAM_HD double Dist2(V3 a, V3 b, int dims) {
+  const double dx = a.x - b.x, dy = a.y - b.y, dz = dims == 3 ? a.z - b.z : 0.0;
+  return dx * dx + dy * dy + dz * dz;
+}
+
+}  // namespace nrslam::kernels::emdq

@@ -1,0 +1,70 @@
+// CPU (TBB) backend of the EMDQ EM loop: per-match blending, residual and posterior in parallel,
+// deterministic serial reductions.
+#include <tbb/parallel_for.h>
+
+#include <algorithm>
+#include <cmath>
+#include <vector>
+
+#include "backends/emdq_ops.hpp"
+#include "context_impl.hpp"
+
+namespace nrslam::backends::emdq {
+namespace ke = kernels::emdq;
+
+Status cpu::RunEm(const Context& ctx, const EmArgs& a, EmStats* stats) {
+  const int n = a.n;
+  std::vector<double> p_prev(n);
+  std::vector<Dq> dq_new(n);
+  std::vector<double> mu_new(n);
+  std::vector<Dq> dq_cur(a.dq, a.dq + n);
+  std::vector<double> mu_cur(a.mu, a.mu + n);
+  double sigma2 = a.sigma2, gamma = a.gamma;
+  int iter = 0;
+  bool converged = false;
+  for (iter = 1; iter <= a.max_iterations; ++iter) {
+    std::copy(a.p, a.p + n, p_prev.begin());
+    const double c = OutlierTerm(a.outlier_density, sigma2, gamma, a.dims, a.authors_normaliser);
+    const double s2_now = sigma2;
+    ctx.impl().Run([&] {
+      tbb::parallel_for(tbb::blocked_range<int>(0, n, 128), [&](const tbb::blocked_range<int>& rg) {
+        for (int i = rg.begin(); i < rg.end(); ++i) {
+          const std::size_t off = static_cast<std::size_t>(i) * a.m2;
+          ke::BlendOne(a.nb_ids + off, a.nb_w + off, a.m2, p_prev.data(), dq_cur.data(), mu_cur.data(), a.align_signs,
+                       &dq_new[i], &mu_new[i]);
+          const ke::V3 w = ke::Warp(dq_new[i], a.x2[i]);
+          const ke::V3 e{a.x1[i].x - mu_new[i] * w.x, a.x1[i].y - mu_new[i] * w.y, a.x1[i].z - mu_new[i] * w.z};
+          a.e2[i] = ke::Norm2(e);
+          a.p[i] = ke::Posterior(a.e2[i], s2_now, c, a.p_floor);
+          // Re-anchoring: mu_i W(sigma_i, x2_i) = x1_i exactly.
+          ke::Reanchor(dq_new[i], {e.x / mu_new[i], e.y / mu_new[i], e.z / mu_new[i]});
+        }
+      });
+    });
+    double sp = 0, spe = 0, dp = 0;
+    int good = 0;
+    for (int i = 0; i < n; ++i) {
+      sp += a.p[i];
+      spe += a.p[i] * a.e2[i];
+      dp += std::abs(a.p[i] - p_prev[i]);
+      if (a.p[i] > 0.5 && a.e2[i] < a.H2) ++good;
+    }
+    sigma2 = std::max(spe / std::max(sp, 1e-300), 1e-12 * a.H2);
+    gamma = std::clamp(static_cast<double>(good) / n, a.gamma_min, a.gamma_max);
+    dq_cur.swap(dq_new);
+    mu_cur.swap(mu_new);
+    if (iter >= 2 && dp / n < a.stop_tolerance) {
+      converged = true;
+      break;
+    }
+  }
+  std::copy(dq_cur.begin(), dq_cur.end(), a.dq);
+  std::copy(mu_cur.begin(), mu_cur.end(), a.mu);
+  stats->iterations = std::min(iter, a.max_iterations);
+  stats->converged = converged;
+  stats->sigma2 = sigma2;
+  stats->gamma = gamma;
+  return Status::Ok();
+}
+
+}  // namespace nrslam::backends::emdq

@@ -1,0 +1,287 @@
+// CUDA backend of EMDQ: the whole EM loop as one persistent single-block kernel (blending, residual,
+// posterior and re-anchoring per match; block reductions for sigma^2, gamma and the stopping rule;
+// no host round trip between iterations), and field queries as one kernel (per-query k-nearest
+// selection by brute force with index tie-breaking, as the CPU kd-tree, then the shared blend).
+// Plain structs only; the element functions are the ones the CPU backend runs.
+#include <cuda_runtime.h>
+
+#include <vector>
+
+#include "backends/cuda/cuda_check.cuh"
+#include "backends/emdq_ops.hpp"
+#include "context_impl.hpp"
+
+namespace nrslam::backends::emdq::cuda {
+namespace {
+
+namespace ke = kernels::emdq;
+
+constexpr int kEmThreads = 1024;
+constexpr int kFieldThreads = 128;
+
+cudaStream_t StreamOf(const Context& ctx) { return static_cast<cudaStream_t>(ctx.impl().stream); }
+
+struct EmDevice {
+  int n, m2, dims;
+  const V3* x1;
+  const V3* x2;
+  const std::int32_t* nb_ids;
+  const double* nb_w;
+  double* p;
+  double* p_prev;
+  double* e2;
+  Dq* dq0;
+  Dq* dq1;
+  double* mu0;
+  double* mu1;
+  double H2, a, sigma2, gamma, gamma_min, gamma_max, p_floor, stop_tol;
+  int max_iter;
+  bool authors, align;
+  EmStats* stats;
+  int* parity;  // 0: result in dq0/mu0, 1: in dq1/mu1
+};
+
+__device__ double WarpSum(double v) {
+  for (int o = 16; o > 0; o >>= 1) v += __shfl_down_sync(0xffffffffu, v, o);
+  return v;
+}
+
+// Sums four values over the block; every thread gets the totals. Fixed order: deterministic.
+__device__ void BlockSum4(double* v, double (*scratch)[32]) {
+  const int lane = threadIdx.x & 31, warp = threadIdx.x >> 5;
+  for (int k = 0; k < 4; ++k) v[k] = WarpSum(v[k]);
+  if (lane == 0)
+    for (int k = 0; k < 4; ++k) scratch[k][warp] = v[k];
+  __syncthreads();
+  if (warp == 0) {
+    const int nw = (blockDim.x + 31) >> 5;
+    for (int k = 0; k < 4; ++k) {
+      double x = lane < nw ? scratch[k][lane] : 0.0;
+      x = WarpSum(x);
+      if (lane == 0) scratch[k][0] = x;
+    }
+  }
+  __syncthreads();
+  for (int k = 0; k < 4; ++k) v[k] = scratch[k][0];
+  __syncthreads();
+}
+
+__global__ void __launch_bounds__(kEmThreads) EmLoopKernel(EmDevice a) {
+  __shared__ double scratch[4][32];
+  double sigma2 = a.sigma2, gamma = a.gamma;
+  Dq* cur = a.dq0;
+  Dq* nxt = a.dq1;
+  double* mu_c = a.mu0;
+  double* mu_n = a.mu1;
+  int parity = 0;
+  int iter = 1;
+  bool converged = false;
+  for (; iter <= a.max_iter; ++iter) {
+    for (int i = threadIdx.x; i < a.n; i += blockDim.x) a.p_prev[i] = a.p[i];
+    __syncthreads();
+    const double c = OutlierTerm(a.a, sigma2, gamma, a.dims, a.authors);
+    double acc[4] = {0, 0, 0, 0};  // sum p, sum p e2, sum |dp|, good
+    for (int i = threadIdx.x; i < a.n; i += blockDim.x) {
+      const std::size_t off = static_cast<std::size_t>(i) * a.m2;
+      ke::BlendOne(a.nb_ids + off, a.nb_w + off, a.m2, a.p_prev, cur, mu_c, a.align, &nxt[i], &mu_n[i]);
+      const V3 w = ke::Warp(nxt[i], a.x2[i]);
+      const double m = mu_n[i];
+      const V3 e{a.x1[i].x - m * w.x, a.x1[i].y - m * w.y, a.x1[i].z - m * w.z};
+      const double e2 = ke::Norm2(e);
+      const double p = ke::Posterior(e2, sigma2, c, a.p_floor);
+      a.e2[i] = e2;
+      a.p[i] = p;
+      ke::Reanchor(nxt[i], {e.x / m, e.y / m, e.z / m});
+      acc[0] += p;
+      acc[1] += p * e2;
+      acc[2] += fabs(p - a.p_prev[i]);
+      acc[3] += (p > 0.5 && e2 < a.H2) ? 1.0 : 0.0;
+    }
+    BlockSum4(acc, scratch);
+    sigma2 = fmax(acc[1] / fmax(acc[0], 1e-300), 1e-12 * a.H2);
+    gamma = fmin(fmax(acc[3] / a.n, a.gamma_min), a.gamma_max);
+    Dq* t = cur;
+    cur = nxt;
+    nxt = t;
+    double* tm = mu_c;
+    mu_c = mu_n;
+    mu_n = tm;
+    parity ^= 1;
+    if (iter >= 2 && acc[2] / a.n < a.stop_tol) {
+      converged = true;
+      break;
+    }
+  }
+  if (threadIdx.x == 0) {
+    a.stats->iterations = iter <= a.max_iter ? iter : a.max_iter;
+    a.stats->converged = converged;
+    a.stats->sigma2 = sigma2;
+    a.stats->gamma = gamma;
+    *a.parity = parity;
+  }
+}
+
+// Keeps the k smallest (d2, id) pairs in ascending order (ties by id).
+__device__ void InsertSorted(double d, std::int32_t id, int k, int& count, double* dd, std::int32_t* ids) {
+  if (count == k && !(d < dd[k - 1] || (d == dd[k - 1] && id < ids[k - 1]))) return;
+  int pos = count < k ? count++ : k - 1;
+  while (pos > 0 && (d < dd[pos - 1] || (d == dd[pos - 1] && id < ids[pos - 1]))) {
+    dd[pos] = dd[pos - 1];
+    ids[pos] = ids[pos - 1];
+    --pos;
+  }
+  dd[pos] = d;
+  ids[pos] = id;
+}
+
+struct FieldDevice {
+  std::size_t nq;
+  const V3* q;
+  int ni;
+  const V3* x2i;
+  const std::int32_t* inl_ids;
+  int n;
+  const V3* x2;
+  const Dq* dq;
+  const double* mu;
+  const double* e2;
+  int dims, kf, ku;
+  double beta2, unc_mult, unc_len2;
+  bool align;
+  V3* ox;
+  Dq* odq;
+  double* omu;
+  double* ounc;
+};
+
+__global__ void FieldKernel(FieldDevice a) {
+  const std::size_t t = blockIdx.x * static_cast<std::size_t>(blockDim.x) + threadIdx.x;
+  if (t >= a.nq) return;
+  double dd[kMaxFieldK];
+  std::int32_t ids[kMaxFieldK];
+  const V3 q = a.q[t];
+  int c = 0;
+  for (int j = 0; j < a.ni; ++j) InsertSorted(ke::Dist2(a.x2i[j], q, a.dims), j, a.kf, c, dd, ids);
+  ke::FieldBlend(q, ids, dd, c, a.inl_ids, a.dq, a.mu, a.beta2, a.align, &a.ox[t], &a.odq[t], &a.omu[t]);
+  c = 0;
+  for (int j = 0; j < a.n; ++j) InsertSorted(ke::Dist2(a.x2[j], q, a.dims), j, a.ku, c, dd, ids);
+  a.ounc[t] = ke::FieldUncertainty(ids, dd, c, a.e2, a.unc_mult, a.unc_len2);
+}
+
+// Device allocations on the context's stream, freed on scope exit.
+class Scratch {
+ public:
+  explicit Scratch(cudaStream_t s) : s_(s) {}
+  ~Scratch() {
+    for (void* p : ptrs_) cudaFreeAsync(p, s_);
+  }
+  template <typename T>
+  cudaError_t Alloc(T** p, std::size_t count) {
+    void* v = nullptr;
+    const cudaError_t e = cudaMallocAsync(&v, count * sizeof(T) + 16, s_);
+    if (e == cudaSuccess) ptrs_.push_back(v);
+    *p = static_cast<T*>(v);
+    return e;
+  }
+  template <typename T>
+  cudaError_t Upload(T** p, const T* host, std::size_t count) {
+    cudaError_t e = Alloc(p, count);
+    if (e == cudaSuccess && count > 0) e = cudaMemcpyAsync(*p, host, count * sizeof(T), cudaMemcpyHostToDevice, s_);
+    return e;
+  }
+
+ private:
+  cudaStream_t s_;
+  std::vector<void*> ptrs_;
+};
+
+}  // namespace
+
+Status RunEm(const Context& ctx, const EmArgs& a, EmStats* stats) {
+  NRSLAM_CUDA_RETURN_IF_ERROR(cudaSetDevice(ctx.cuda_device()));
+  cudaStream_t s = StreamOf(ctx);
+  const std::size_t n = static_cast<std::size_t>(a.n), nm = n * static_cast<std::size_t>(a.m2);
+  EmDevice d{};
+  EmStats host_stats{};
+  int parity = 0;
+  {
+    Scratch sc(s);
+    V3 *x1 = nullptr, *x2 = nullptr;
+    std::int32_t* ids = nullptr;
+    double *w = nullptr, *p = nullptr, *pp = nullptr, *e2 = nullptr, *mu0 = nullptr, *mu1 = nullptr;
+    Dq *dq0 = nullptr, *dq1 = nullptr;
+    EmStats* st = nullptr;
+    int* par = nullptr;
+    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Upload(&x1, a.x1, n));
+    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Upload(&x2, a.x2, n));
+    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Upload(&ids, a.nb_ids, nm));
+    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Upload(&w, a.nb_w, nm));
+    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Upload(&p, a.p, n));
+    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Alloc(&pp, n));
+    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Alloc(&e2, n));
+    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Upload(&dq0, a.dq, n));
+    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Alloc(&dq1, n));
+    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Upload(&mu0, a.mu, n));
+    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Alloc(&mu1, n));
+    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Alloc(&st, 1));
+    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Alloc(&par, 1));
+    d = EmDevice{a.n, a.m2, a.dims, x1, x2, ids, w, p, pp, e2, dq0, dq1, mu0, mu1, a.H2, a.outlier_density,
+                 a.sigma2, a.gamma, a.gamma_min, a.gamma_max, a.p_floor, a.stop_tolerance, a.max_iterations,
+                 a.authors_normaliser, a.align_signs, st, par};
+    EmLoopKernel<<<1, kEmThreads, 0, s>>>(d);
+    NRSLAM_CUDA_CHECK_LAUNCH();
+    NRSLAM_CUDA_RETURN_IF_ERROR(cudaMemcpyAsync(&host_stats, st, sizeof(EmStats), cudaMemcpyDeviceToHost, s));
+    NRSLAM_CUDA_RETURN_IF_ERROR(cudaMemcpyAsync(&parity, par, sizeof(int), cudaMemcpyDeviceToHost, s));
+    NRSLAM_CUDA_RETURN_IF_ERROR(cudaMemcpyAsync(a.p, p, n * sizeof(double), cudaMemcpyDeviceToHost, s));
+    NRSLAM_CUDA_RETURN_IF_ERROR(cudaMemcpyAsync(a.e2, e2, n * sizeof(double), cudaMemcpyDeviceToHost, s));
+    NRSLAM_CUDA_RETURN_IF_ERROR(cudaStreamSynchronize(s));
+    const Dq* dq_res = parity ? dq1 : dq0;
+    const double* mu_res = parity ? mu1 : mu0;
+    NRSLAM_CUDA_RETURN_IF_ERROR(cudaMemcpyAsync(a.dq, dq_res, n * sizeof(Dq), cudaMemcpyDeviceToHost, s));
+    NRSLAM_CUDA_RETURN_IF_ERROR(cudaMemcpyAsync(a.mu, mu_res, n * sizeof(double), cudaMemcpyDeviceToHost, s));
+    NRSLAM_CUDA_RETURN_IF_ERROR(cudaStreamSynchronize(s));
+  }
+  NRSLAM_CUDA_RETURN_IF_ERROR(cudaStreamSynchronize(s));
+  *stats = host_stats;
+  return Status::Ok();
+}
+
+Status EvaluateField(const Context& ctx, const FieldArgs& a) {
+  if (a.num_queries == 0) return Status::Ok();
+  if (a.k_field < 1 || a.k_field > kMaxFieldK || a.k_unc < 1 || a.k_unc > kMaxFieldK)
+    return InvalidArgument("Emdq::EvaluateField (CUDA): field and uncertainty neighbours must be in [1, " +
+                           std::to_string(kMaxFieldK) + "]");
+  NRSLAM_CUDA_RETURN_IF_ERROR(cudaSetDevice(ctx.cuda_device()));
+  cudaStream_t s = StreamOf(ctx);
+  const std::size_t nq = a.num_queries, n = static_cast<std::size_t>(a.n), ni = static_cast<std::size_t>(a.num_inliers);
+  {
+    Scratch sc(s);
+    V3 *q = nullptr, *x2i = nullptr, *x2 = nullptr, *ox = nullptr;
+    std::int32_t* inl = nullptr;
+    Dq *dq = nullptr, *odq = nullptr;
+    double *mu = nullptr, *e2 = nullptr, *omu = nullptr, *ounc = nullptr;
+    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Upload(&q, a.queries, nq));
+    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Upload(&x2i, a.x2_inliers, ni));
+    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Upload(&inl, a.inlier_ids, ni));
+    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Upload(&x2, a.x2, n));
+    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Upload(&dq, a.dq, n));
+    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Upload(&mu, a.mu, n));
+    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Upload(&e2, a.e2, n));
+    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Alloc(&ox, nq));
+    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Alloc(&odq, nq));
+    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Alloc(&omu, nq));
+    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Alloc(&ounc, nq));
+    const FieldDevice d{nq, q, a.num_inliers, x2i, inl, a.n, x2, dq, mu, e2, a.dims, a.k_field, a.k_unc,
+                        a.beta2, a.unc_mult, a.unc_len2, a.align_signs, ox, odq, omu, ounc};
+    FieldKernel<<<static_cast<unsigned>((nq + kFieldThreads - 1) / kFieldThreads), kFieldThreads, 0, s>>>(d);
+    NRSLAM_CUDA_CHECK_LAUNCH();
+    NRSLAM_CUDA_RETURN_IF_ERROR(cudaMemcpyAsync(a.out_x, ox, nq * sizeof(V3), cudaMemcpyDeviceToHost, s));
+    NRSLAM_CUDA_RETURN_IF_ERROR(cudaMemcpyAsync(a.out_dq, odq, nq * sizeof(Dq), cudaMemcpyDeviceToHost, s));
+    NRSLAM_CUDA_RETURN_IF_ERROR(cudaMemcpyAsync(a.out_mu, omu, nq * sizeof(double), cudaMemcpyDeviceToHost, s));
+    NRSLAM_CUDA_RETURN_IF_ERROR(cudaMemcpyAsync(a.out_unc, ounc, nq * sizeof(double), cudaMemcpyDeviceToHost, s));
+  }
+  NRSLAM_CUDA_RETURN_IF_ERROR(cudaStreamSynchronize(s));
+  return Status::Ok();
+}
+
+}  // namespace nrslam::backends::emdq::cuda

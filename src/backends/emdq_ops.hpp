@@ -1,0 +1,98 @@
+// Internal: per-backend entry points of EMDQ. Pointers are HOST memory on both backends: the CUDA
+// versions upload, run everything for the stage on the device in as few launches as possible (the
+// whole EM loop is one persistent single-block kernel), and download the results.
+#pragma once
+
+#include <cstddef>
+#include <cstdint>
+
+#include "emdq/emdq_kernels.hpp"
+#include "nrslam/config.hpp"
+#include "nrslam/core/backend.hpp"
+#include "nrslam/core/status.hpp"
+
+namespace nrslam::backends::emdq {
+
+using kernels::emdq::Dq;
+using kernels::emdq::V3;
+
+// Stage C (the EM loop). In: x1, x2, neighbour lists (n * m2, -1 = unused), p (initial weights),
+// dq/mu (R1P initialisation). Out: p, dq, mu (anchored), e2 of the last iteration, stats.
+struct EmArgs {
+  int n = 0;
+  int m2 = 0;
+  int dims = 2;
+  const V3* x1 = nullptr;
+  const V3* x2 = nullptr;
+  const std::int32_t* nb_ids = nullptr;
+  const double* nb_w = nullptr;
+  double* p = nullptr;
+  Dq* dq = nullptr;
+  double* mu = nullptr;
+  double* e2 = nullptr;
+  double H2 = 1;
+  double outlier_density = 1e-5;
+  double sigma2 = 1;  // initial
+  double gamma = 0.5; // initial (clamped)
+  double gamma_min = 0.05, gamma_max = 0.95;
+  double p_floor = 1e-5;
+  double stop_tolerance = 0.005;
+  int max_iterations = 15;
+  bool authors_normaliser = false;
+  bool align_signs = true;
+};
+struct EmStats {
+  int iterations = 0;
+  bool converged = false;
+  double sigma2 = 0;
+  double gamma = 0;
+};
+
+// The outlier term a * normaliser * (1 - gamma) / gamma of the posterior (inside the loop).
+NRSLAM_HD double OutlierTerm(double a, double sigma2, double gamma, int dims, bool authors) {
+  const double two_pi_s2 = 6.283185307179586 * sigma2;
+  const double norm = authors ? two_pi_s2 : (dims == 3 ? two_pi_s2 * sqrt(two_pi_s2) : two_pi_s2);
+  return a * norm * (1 - gamma) / gamma;
+}
+
+// Field queries. In: queries (host), inlier X2 positions (in inlier order), their match ids, per-match
+// dq/mu, all X2 positions and e2. Out: mapped points, dq, mu, uncertainty per query.
+struct FieldArgs {
+  std::size_t num_queries = 0;
+  const V3* queries = nullptr;
+  int num_inliers = 0;
+  const V3* x2_inliers = nullptr;
+  const std::int32_t* inlier_ids = nullptr;
+  int n = 0;
+  const V3* x2 = nullptr;
+  const Dq* dq = nullptr;
+  const double* mu = nullptr;
+  const double* e2 = nullptr;
+  int dims = 2;
+  int k_field = 32;
+  int k_unc = 16;
+  double beta2 = 0;
+  double unc_mult = 1, unc_len2 = 1;
+  bool align_signs = true;
+  V3* out_x = nullptr;
+  Dq* out_dq = nullptr;
+  double* out_mu = nullptr;
+  double* out_unc = nullptr;
+};
+
+// Largest k of field queries on the CUDA backend (per-thread selection lists).
+inline constexpr int kMaxFieldK = 64;
+
+namespace cpu {
+Status RunEm(const Context& ctx, const EmArgs& a, EmStats* stats);
+}  // namespace cpu
+
+#if NRSLAM_WITH_CUDA
+namespace cuda {
+Status RunEm(const Context& ctx, const EmArgs& a, EmStats* stats);
+// Brute-force k-nearest selection per query (ties by index, as the CPU kd-tree), then the same blend.
+Status EvaluateField(const Context& ctx, const FieldArgs& a);
+}  // namespace cuda
+#endif
+
+}  // namespace nrslam::backends::emdq
