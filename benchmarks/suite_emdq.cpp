@@ -1,6 +1,6 @@
 // nrslam_bench --suite emdq: EMDQ (R1P-RANSAC + EM + field at the matches) on synthetic match sets,
 // N = 250, 500, 1500, 5000, 2D (800 x 600 px) and 3D (0.2 x 0.15 m sheet), 50 % outliers, on every
-// backend (CUDA: the EM loop runs on the device, R1P-RANSAC and the kNN graph on the host).
+// backend (CUDA: R1P scoring and the EM loop on the device, the kNN graph on the host).
 #include "bench.hpp"
 #include "nrslam/emdq/emdq.hpp"
 #include "nrslam/emdq/synthetic.hpp"
@@ -38,7 +38,7 @@ void Run(const SuiteEnv& env, Reporter& reporter) {
         Record r;
         r.suite = "emdq";
         r.case_name = std::string(dims == 3 ? "3d" : "2d") + "_n" + std::to_string(n);
-        r.backend = ctx.is_cuda() ? "cuda" : "cpu";  // CUDA: EM loop on the device, R1P + kNN on the host
+        r.backend = ctx.is_cuda() ? "cuda" : "cpu";  // CUDA: R1P scoring + EM on the device, kNN on the host
         r.device = ctx.device_name();
         r.items = n;
         r.samples_ms = TimeRepeated(ctx, 1, repeats, run);

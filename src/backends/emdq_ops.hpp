@@ -80,6 +80,25 @@ struct FieldArgs {
   double* out_unc = nullptr;
 };
 
+// R1P-RANSAC trial scoring: for each anchor b = anchors[k], the re-weighted fit of a similarity
+// (irls passes) and the distances d_j kept from the start of the last pass (as the spec). Out per
+// trial: R (9, row-major), mu, count(d < H), score = sum exp(-d^2 / 2H^2), and d (num_trials * n).
+struct R1pArgs {
+  int n = 0;
+  int dims = 2;
+  int num_trials = 0;
+  int irls_iterations = 3;
+  const V3* x1 = nullptr;
+  const V3* x2 = nullptr;
+  const std::int32_t* anchors = nullptr;
+  double H = 1;
+  double* out_R = nullptr;
+  double* out_mu = nullptr;
+  int* out_count = nullptr;
+  double* out_score = nullptr;
+  double* out_dist = nullptr;
+};
+
 // Largest k of field queries on the CUDA backend (per-thread selection lists).
 inline constexpr int kMaxFieldK = 64;
 
@@ -90,6 +109,8 @@ Status RunEm(const Context& ctx, const EmArgs& a, EmStats* stats);
 #if NRSLAM_WITH_CUDA
 namespace cuda {
 Status RunEm(const Context& ctx, const EmArgs& a, EmStats* stats);
+// All trials at once (one block per trial, one launch); the host replays the accept/stop logic.
+Status ScoreR1pTrials(const Context& ctx, const R1pArgs& a);
 // Brute-force k-nearest selection per query (ties by index, as the CPU kd-tree), then the same blend.
 Status EvaluateField(const Context& ctx, const FieldArgs& a);
 }  // namespace cuda

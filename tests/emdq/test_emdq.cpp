@@ -97,6 +97,40 @@ TEST_CASE("emdq Shepperd conversion is stable near 180 degrees", "[emdq]") {
   }
 }
 
+TEST_CASE("emdq Horn rotation fit recovers a rotation (3D) and the 2D closed form", "[emdq]") {
+  std::mt19937_64 rng(13);
+  std::normal_distribution<double> n(0, 1);
+  for (int c = 0; c < 100; ++c) {
+    double R[9];
+    RandomDq(rng, R, nullptr);
+    double A[9] = {0, 0, 0, 0, 0, 0, 0, 0, 0};
+    for (int k = 0; k < 20; ++k) {
+      const double s2[3] = {n(rng), n(rng), n(rng)};
+      double s1[3];
+      for (int r = 0; r < 3; ++r) s1[r] = R[r * 3] * s2[0] + R[r * 3 + 1] * s2[1] + R[r * 3 + 2] * s2[2];
+      for (int r = 0; r < 3; ++r)
+        for (int cc = 0; cc < 3; ++cc) A[r * 3 + cc] += s1[r] * s2[cc];
+    }
+    double Rf[9];
+    ke::FitRotationHorn(A, Rf);
+    for (int k = 0; k < 9; ++k) REQUIRE(Rf[k] == Approx(R[k]).margin(1e-9));
+  }
+  // 2D: 30 degrees about z.
+  const double th = M_PI / 6;
+  double A[9] = {0, 0, 0, 0, 0, 0, 0, 0, 0};
+  for (int k = 0; k < 10; ++k) {
+    const double x = n(rng), y = n(rng);
+    const double s1[3] = {std::cos(th) * x - std::sin(th) * y, std::sin(th) * x + std::cos(th) * y, 0};
+    const double s2[3] = {x, y, 0};
+    for (int r = 0; r < 3; ++r)
+      for (int cc = 0; cc < 3; ++cc) A[r * 3 + cc] += s1[r] * s2[cc];
+  }
+  double R2[9];
+  ke::FitRotation2D(A, R2);
+  CHECK(R2[0] == Approx(std::cos(th)));
+  CHECK(R2[3] == Approx(std::sin(th)));
+}
+
 TEST_CASE("emdq warp is invariant to the scale of the dual quaternion", "[emdq]") {
   std::mt19937_64 rng(5);
   for (int c = 0; c < 50; ++c) {

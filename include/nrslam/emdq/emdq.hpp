@@ -138,7 +138,8 @@ struct NRSLAM_EXPORT EmdqResult {
   double threshold = 0;                    // H
   double kernel_radius = 0;                // r
   double outlier_density = 0;              // a
-  // Where the EM loop ran: kCpu, or kCuda (then R1P-RANSAC and the kNN graph ran on the host).
+  // Where it ran: kCpu, or kCuda (R1P trial scoring, the EM loop and field queries on the device;
+  // the kNN graph and the sequential R1P accept/stop bookkeeping on the host).
   BackendKind backend = BackendKind::kCpu;
 };
 
@@ -159,8 +160,9 @@ class NRSLAM_EXPORT Emdq {
   Emdq(const Emdq&) = delete;
   Emdq& operator=(const Emdq&) = delete;
 
-  // Errors: empty context, invalid options. On a CUDA context the EM loop and field queries run on
-  // the device; R1P-RANSAC and the neighbour search stay on the host.
+  // Errors: empty context, invalid options. On a CUDA context R1P trial scoring (all trials in one
+  // launch), the EM loop (one persistent kernel) and field queries run on the device; the kNN graph
+  // (kd-tree) and the sequential R1P accept/stop bookkeeping stay on the host.
   static Expected<Emdq> Create(const Context& ctx, const EmdqOptions& options = {});
 
   // Runs EMDQ on matches (x1[i], x2[i]). Errors (kInvalidArgument): size mismatch, fewer matches than

@@ -1,4 +1,4 @@
-// CUDA backend of EMDQ: the whole EM loop as one persistent single-block kernel (blending, residual,
+// CUDA backend of EMDQ: R1P trial scoring (one block per trial, all trials in one launch), the whole EM loop as one persistent single-block kernel (blending, residual,
 // posterior and re-anchoring per match; block reductions for sigma^2, gamma and the stopping rule;
 // no host round trip between iterations), and field queries as one kernel (per-query k-nearest
 // selection by brute force with index tie-breaking, as the CPU kd-tree, then the shared blend).
@@ -118,6 +118,103 @@ __global__ void __launch_bounds__(kEmThreads) EmLoopKernel(EmDevice a) {
     a.stats->sigma2 = sigma2;
     a.stats->gamma = gamma;
     *a.parity = parity;
+  }
+}
+
+constexpr int kR1pThreads = 256;
+
+// Sums K values over the block (any K <= 16); every thread gets the totals.
+template <int K>
+__device__ void BlockSumK(double* v, double (*scratch)[32]) {
+  const int lane = threadIdx.x & 31, warp = threadIdx.x >> 5;
+  for (int k = 0; k < K; ++k) v[k] = WarpSum(v[k]);
+  if (lane == 0)
+    for (int k = 0; k < K; ++k) scratch[k][warp] = v[k];
+  __syncthreads();
+  if (warp == 0) {
+    const int nw = (blockDim.x + 31) >> 5;
+    for (int k = 0; k < K; ++k) {
+      double x = lane < nw ? scratch[k][lane] : 0.0;
+      x = WarpSum(x);
+      if (lane == 0) scratch[k][0] = x;
+    }
+  }
+  __syncthreads();
+  for (int k = 0; k < K; ++k) v[k] = scratch[k][0];
+  __syncthreads();
+}
+
+struct R1pDevice {
+  int n, dims, irls;
+  const V3* x1;
+  const V3* x2;
+  const std::int32_t* anchors;
+  double H;
+  double* R;
+  double* mu;
+  int* count;
+  double* score;
+  double* dist;
+};
+
+__global__ void __launch_bounds__(kR1pThreads) R1pTrialsKernel(R1pDevice a) {
+  __shared__ double scratch[11][32];
+  __shared__ double Rs[9];
+  __shared__ double ms;
+  const int k = blockIdx.x;
+  const int b = a.anchors[k];
+  const V3 xb1 = a.x1[b], xb2 = a.x2[b];
+  double* dist = a.dist + static_cast<std::size_t>(k) * a.n;
+  if (threadIdx.x == 0) {
+    for (int i = 0; i < 9; ++i) Rs[i] = (i % 4 == 0) ? 1.0 : 0.0;
+    ms = 1.0;
+  }
+  __syncthreads();
+  for (int it = 0; it < a.irls; ++it) {
+    double R[9];
+    for (int i = 0; i < 9; ++i) R[i] = Rs[i];
+    const double m = ms;
+    double acc[11] = {0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0};  // A (9), num, den
+    for (int j = threadIdx.x; j < a.n; j += blockDim.x) {
+      const V3 s1 = ke::Sub(a.x1[j], xb1), s2 = ke::Sub(a.x2[j], xb2);
+      const V3 rs{R[0] * s2.x + R[1] * s2.y + R[2] * s2.z, R[3] * s2.x + R[4] * s2.y + R[5] * s2.z,
+                  R[6] * s2.x + R[7] * s2.y + R[8] * s2.z};
+      const V3 e{s1.x - m * rs.x, s1.y - m * rs.y, s1.z - m * rs.z};
+      const double d = sqrt(ke::Norm2(e));
+      dist[j] = d;
+      const double w = d > 0 ? fmin(fmax(a.H / d, 1e-8), 1.0) : 1.0;
+      const double w2 = w * w;
+      const double p1[3] = {s1.x, s1.y, s1.z}, p2[3] = {s2.x, s2.y, s2.z};
+      for (int r = 0; r < 3; ++r)
+        for (int c = 0; c < 3; ++c) acc[r * 3 + c] += w2 * p1[r] * p2[c];
+      acc[9] += w2 * ke::Norm2(s1);
+      acc[10] += w2 * ke::Norm2(s2);
+    }
+    BlockSumK<11>(acc, scratch);
+    if (threadIdx.x == 0) {
+      double Rn[9];
+      if (a.dims == 2)
+        ke::FitRotation2D(acc, Rn);
+      else
+        ke::FitRotationHorn(acc, Rn);
+      for (int i = 0; i < 9; ++i) Rs[i] = Rn[i];
+      ms = acc[10] > 0 ? sqrt(acc[9] / acc[10]) : 1.0;
+    }
+    __syncthreads();
+  }
+  double cs[2] = {0, 0};
+  const double H2 = a.H * a.H;
+  for (int j = threadIdx.x; j < a.n; j += blockDim.x) {
+    const double d = dist[j];
+    cs[0] += d < a.H ? 1.0 : 0.0;
+    cs[1] += exp(-d * d / (2 * H2));
+  }
+  BlockSumK<2>(cs, scratch);
+  if (threadIdx.x == 0) {
+    for (int i = 0; i < 9; ++i) a.R[k * 9 + i] = Rs[i];
+    a.mu[k] = ms;
+    a.count[k] = static_cast<int>(cs[0] + 0.5);
+    a.score[k] = cs[1];
   }
 }
 
@@ -243,6 +340,38 @@ Status RunEm(const Context& ctx, const EmArgs& a, EmStats* stats) {
   }
   NRSLAM_CUDA_RETURN_IF_ERROR(cudaStreamSynchronize(s));
   *stats = host_stats;
+  return Status::Ok();
+}
+
+Status ScoreR1pTrials(const Context& ctx, const R1pArgs& a) {
+  if (a.num_trials == 0) return Status::Ok();
+  NRSLAM_CUDA_RETURN_IF_ERROR(cudaSetDevice(ctx.cuda_device()));
+  cudaStream_t s = StreamOf(ctx);
+  const std::size_t n = static_cast<std::size_t>(a.n), t = static_cast<std::size_t>(a.num_trials);
+  {
+    Scratch sc(s);
+    V3 *x1 = nullptr, *x2 = nullptr;
+    std::int32_t* anchors = nullptr;
+    double *R = nullptr, *mu = nullptr, *score = nullptr, *dist = nullptr;
+    int* count = nullptr;
+    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Upload(&x1, a.x1, n));
+    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Upload(&x2, a.x2, n));
+    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Upload(&anchors, a.anchors, t));
+    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Alloc(&R, t * 9));
+    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Alloc(&mu, t));
+    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Alloc(&count, t));
+    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Alloc(&score, t));
+    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Alloc(&dist, t * n));
+    const R1pDevice d{a.n, a.dims, a.irls_iterations, x1, x2, anchors, a.H, R, mu, count, score, dist};
+    R1pTrialsKernel<<<static_cast<unsigned>(t), kR1pThreads, 0, s>>>(d);
+    NRSLAM_CUDA_CHECK_LAUNCH();
+    NRSLAM_CUDA_RETURN_IF_ERROR(cudaMemcpyAsync(a.out_R, R, t * 9 * sizeof(double), cudaMemcpyDeviceToHost, s));
+    NRSLAM_CUDA_RETURN_IF_ERROR(cudaMemcpyAsync(a.out_mu, mu, t * sizeof(double), cudaMemcpyDeviceToHost, s));
+    NRSLAM_CUDA_RETURN_IF_ERROR(cudaMemcpyAsync(a.out_count, count, t * sizeof(int), cudaMemcpyDeviceToHost, s));
+    NRSLAM_CUDA_RETURN_IF_ERROR(cudaMemcpyAsync(a.out_score, score, t * sizeof(double), cudaMemcpyDeviceToHost, s));
+    NRSLAM_CUDA_RETURN_IF_ERROR(cudaMemcpyAsync(a.out_dist, dist, t * n * sizeof(double), cudaMemcpyDeviceToHost, s));
+  }
+  NRSLAM_CUDA_RETURN_IF_ERROR(cudaStreamSynchronize(s));
   return Status::Ok();
 }
 

@@ -149,33 +149,20 @@ Status CheckInputs(const std::vector<ke::V3>& a, const std::vector<ke::V3>& b, i
   return Status::Ok();
 }
 
-// Weighted Procrustes S1 ~ R S2: 2D closed form (rotation about z), 3D SVD with det(R) = +1.
+// Weighted Procrustes S1 ~ R S2 (shared with the CUDA backend): 2D closed form (rotation about z),
+// 3D Horn's quaternion method (proper rotation).
 void FitRotation(const std::vector<ke::V3>& s1, const std::vector<ke::V3>& s2, const std::vector<double>& w2,
                  int dims, double* R) {
-  if (dims == 2) {
-    double c = 0, s = 0;
-    for (std::size_t j = 0; j < s1.size(); ++j) {
-      c += w2[j] * (s2[j].x * s1[j].x + s2[j].y * s1[j].y);
-      s += w2[j] * (s2[j].x * s1[j].y - s2[j].y * s1[j].x);
-    }
-    const double th = std::atan2(s, c);
-    const double ct = std::cos(th), st = std::sin(th);
-    const double r[9] = {ct, -st, 0, st, ct, 0, 0, 0, 1};
-    std::copy(r, r + 9, R);
-    return;
-  }
-  Eigen::Matrix3d A = Eigen::Matrix3d::Zero();
+  double A[9] = {0, 0, 0, 0, 0, 0, 0, 0, 0};
   for (std::size_t j = 0; j < s1.size(); ++j) {
-    const Eigen::Vector3d a(s1[j].x, s1[j].y, s1[j].z), b(s2[j].x, s2[j].y, s2[j].z);
-    A.noalias() += w2[j] * a * b.transpose();
+    const double a[3] = {s1[j].x, s1[j].y, s1[j].z}, b[3] = {s2[j].x, s2[j].y, s2[j].z};
+    for (int r = 0; r < 3; ++r)
+      for (int c = 0; c < 3; ++c) A[r * 3 + c] += w2[j] * a[r] * b[c];
   }
-  Eigen::JacobiSVD<Eigen::Matrix3d> svd(A, Eigen::ComputeFullU | Eigen::ComputeFullV);
-  Eigen::Matrix3d U = svd.matrixU();
-  const Eigen::Matrix3d V = svd.matrixV();
-  if ((U * V.transpose()).determinant() < 0) U.col(2) *= -1;
-  const Eigen::Matrix3d Rm = U * V.transpose();
-  for (int r = 0; r < 3; ++r)
-    for (int c = 0; c < 3; ++c) R[r * 3 + c] = Rm(r, c);
+  if (dims == 2)
+    ke::FitRotation2D(A, R);
+  else
+    ke::FitRotationHorn(A, R);
 }
 
 ke::V3 Rot(const double* R, ke::V3 v) {
@@ -275,39 +262,76 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
   std::vector<ke::V3> s1(n), s2(n);
   std::vector<double> dist(n), w2(n);
   const double log_fail = std::log(1.0 - opt.r1p_confidence);
+  // On CUDA all T trials are scored at once on the device; the accept/stop logic below replays them
+  // in order, exactly as the CPU path that scores each trial on demand.
+  std::vector<double> g_R, g_mu, g_score, g_dist;
+  std::vector<int> g_count;
+#if NRSLAM_WITH_CUDA
+  if (ctx.is_cuda()) {
+    g_R.resize(static_cast<std::size_t>(trials) * 9);
+    g_mu.resize(trials);
+    g_score.resize(trials);
+    g_count.resize(trials);
+    g_dist.resize(static_cast<std::size_t>(trials) * n);
+    backends::emdq::R1pArgs ra;
+    ra.n = n;
+    ra.dims = d;
+    ra.num_trials = trials;
+    ra.irls_iterations = opt.irls_iterations;
+    ra.x1 = p1.data();
+    ra.x2 = p2.data();
+    ra.anchors = order.data();
+    ra.H = H;
+    ra.out_R = g_R.data();
+    ra.out_mu = g_mu.data();
+    ra.out_count = g_count.data();
+    ra.out_score = g_score.data();
+    ra.out_dist = g_dist.data();
+    NRSLAM_RETURN_IF_ERROR(backends::emdq::cuda::ScoreR1pTrials(ctx, ra));
+  }
+#endif
   for (int k = 0; k < trials; ++k) {
     const int b = order[k];
     if (mask[b]) continue;
     if (stop_t < k) break;
     ++scored;
-    for (int j = 0; j < n; ++j) {
-      s1[j] = ke::Sub(p1[j], p1[b]);
-      s2[j] = ke::Sub(p2[j], p2[b]);
-    }
     double R[9] = {1, 0, 0, 0, 1, 0, 0, 0, 1};
     double m = 1;
-    for (int it = 0; it < opt.irls_iterations; ++it) {
-      double num = 0, den = 0;
+    int count = 0;
+    double score = 0;
+    const double* dk = dist.data();
+    if (!g_mu.empty()) {
+      std::copy(g_R.begin() + 9 * k, g_R.begin() + 9 * k + 9, R);
+      m = g_mu[k];
+      count = g_count[k];
+      score = g_score[k];
+      dk = g_dist.data() + static_cast<std::size_t>(k) * n;
+    } else {
       for (int j = 0; j < n; ++j) {
-        const ke::V3 rs = Rot(R, s2[j]);
-        const ke::V3 e{s1[j].x - m * rs.x, s1[j].y - m * rs.y, s1[j].z - m * rs.z};
-        dist[j] = std::sqrt(ke::Norm2(e));
-        const double w = dist[j] > 0 ? std::clamp(H / dist[j], 1e-8, 1.0) : 1.0;
-        w2[j] = w * w;
-        num += w2[j] * ke::Norm2(s1[j]);
-        den += w2[j] * ke::Norm2(s2[j]);
+        s1[j] = ke::Sub(p1[j], p1[b]);
+        s2[j] = ke::Sub(p2[j], p2[b]);
       }
-      FitRotation(s1, s2, w2, d, R);
-      m = den > 0 ? std::sqrt(num / den) : 1.0;
+      for (int it = 0; it < opt.irls_iterations; ++it) {
+        double num = 0, den = 0;
+        for (int j = 0; j < n; ++j) {
+          const ke::V3 rs = Rot(R, s2[j]);
+          const ke::V3 e{s1[j].x - m * rs.x, s1[j].y - m * rs.y, s1[j].z - m * rs.z};
+          dist[j] = std::sqrt(ke::Norm2(e));
+          const double w = dist[j] > 0 ? std::clamp(H / dist[j], 1e-8, 1.0) : 1.0;
+          w2[j] = w * w;
+          num += w2[j] * ke::Norm2(s1[j]);
+          den += w2[j] * ke::Norm2(s2[j]);
+        }
+        FitRotation(s1, s2, w2, d, R);
+        m = den > 0 ? std::sqrt(num / den) : 1.0;
+      }
+      for (int j = 0; j < n; ++j) {
+        if (dist[j] < H) ++count;
+        score += std::exp(-dist[j] * dist[j] / (2 * H2));
+      }
     }
     if (opt.check_scale && (m < opt.min_scale || m > opt.max_scale)) continue;
     if (!std::isfinite(m) || m <= 0) continue;
-    int count = 0;
-    double score = 0;
-    for (int j = 0; j < n; ++j) {
-      if (dist[j] < H) ++count;
-      score += std::exp(-dist[j] * dist[j] / (2 * H2));
-    }
     if (count < opt.min_inliers) continue;
     double q[4];
     ke::QuatFromRotation(R, q);
@@ -315,10 +339,10 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
     const ke::V3 t{p1[b].x / m - rx.x, p1[b].y / m - rx.y, p1[b].z / m - rx.z};
     const ke::Dq trial = ke::DqFromRt(q, t);
     for (int j = 0; j < n; ++j) {
-      if (dist[j] < H && dist[j] < best_d[j]) {
+      if (dk[j] < H && dk[j] < best_d[j]) {
         dq_v[j] = trial;
         mu_v[j] = m;
-        best_d[j] = dist[j];
+        best_d[j] = dk[j];
         mask[j] = 1;
         consensus[j] = score;
       }

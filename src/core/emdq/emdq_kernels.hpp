@@ -221,3 +221,81 @@ NRSLAM_HD double Dist2(V3 a, V3 b, int dims) {
 }
 
 }  // namespace nrslam::kernels::emdq
+
+namespace nrslam::kernels::emdq {
+
+// Best rotation R (row-major) with S1 ~ R S2 from A = sum w^2 S1 S2^T (row-major), by Horn's
+// quaternion method: the eigenvector of the largest eigenvalue of a symmetric 4x4 matrix (cyclic
+// Jacobi). Always a proper rotation (det +1), the same optimum as the SVD with the det fix.
+NRSLAM_HD void FitRotationHorn(const double* A, double* R) {
+  // S = A^T: S_ab = sum a_a b_b with a = S2 (source), b = S1 (target).
+  const double Sxx = A[0], Sxy = A[3], Sxz = A[6];
+  const double Syx = A[1], Syy = A[4], Syz = A[7];
+  const double Szx = A[2], Szy = A[5], Szz = A[8];
+  double N[4][4] = {{Sxx + Syy + Szz, Syz - Szy, Szx - Sxz, Sxy - Syx},
+                    {Syz - Szy, Sxx - Syy - Szz, Sxy + Syx, Szx + Sxz},
+                    {Szx - Sxz, Sxy + Syx, -Sxx + Syy - Szz, Syz + Szy},
+                    {Sxy - Syx, Szx + Sxz, Syz + Szy, -Sxx - Syy + Szz}};
+  double V[4][4] = {{1, 0, 0, 0}, {0, 1, 0, 0}, {0, 0, 1, 0}, {0, 0, 0, 1}};
+  double scale = 0;
+  for (int i = 0; i < 4; ++i)
+    for (int j = 0; j < 4; ++j) scale += N[i][j] * N[i][j];
+  for (int sweep = 0; sweep < 30; ++sweep) {
+    double off = 0;
+    for (int i = 0; i < 4; ++i)
+      for (int j = i + 1; j < 4; ++j) off += N[i][j] * N[i][j];
+    if (!(off > 1e-30 * scale)) break;
+    for (int p = 0; p < 3; ++p)
+      for (int q = p + 1; q < 4; ++q) {
+        if (N[p][q] == 0) continue;
+        const double theta = (N[q][q] - N[p][p]) / (2 * N[p][q]);
+        const double t = (theta >= 0 ? 1.0 : -1.0) / (fabs(theta) + sqrt(theta * theta + 1));
+        const double c = 1 / sqrt(t * t + 1), s = t * c;
+        for (int k = 0; k < 4; ++k) {  // columns p, q
+          const double nkp = N[k][p], nkq = N[k][q];
+          N[k][p] = c * nkp - s * nkq;
+          N[k][q] = s * nkp + c * nkq;
+        }
+        for (int k = 0; k < 4; ++k) {  // rows p, q
+          const double npk = N[p][k], nqk = N[q][k];
+          N[p][k] = c * npk - s * nqk;
+          N[q][k] = s * npk + c * nqk;
+        }
+        for (int k = 0; k < 4; ++k) {
+          const double vkp = V[k][p], vkq = V[k][q];
+          V[k][p] = c * vkp - s * vkq;
+          V[k][q] = s * vkp + c * vkq;
+        }
+      }
+  }
+  int best = 0;
+  for (int i = 1; i < 4; ++i)
+    if (N[i][i] > N[best][best]) best = i;
+  double q[4] = {V[0][best], V[1][best], V[2][best], V[3][best]};
+  const double nq = sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
+  if (!(nq > 0)) {
+    q[0] = 1;
+    q[1] = q[2] = q[3] = 0;
+  }
+  RotationOf(q, R);
+}
+
+// Closed-form 2D rotation about z: theta = atan2(sum w^2 (s2 x s1), sum w^2 (s2 . s1)), from the
+// same A (only its 2x2 block is used).
+NRSLAM_HD void FitRotation2D(const double* A, double* R) {
+  const double c = A[0] + A[4];  // sum s1x s2x + s1y s2y
+  const double s = A[3] - A[1];  // sum s1y s2x - s1x s2y
+  const double th = atan2(s, c);
+  const double ct = cos(th), st = sin(th);
+  R[0] = ct;
+  R[1] = -st;
+  R[2] = 0;
+  R[3] = st;
+  R[4] = ct;
+  R[5] = 0;
+  R[6] = 0;
+  R[7] = 0;
+  R[8] = 1;
+}
+
+}  // namespace nrslam::kernels::emdq

@@ -25,6 +25,9 @@ class KdTree {
     nodes_.clear();
     nodes_.reserve(2 * n / kLeaf + 2);
     if (n > 0) BuildRec(0, static_cast<std::int32_t>(n));
+    // Coordinates in tree order, so that leaf scans read contiguous memory.
+    sorted_.resize(n);
+    for (std::size_t k = 0; k < n; ++k) sorted_[k] = pts[idx_[k]];
   }
 
   std::size_t size() const { return idx_.size(); }
@@ -47,7 +50,7 @@ class KdTree {
   }
 
  private:
-  static constexpr int kLeaf = 8;
+  static constexpr int kLeaf = 16;
   struct Node {
     std::int32_t begin, end;  // range in idx_
     std::int32_t left = -1, right = -1;
@@ -111,7 +114,12 @@ class KdTree {
   void Search(std::int32_t n, const kernels::emdq::V3& q, int k, Heap& heap_) const {
     const Node& nd = nodes_[n];
     if (nd.axis < 0) {
-      for (std::int32_t t = nd.begin; t < nd.end; ++t) Insert(idx_[t], Dist2(idx_[t], q), k, heap_);
+      for (std::int32_t t = nd.begin; t < nd.end; ++t) {
+        const auto& p = sorted_[t];
+        const double dx = p.x - q.x, dy = p.y - q.y, dz = dims_ == 3 ? p.z - q.z : 0.0;
+        const double d = dx * dx + dy * dy + dz * dz;
+        if (static_cast<int>(heap_.size()) < k || d <= heap_.front().first) Insert(idx_[t], d, k, heap_);
+      }
       return;
     }
     const double qc = nd.axis == 0 ? q.x : (nd.axis == 1 ? q.y : q.z);
@@ -127,6 +135,7 @@ class KdTree {
   int dims_ = 3;
   std::vector<std::int32_t> idx_;
   std::vector<Node> nodes_;
+  std::vector<kernels::emdq::V3> sorted_;
 };
 
 }  // namespace nrslam::emdq_detail
