@@ -381,7 +381,7 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
       for (int i = rg.begin(); i < rg.end(); ++i) {
         for (int space = 0; space < 2; ++space) {
           const auto& tree = space == 0 ? tree1 : tree_all;
-          const int c = tree.Knn(space == 0 ? p1[i] : p2[i], m_nb, ids.data(), dd.data(), heap);
+          const int c = tree.Knn(space == 0 ? p1[i] : p2[i], m_nb, ids.data(), dd.data(), heap, /*sorted=*/false);
           for (int t = 0; t < c; ++t) {
             const std::size_t slot = static_cast<std::size_t>(i) * m2 + space * m_nb + t;
             const int j = ids[t];

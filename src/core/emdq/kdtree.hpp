@@ -3,6 +3,7 @@
 #pragma once
 
 #include <algorithm>
+#include <cmath>
 #include <cstdint>
 #include <limits>
 #include <numeric>
@@ -28,25 +29,60 @@ class KdTree {
     // Coordinates in tree order, so that leaf scans read contiguous memory.
     sorted_.resize(n);
     for (std::size_t k = 0; k < n; ++k) sorted_[k] = pts[idx_[k]];
+    // Squared radius per expected neighbour from the bounding box (area in 2D, volume in 3D).
+    double lo[3] = {1e300, 1e300, 1e300}, hi[3] = {-1e300, -1e300, -1e300};
+    for (std::size_t k = 0; k < n; ++k) {
+      const double c[3] = {pts[k].x, pts[k].y, pts[k].z};
+      for (int a = 0; a < 3; ++a) {
+        lo[a] = std::min(lo[a], c[a]);
+        hi[a] = std::max(hi[a], c[a]);
+      }
+    }
+    double ext[3];
+    double maxext = 0;
+    for (int a = 0; a < 3; ++a) maxext = std::max(maxext, n ? hi[a] - lo[a] : 0.0);
+    for (int a = 0; a < 3; ++a) ext[a] = std::max(n ? hi[a] - lo[a] : 0.0, 1e-3 * maxext);
+    if (maxext <= 0) {
+      r2_guess_ = 1.0;
+    } else if (dims == 2) {
+      r2_guess_ = ext[0] * ext[1] / (3.14159265358979 * static_cast<double>(n));
+    } else {
+      const double v = ext[0] * ext[1] * ext[2] / (4.18879020478639 * static_cast<double>(n));
+      r2_guess_ = std::cbrt(v) * std::cbrt(v);  // r^2 of one neighbour (times k: generous in 3D)
+    }
   }
 
   std::size_t size() const { return idx_.size(); }
 
   // The k nearest points to q, nearest first (ties broken by index): ids and squared distances.
   // Returns the count (min(k, n)). Scratch vectors are reused by the caller.
-  // `scratch` is per caller (queries may run concurrently).
+  // `scratch` is per caller (queries may run concurrently). With sorted = false the order of the
+  // result is unspecified (but deterministic).
   using Heap = std::vector<std::pair<double, std::int32_t>>;
-  int Knn(const kernels::emdq::V3& q, int k, std::int32_t* ids, double* d2, Heap& heap_) const {
-    if (idx_.empty() || k <= 0) return 0;
-    heap_.clear();
-    Search(0, q, k, heap_);
-    std::sort_heap(heap_.begin(), heap_.end());
-    const int count = static_cast<int>(heap_.size());
-    for (int t = 0; t < count; ++t) {
-      d2[t] = heap_[t].first;
-      ids[t] = heap_[t].second;
+  int Knn(const kernels::emdq::V3& q, int k, std::int32_t* ids, double* d2, Heap& cand, bool sorted = true) const {
+    const int n = static_cast<int>(idx_.size());
+    if (n == 0 || k <= 0) return 0;
+    k = std::min(k, n);
+    // Range search with a radius from the mean density, grown until it holds k points; then the k
+    // smallest (d2, id) pairs, which is exactly the k-nearest set with ties broken by index.
+    double r2 = 0.3 * r2_guess_ * k;  // a little under the even-spread radius; grown below
+    for (int attempt = 0;; ++attempt) {
+      cand.clear();
+      Range(0, q, r2, cand);
+      if (static_cast<int>(cand.size()) >= k || attempt > 60) break;
+      r2 *= 1.8;
     }
-    return count;
+    if (static_cast<int>(cand.size()) < k) {  // unreachable in practice: fall back to all points
+      cand.clear();
+      for (int t = 0; t < n; ++t) cand.emplace_back(Dist2Sorted(t, q), idx_[t]);
+    }
+    if (static_cast<int>(cand.size()) > k) std::nth_element(cand.begin(), cand.begin() + (k - 1), cand.end());
+    if (sorted) std::sort(cand.begin(), cand.begin() + k);
+    for (int t = 0; t < k; ++t) {
+      d2[t] = cand[t].first;
+      ids[t] = cand[t].second;
+    }
+    return k;
   }
 
  private:
@@ -98,37 +134,26 @@ class KdTree {
     return id;
   }
 
-  // Max-heap of (d2, id) of the best k so far (lexicographic order breaks ties by index).
-  static void Insert(std::int32_t i, double d, int k, Heap& heap_) {
-    const std::pair<double, std::int32_t> e(d, i);
-    if (static_cast<int>(heap_.size()) < k) {
-      heap_.push_back(e);
-      std::push_heap(heap_.begin(), heap_.end());
-    } else if (e < heap_.front()) {
-      std::pop_heap(heap_.begin(), heap_.end());
-      heap_.back() = e;
-      std::push_heap(heap_.begin(), heap_.end());
-    }
+  double Dist2Sorted(std::int32_t t, const kernels::emdq::V3& q) const {
+    const auto& p = sorted_[t];
+    const double dx = p.x - q.x, dy = p.y - q.y, dz = dims_ == 3 ? p.z - q.z : 0.0;
+    return dx * dx + dy * dy + dz * dz;
   }
 
-  void Search(std::int32_t n, const kernels::emdq::V3& q, int k, Heap& heap_) const {
+  void Range(std::int32_t n, const kernels::emdq::V3& q, double r2, Heap& out) const {
     const Node& nd = nodes_[n];
     if (nd.axis < 0) {
       for (std::int32_t t = nd.begin; t < nd.end; ++t) {
-        const auto& p = sorted_[t];
-        const double dx = p.x - q.x, dy = p.y - q.y, dz = dims_ == 3 ? p.z - q.z : 0.0;
-        const double d = dx * dx + dy * dy + dz * dz;
-        if (static_cast<int>(heap_.size()) < k || d <= heap_.front().first) Insert(idx_[t], d, k, heap_);
+        const double d = Dist2Sorted(t, q);
+        if (d <= r2) out.emplace_back(d, idx_[t]);
       }
       return;
     }
     const double qc = nd.axis == 0 ? q.x : (nd.axis == 1 ? q.y : q.z);
     const double diff = qc - nd.split;
-    const std::int32_t first = diff < 0 ? nd.left : nd.right;
-    const std::int32_t second = diff < 0 ? nd.right : nd.left;
-    Search(first, q, k, heap_);
-    // <= so that equal-distance points across the plane are still visited (deterministic ties).
-    if (static_cast<int>(heap_.size()) < k || diff * diff <= heap_.front().first) Search(second, q, k, heap_);
+    // Points equal to the split may lie on either side: visit a side unless it is strictly out of reach.
+    if (diff <= 0 || diff * diff <= r2) Range(nd.left, q, r2, out);
+    if (diff >= 0 || diff * diff <= r2) Range(nd.right, q, r2, out);
   }
 
   const kernels::emdq::V3* pts_ = nullptr;
@@ -136,6 +161,7 @@ class KdTree {
   std::vector<std::int32_t> idx_;
   std::vector<Node> nodes_;
   std::vector<kernels::emdq::V3> sorted_;
+  double r2_guess_ = 1.0;
 };
 
 }  // namespace nrslam::emdq_detail
