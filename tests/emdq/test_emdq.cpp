@@ -263,6 +263,7 @@ TEST_CASE("emdq is deterministic for a seed and anchors every match", "[emdq]") 
   auto r2 = Run(e2, m, 2);
   REQUIRE(r1.ok());
   REQUIRE(r2.ok());
+  REQUIRE(r1->backend == BackendKind::kCpu);
   REQUIRE(r1->inlier == r2->inlier);
   REQUIRE(r1->p == r2->p);
   REQUIRE(r1->error2 == r2->error2);
