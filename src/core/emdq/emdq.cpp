@@ -377,11 +377,11 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
     tbb::parallel_for(tbb::blocked_range<int>(0, n, 64), [&](const tbb::blocked_range<int>& rg) {
       std::vector<std::int32_t> ids(m_nb);
       std::vector<double> dd(m_nb);
-      emdq_detail::KdTree::Heap heap;
+      std::vector<std::uint64_t> keys;
       for (int i = rg.begin(); i < rg.end(); ++i) {
         for (int space = 0; space < 2; ++space) {
           const auto& tree = space == 0 ? tree1 : tree_all;
-          const int c = tree.Knn(space == 0 ? p1[i] : p2[i], m_nb, ids.data(), dd.data(), heap, /*sorted=*/false);
+          const int c = tree.KnnUnordered(space == 0 ? p1[i] : p2[i], m_nb, ids.data(), dd.data(), keys);
           for (int t = 0; t < c; ++t) {
             const std::size_t slot = static_cast<std::size_t>(i) * m2 + space * m_nb + t;
             const int j = ids[t];

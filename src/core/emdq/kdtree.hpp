@@ -5,6 +5,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <cstring>
 #include <limits>
 #include <numeric>
 #include <utility>
@@ -85,6 +86,34 @@ class KdTree {
     return k;
   }
 
+  // The same k-nearest set for graph building, faster: candidates keyed by (float(d2) bits, id) in
+  // one 64-bit integer (ties within float rounding broken by index), unordered result, exact double
+  // d2 recomputed for the kept ones.
+  int KnnUnordered(const kernels::emdq::V3& q, int k, std::int32_t* ids, double* d2, std::vector<std::uint64_t>& cand) const {
+    const int n = static_cast<int>(idx_.size());
+    if (n == 0 || k <= 0) return 0;
+    k = std::min(k, n);
+    double r2 = 0.3 * r2_guess_ * k;
+    for (int attempt = 0;; ++attempt) {
+      cand.clear();
+      RangeKeys(0, q, r2, cand);
+      if (static_cast<int>(cand.size()) >= k || attempt > 60) break;
+      r2 *= 1.8;
+    }
+    if (static_cast<int>(cand.size()) < k) {
+      cand.clear();
+      for (int t = 0; t < n; ++t) cand.push_back(Key(Dist2Sorted(t, q), idx_[t]));
+    }
+    if (static_cast<int>(cand.size()) > k) std::nth_element(cand.begin(), cand.begin() + (k - 1), cand.end());
+    for (int t = 0; t < k; ++t) {
+      ids[t] = static_cast<std::int32_t>(cand[t] & 0xffffffffu);
+      const auto& p = pts_[ids[t]];
+      const double dx = p.x - q.x, dy = p.y - q.y, dz = dims_ == 3 ? p.z - q.z : 0.0;
+      d2[t] = dx * dx + dy * dy + dz * dz;
+    }
+    return k;
+  }
+
  private:
   static constexpr int kLeaf = 16;
   struct Node {
@@ -138,6 +167,28 @@ class KdTree {
     const auto& p = sorted_[t];
     const double dx = p.x - q.x, dy = p.y - q.y, dz = dims_ == 3 ? p.z - q.z : 0.0;
     return dx * dx + dy * dy + dz * dz;
+  }
+
+  static std::uint64_t Key(double d2, std::int32_t id) {
+    const float f = static_cast<float>(d2);
+    std::uint32_t bits;
+    std::memcpy(&bits, &f, sizeof(bits));
+    return (static_cast<std::uint64_t>(bits) << 32) | static_cast<std::uint32_t>(id);
+  }
+
+  void RangeKeys(std::int32_t n, const kernels::emdq::V3& q, double r2, std::vector<std::uint64_t>& out) const {
+    const Node& nd = nodes_[n];
+    if (nd.axis < 0) {
+      for (std::int32_t t = nd.begin; t < nd.end; ++t) {
+        const double d = Dist2Sorted(t, q);
+        if (d <= r2) out.push_back(Key(d, idx_[t]));
+      }
+      return;
+    }
+    const double qc = nd.axis == 0 ? q.x : (nd.axis == 1 ? q.y : q.z);
+    const double diff = qc - nd.split;
+    if (diff <= 0 || diff * diff <= r2) RangeKeys(nd.left, q, r2, out);
+    if (diff >= 0 || diff * diff <= r2) RangeKeys(nd.right, q, r2, out);
   }
 
   void Range(std::int32_t n, const kernels::emdq::V3& q, double r2, Heap& out) const {
