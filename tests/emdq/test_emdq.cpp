@@ -368,3 +368,35 @@ TEST_CASE("emdq 100 % outliers is a failure, not a success", "[emdq]") {
     }
   }
 }
+
+TEST_CASE("emdq random, duplicated and degenerate inputs never crash or return NaN", "[emdq]") {
+  auto e = Emdq::Create(test::CpuContext()).value();
+  std::mt19937_64 rng(77);
+  std::uniform_real_distribution<double> u(0, 100);
+  int successes = 0;
+  for (int c = 0; c < 60; ++c) {
+    const int n = 15 + c;
+    std::vector<Eigen::Vector2d> a(n), b(n);
+    for (int i = 0; i < n; ++i) {
+      a[i] = {u(rng), u(rng)};
+      // Mostly a shifted copy, with duplicates and a few collinear points.
+      b[i] = (i % 3 == 0) ? a[i] + Eigen::Vector2d(5, -3) : (i % 3 == 1 ? Eigen::Vector2d(u(rng), 50) : a[0]);
+    }
+    auto r = e.Compute2D(a, b);
+    if (!r.ok()) {
+      CHECK((r.status().code() == StatusCode::kNotConverged || r.status().code() == StatusCode::kInvalidArgument));
+      continue;
+    }
+    ++successes;
+    for (int i = 0; i < n; ++i) {
+      REQUIRE(std::isfinite(r->p[i]));
+      REQUIRE(std::isfinite(r->error2[i]));
+      REQUIRE(std::isfinite(r->mu[i]));
+    }
+    REQUIRE(r->num_inliers >= e.options().min_inliers);
+    auto f = e.EvaluateField2D(std::vector<Eigen::Vector2d>{{50, 50}, {-1e4, 1e4}});
+    REQUIRE(f.ok());
+    for (const auto& s : *f) REQUIRE(std::isfinite(s.x_mapped.x()));
+  }
+  WARN("random small inputs: " << successes << " of 60 runs succeeded, the others failed with a typed status");
+}
