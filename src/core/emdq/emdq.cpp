@@ -258,7 +258,7 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
   const int trials = std::min(opt.max_r1p_trials, n);
   double stop_t = std::numeric_limits<double>::infinity();
   double ratio = 0;
-  int scored = 0;
+  int scored = 0, rejected_scale = 0, rejected_count = 0;
   std::vector<ke::V3> s1(n), s2(n);
   std::vector<double> dist(n), w2(n);
   const double log_fail = std::log(1.0 - opt.r1p_confidence);
@@ -330,9 +330,18 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
         score += std::exp(-dist[j] * dist[j] / (2 * H2));
       }
     }
-    if (opt.check_scale && (m < opt.min_scale || m > opt.max_scale)) continue;
-    if (!std::isfinite(m) || m <= 0) continue;
-    if (count < opt.min_inliers) continue;
+    if (opt.check_scale && (m < opt.min_scale || m > opt.max_scale)) {
+      ++rejected_scale;
+      continue;
+    }
+    if (!std::isfinite(m) || m <= 0) {
+      ++rejected_scale;
+      continue;
+    }
+    if (count < opt.min_inliers) {
+      ++rejected_count;
+      continue;
+    }
     double q[4];
     ke::QuatFromRotation(R, q);
     const ke::V3 rx = Rot(R, p2[b]);
@@ -361,7 +370,10 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
   if (ratio < opt.min_r1p_ratio || res.num_r1p_inliers == 0) {
     std::ostringstream os;
     os << "Emdq: R1P-RANSAC inlier ratio " << ratio << " is below EmdqOptions.min_r1p_ratio = " << opt.min_r1p_ratio
-       << " after " << scored << " trial(s) on " << n << " matches (no consistent motion: all outliers?)";
+       << " after " << scored << " trial(s) on " << n << " matches (" << rejected_scale
+       << " rejected by the scale check [" << opt.min_scale << ", " << opt.max_scale << "], " << rejected_count
+       << " with fewer than " << opt.min_inliers << " inliers within H = " << H
+       << "): no consistent motion (all outliers?)";
     return Status(StatusCode::kNotConverged, os.str());
   }
 
