@@ -65,11 +65,11 @@ NRSLAM_HD int KnnQuery(const NodeGridView& g, const Float3& p, int k, float max_
   const int max_ring = static_cast<int>(ceilf(reach * g.inv_cell));
   for (int ring = 0; ring <= max_ring; ++ring) {
     for (int dz = -ring; dz <= ring; ++dz)
-      for (int dy = -ring; dy <= ring; ++dy)
-        for (int dx = -ring; dx <= ring; ++dx) {
-          const int adx = dx < 0 ? -dx : dx, ady = dy < 0 ? -dy : dy, adz = dz < 0 ? -dz : dz;
-          const int cheb = adx > ady ? (adx > adz ? adx : adz) : (ady > adz ? ady : adz);
-          if (cheb != ring) continue;  // only the shell of this ring
+      for (int dy = -ring; dy <= ring; ++dy) {
+        // On the shell of this ring: all of the row when |dz| or |dy| is the ring, else its two ends.
+        const bool full = dz == -ring || dz == ring || dy == -ring || dy == ring;
+        const int step = full || ring == 0 ? 1 : 2 * ring;
+        for (int dx = -ring; dx <= ring; dx += step) {
           const std::uint32_t b = HashCell(cx + dx, cy + dy, cz + dz, g.table_mask);
           for (std::int32_t s = g.bucket_start[b]; s < g.bucket_start[b + 1]; ++s) {
             const std::int32_t id = g.bucket_items[s];
@@ -80,6 +80,7 @@ NRSLAM_HD int KnnQuery(const NodeGridView& g, const Float3& p, int k, float max_
             InsertSorted(d2, id, k, d2s, ids, &count);
           }
         }
+      }
     // Every node not yet visited lies at least ring * cell away from p.
     const float bound = static_cast<float>(ring) * g.cell;
     if (count == k && d2s[k - 1] <= bound * bound) break;
@@ -88,27 +89,56 @@ NRSLAM_HD int KnnQuery(const NodeGridView& g, const Float3& p, int k, float max_
   return count;
 }
 
-// Gaussian weights from squared distances, normalised, small ones dropped and renormalised.
+// Skinning weights of the `count` nearest nodes (ascending squared distances d2s; when
+// count == k + 1 the last entry is only the (k+1)-th neighbour, used as a floor).
+//  plain (continuous = false): w_j ∝ g_j = exp(-d_j^2 / 2 sigma^2), normalised, weights below
+//    min_weight dropped (the nearest is always kept), renormalised — the seed's eq. 2.
+//  continuous: w_j ∝ max(0, g_j - g_floor) with g_floor = max(g_{k+1}, g(support radius)), then
+//    soft-thresholded by min_weight, so weights reach 0 exactly where a node leaves the k nearest
+//    or the support radius: the warp is continuous in the point position (no cracks).
 // Writes k slots: used ones (ids, w) first, unused ones (-1, 0).
 NRSLAM_HD void SkinningWeights(int count, int k, const float* d2s, const std::int32_t* ids,
-                               float inv_two_sigma2, float min_weight, std::int32_t* out_ids,
-                               float* out_w) {
-  float w[kMaxK];
-  float sum = 0.f;
-  for (int j = 0; j < count; ++j) {
+                               float inv_two_sigma2, float min_weight, bool continuous, float support_d2,
+                               std::int32_t* out_ids, float* out_w) {
+  float w[kMaxK + 1];
+  const int n = count < k ? count : k;
+  float floor_g = 0.f;
+  if (continuous && count > 0) {
     // Relative to the nearest node, so that far points do not underflow to all-zero weights.
-    w[j] = expf(-(d2s[j] - d2s[0]) * inv_two_sigma2);
+    const float g_support = expf(-(support_d2 - d2s[0]) * inv_two_sigma2);
+    const float g_next = count > k ? expf(-(d2s[k] - d2s[0]) * inv_two_sigma2) : 0.f;
+    floor_g = g_next > g_support ? g_next : g_support;
+  }
+  float sum = 0.f;
+  for (int j = 0; j < n; ++j) {
+    float g = expf(-(d2s[j] - d2s[0]) * inv_two_sigma2) - floor_g;
+    w[j] = g > 0.f ? g : 0.f;
     sum += w[j];
+  }
+  if (n > 0 && !(sum > 0.f)) {  // degenerate tie with the floor: bind to the nearest node
+    for (int j = 0; j < n; ++j) w[j] = j == 0 ? 1.f : 0.f;
+    sum = 1.f;
   }
   float sum2 = 0.f;
   int used = 0;
-  for (int j = 0; j < count; ++j) {
-    const float wn = w[j] / sum;
-    if (wn < min_weight && j > 0) continue;  // the nearest node is always kept
+  for (int j = 0; j < n; ++j) {
+    float wn = w[j] / sum;
+    if (continuous) {
+      wn -= min_weight;
+      if (wn <= 0.f) continue;
+    } else if (wn < min_weight && j > 0) {
+      continue;
+    }
     w[used] = wn;
     out_ids[used] = ids[j];
     sum2 += wn;
     ++used;
+  }
+  if (used == 0 && n > 0) {  // soft threshold removed everything: keep the nearest
+    w[0] = 1.f;
+    out_ids[0] = ids[0];
+    sum2 = 1.f;
+    used = 1;
   }
   for (int j = 0; j < used; ++j) out_w[j] = w[j] / sum2;
   for (int j = used; j < k; ++j) {
