@@ -388,9 +388,10 @@ Expected<io::Frame> TissueScene::Render(int index, RenderStats* stats) {
           for (int x = 0; x < w; ++x) {
             const int k = y * w + x;
             if (!hv.valid(k)) continue;
+            // h0 = G - d at the hit (G from the converged ray, residual ~1e-14 m): cheaper than h0.
             double gx, gy;
-            const Eigen::Vector3d c =
-                m.T_world_scene * Eigen::Vector3d(hv.sx[k], hv.sy[k], m.Canonical(hv.sx[k], hv.sy[k], &gx, &gy));
+            const double h0 = hv.point[k].z() - m.Displacement(hv.sx[k], hv.sy[k], t, &gx, &gy);
+            const Eigen::Vector3d c = m.T_world_scene * Eigen::Vector3d(hv.sx[k], hv.sy[k], h0);
             can.at<cv::Vec3f>(y, x) = cv::Vec3f(static_cast<float>(c.x()), static_cast<float>(c.y()), static_cast<float>(c.z()));
             if (view == 0) f.gt_depth.at<float>(y, x) = static_cast<float>(hv.depth[k]);
           }
