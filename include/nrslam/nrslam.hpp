@@ -20,3 +20,7 @@
 #include "nrslam/io/sequence.hpp"
 #include "nrslam/io/trajectory.hpp"
 #include "nrslam/io/visualize.hpp"
+#include "nrslam/sim/casting_scene.hpp"
+#include "nrslam/sim/common.hpp"
+#include "nrslam/sim/generate.hpp"
+#include "nrslam/sim/tissue_scene.hpp"
