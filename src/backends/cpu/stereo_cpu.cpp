@@ -1,0 +1,210 @@
+// CPU (TBB) backend of the stereo matcher: census, cost volume, SGM path aggregation with
+// 8-lane 16-bit vectors (GCC vector extensions: SSE2 on x86-64, NEON on arm64, no -march
+// needed), winner-take-all and the left-right check. The per-pixel decisions are the shared
+// element functions of kernels/stereo_kernels.hpp, so the CUDA backend computes the same result.
+#include <tbb/parallel_for.h>
+
+#include <algorithm>
+#include <cmath>
+#include <cstring>
+#include <limits>
+#include <vector>
+
+#include "backends/stereo_ops.hpp"
+#include "context_impl.hpp"
+
+namespace nrslam::backends::cpu {
+namespace {
+
+using kernels::StereoParams;
+
+typedef std::int16_t V8 __attribute__((vector_size(16)));
+typedef std::uint8_t V8u8 __attribute__((vector_size(8)));
+
+inline V8 Load(const std::int16_t* p) {
+  V8 v;
+  std::memcpy(&v, p, sizeof(v));
+  return v;
+}
+inline void Store(std::int16_t* p, V8 v) { std::memcpy(p, &v, sizeof(v)); }
+inline V8 LoadCost(const std::uint8_t* p) {
+  V8u8 v;
+  std::memcpy(&v, p, sizeof(v));
+  return __builtin_convertvector(v, V8);
+}
+inline V8 Min(V8 a, V8 b) { return a < b ? a : b; }
+inline V8 Splat(int v) { return V8{} + static_cast<std::int16_t>(v); }
+inline int HMin(V8 v) {
+  int m = v[0];
+  for (int i = 1; i < 8; ++i) m = std::min<int>(m, v[i]);
+  return m;
+}
+
+// One row of matching costs. Cloned for CPUs with POPCNT (picked at load time) and without.
+__attribute__((target_clones("popcnt", "default"))) void CostRow(const std::uint64_t* cl, const std::uint64_t* cr,
+                                                                   const StereoParams& p, std::uint8_t* out) {
+  const int w = p.width;
+  for (int x = 0; x < w; ++x) {
+    std::uint8_t* c = out + static_cast<std::size_t>(x) * p.dstride;
+    const std::uint64_t l = cl[x];
+    for (int k = 0; k < p.num_disp; ++k) {
+      const int xr = x - p.min_disp - k;
+      c[k] = static_cast<std::uint8_t>(xr < 0 || xr >= w ? kernels::kMaxCensusCost : __builtin_popcountll(l ^ cr[xr]));
+    }
+    for (int k = p.num_disp; k < p.dstride; ++k) c[k] = kernels::kMaxCensusCost;
+  }
+}
+
+// Aggregates one path line starting at (x0, y0) in direction (dx, dy); adds (or, when `first`,
+// writes) the path costs into the aggregated volume.
+void AggregateLine(const StereoParams& p, const std::uint8_t* left_padded, const std::uint8_t* cost,
+                   std::uint16_t* agg, int x0, int y0, int dx, int dy, bool first, std::int16_t* prev_buf,
+                   std::int16_t* cur_buf, const V8* pad_big, const V8* pad_zero) {
+  const int nchunks = p.dstride / 8;
+  const std::size_t dstride = static_cast<std::size_t>(p.dstride);
+  std::int16_t* prev = prev_buf;
+  std::int16_t* cur = cur_buf;
+  // Sentinels at [0] and [dstride + 1]; values at [1 + k].
+  prev[0] = prev[p.dstride + 1] = cur[0] = cur[p.dstride + 1] = kernels::kPathBig;
+  const V8 p1v = Splat(p.p1);
+  int x = x0, y = y0;
+  int prev_min = 0;
+  int prev_intensity = 0;
+  bool start = true;
+  while (x >= 0 && x < p.width && y >= 0 && y < p.height) {
+    const std::size_t pix = static_cast<std::size_t>(y) * p.width + x;
+    const std::uint8_t* c = cost + pix * dstride;
+    std::int16_t* s = reinterpret_cast<std::int16_t*>(agg + pix * dstride);
+    const int intensity = left_padded[static_cast<std::size_t>(y + kernels::kPadY) * p.pitch + x + kernels::kPadX];
+    V8 vmin = Splat(kernels::kPathBig);
+    if (start) {
+      for (int ch = 0; ch < nchunks; ++ch) {
+        V8 lr = LoadCost(c + ch * 8);
+        V8 lr_store = (lr & pad_zero[ch]);
+        lr = (lr & pad_zero[ch]) | pad_big[ch];
+        Store(cur + 1 + ch * 8, lr);
+        vmin = Min(vmin, lr);
+        if (first)
+          Store(s + ch * 8, lr_store);
+        else
+          Store(s + ch * 8, Load(s + ch * 8) + lr_store);
+      }
+      start = false;
+    } else {
+      const int p2 = kernels::EdgeP2(p.p1, p.p2, p.p2_gamma, intensity, prev_intensity);
+      const V8 jump = Splat(prev_min + p2);
+      const V8 pm = Splat(prev_min);
+      for (int ch = 0; ch < nchunks; ++ch) {
+        const V8 a = Load(prev + 1 + ch * 8);
+        const V8 b = Load(prev + ch * 8);
+        const V8 d = Load(prev + 2 + ch * 8);
+        V8 t = Min(Min(a, Min(b, d) + p1v), jump);
+        V8 lr = LoadCost(c + ch * 8) + t - pm;
+        V8 lr_store = (lr & pad_zero[ch]);
+        lr = lr_store | pad_big[ch];
+        Store(cur + 1 + ch * 8, lr);
+        vmin = Min(vmin, lr);
+        if (first)
+          Store(s + ch * 8, lr_store);
+        else
+          Store(s + ch * 8, Load(s + ch * 8) + lr_store);
+      }
+    }
+    prev_min = HMin(vmin);
+    prev_intensity = intensity;
+    std::swap(prev, cur);
+    x += dx;
+    y += dy;
+  }
+}
+
+}  // namespace
+
+Status ComputeStereo(const Context& ctx, const StereoParams& p, int num_paths, const StereoFrame& f,
+                     StereoWorkspace* ws) {
+  const std::size_t npix = static_cast<std::size_t>(p.width) * p.height;
+  const std::size_t nvol = npix * p.dstride;
+  NRSLAM_RETURN_IF_ERROR(ws->census_left.Resize(npix));
+  NRSLAM_RETURN_IF_ERROR(ws->census_right.Resize(npix));
+  NRSLAM_RETURN_IF_ERROR(ws->flags.Resize(npix));
+  NRSLAM_RETURN_IF_ERROR(ws->cost.Resize(nvol));
+  NRSLAM_RETURN_IF_ERROR(ws->aggregated.Resize(nvol));
+  NRSLAM_RETURN_IF_ERROR(ws->right_disp.Resize(npix));
+  std::uint64_t* cl = ws->census_left.data();
+  std::uint64_t* cr = ws->census_right.data();
+  std::uint8_t* flags = ws->flags.data();
+  std::uint8_t* cost = ws->cost.data();
+  std::uint16_t* agg = ws->aggregated.data();
+  std::int16_t* rdisp = ws->right_disp.data();
+
+  // Lane masks of the last chunk: lanes k >= num_disp are padding.
+  const int nchunks = p.dstride / 8;
+  std::vector<V8> pad_big(nchunks), pad_zero(nchunks);
+  for (int ch = 0; ch < nchunks; ++ch)
+    for (int i = 0; i < 8; ++i) {
+      const bool pad = ch * 8 + i >= p.num_disp;
+      pad_big[ch][i] = pad ? kernels::kPathBig : 0;
+      pad_zero[ch][i] = pad ? 0 : static_cast<std::int16_t>(-1);
+    }
+
+  ctx.impl().Run([&] {
+    // 1. Census of both images, flags of the left one.
+    tbb::parallel_for(tbb::blocked_range<int>(0, p.height, 8), [&](const auto& r) {
+      for (int y = r.begin(); y < r.end(); ++y) {
+        const std::size_t off = static_cast<std::size_t>(y + kernels::kPadY) * p.pitch + kernels::kPadX;
+        for (int x = 0; x < p.width; ++x) {
+          const std::size_t i = static_cast<std::size_t>(y) * p.width + x;
+          cl[i] = kernels::CensusAt(f.left_padded + off + x, p.pitch);
+          cr[i] = kernels::CensusAt(f.right_padded + off + x, p.pitch);
+          flags[i] = kernels::PixelFlags(f.left_padded + off + x, p.pitch, p.saturation, p.texture_min_sum);
+        }
+      }
+    });
+    // 2. Cost volume.
+    tbb::parallel_for(tbb::blocked_range<int>(0, p.height, 4), [&](const auto& r) {
+      for (int y = r.begin(); y < r.end(); ++y) {
+        const std::size_t row = static_cast<std::size_t>(y) * p.width;
+        CostRow(cl + row, cr + row, p, cost + row * p.dstride);
+      }
+    });
+    // 3. Path aggregation, one direction after the other; lines of a direction in parallel.
+    for (int dir = 0; dir < num_paths; ++dir) {
+      int dx, dy;
+      kernels::PathDirection(dir, &dx, &dy);
+      const int nlines = kernels::PathStartCount(dx, dy, p.width, p.height);
+      tbb::parallel_for(tbb::blocked_range<int>(0, nlines, 4), [&](const auto& r) {
+        std::vector<std::int16_t> bufs(2 * (p.dstride + 2));
+        for (int i = r.begin(); i < r.end(); ++i) {
+          int x0, y0;
+          kernels::PathStart(i, dx, dy, p.width, p.height, &x0, &y0);
+          AggregateLine(p, f.left_padded, cost, agg, x0, y0, dx, dy, dir == 0, bufs.data(),
+                        bufs.data() + p.dstride + 2, pad_big.data(), pad_zero.data());
+        }
+      });
+    }
+    // 4. Right-view disparities from the same volume, then the left winner-take-all and checks.
+    tbb::parallel_for(tbb::blocked_range<int>(0, p.height, 4), [&](const auto& r) {
+      for (int y = r.begin(); y < r.end(); ++y) {
+        const std::uint16_t* srow = agg + static_cast<std::size_t>(y) * p.width * p.dstride;
+        for (int x = 0; x < p.width; ++x)
+          rdisp[static_cast<std::size_t>(y) * p.width + x] = static_cast<std::int16_t>(kernels::WtaRight(srow, x, p));
+      }
+    });
+    tbb::parallel_for(tbb::blocked_range<int>(0, p.height, 4), [&](const auto& r) {
+      for (int y = r.begin(); y < r.end(); ++y) {
+        const std::size_t row = static_cast<std::size_t>(y) * p.width;
+        for (int x = 0; x < p.width; ++x) {
+          const std::size_t i = row + x;
+          const kernels::WtaResult w = kernels::WtaLeft(agg + i * p.dstride, p);
+          const bool ok = kernels::FinalizePixel(w, x, flags[i], rdisp + row, p);
+          f.out_disparity[i] = ok ? w.disparity : std::numeric_limits<float>::quiet_NaN();
+          f.out_confidence[i] = ok ? w.confidence : 0.0f;
+          f.out_valid[i] = ok ? 255 : 0;
+        }
+      }
+    });
+  });
+  return Status::Ok();
+}
+
+}  // namespace nrslam::backends::cpu
