@@ -1,2 +1,4 @@
 add_executable(nrslam_info nrslam_info.cpp)
 target_link_libraries(nrslam_info PRIVATE nrslam::nrslam nrslam_warnings)
+add_executable(nrslam_stereo_eval nrslam_stereo_eval.cpp)
+target_link_libraries(nrslam_stereo_eval PRIVATE nrslam::nrslam nrslam_warnings opencv_imgcodecs opencv_imgproc opencv_calib3d)

@@ -156,7 +156,7 @@ Status ComputeStereo(const Context& ctx, const StereoParams& p, int num_paths, c
           const std::size_t i = static_cast<std::size_t>(y) * p.width + x;
           cl[i] = kernels::CensusAt(f.left_padded + off + x, p.pitch);
           cr[i] = kernels::CensusAt(f.right_padded + off + x, p.pitch);
-          flags[i] = kernels::PixelFlags(f.left_padded + off + x, p.pitch, p.saturation, p.texture_min_sum);
+          flags[i] = kernels::PixelFlags(f.left_padded + off + x, f.right_padded + off + x, p.pitch, p.saturation, p.texture_min_sum);
         }
       }
     });
@@ -196,7 +196,7 @@ Status ComputeStereo(const Context& ctx, const StereoParams& p, int num_paths, c
         for (int x = 0; x < p.width; ++x) {
           const std::size_t i = row + x;
           const kernels::WtaResult w = kernels::WtaLeft(agg + i * p.dstride, p);
-          const bool ok = kernels::FinalizePixel(w, x, flags[i], rdisp + row, p);
+          const bool ok = kernels::FinalizePixel(w, x, flags + row, rdisp + row, p);
           f.out_disparity[i] = ok ? w.disparity : std::numeric_limits<float>::quiet_NaN();
           f.out_confidence[i] = ok ? w.confidence : 0.0f;
           f.out_valid[i] = ok ? 255 : 0;

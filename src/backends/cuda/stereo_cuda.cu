@@ -46,7 +46,7 @@ __global__ void CensusKernel(const std::uint8_t* __restrict__ left, const std::u
   const std::size_t i = static_cast<std::size_t>(y) * p.width + x;
   cl[i] = kernels::CensusAt(cl_ptr, SW);
   cr[i] = kernels::CensusAt(cr_ptr, SW);
-  flags[i] = kernels::PixelFlags(cl_ptr, SW, p.saturation, p.texture_min_sum);
+  flags[i] = kernels::PixelFlags(cl_ptr, cr_ptr, SW, p.saturation, p.texture_min_sum);
 }
 
 __device__ __forceinline__ int WarpMin(int v) {
@@ -134,7 +134,7 @@ __global__ void FinalizeKernel(const std::uint16_t* __restrict__ agg, const std:
   const std::size_t row = static_cast<std::size_t>(y) * p.width;
   const std::size_t i = row + x;
   const kernels::WtaResult w = kernels::WtaLeft(agg + i * p.dstride, p);
-  const bool ok = kernels::FinalizePixel(w, x, flags[i], rd + row, p);
+  const bool ok = kernels::FinalizePixel(w, x, flags + row, rd + row, p);
   disp[i] = ok ? w.disparity : __int_as_float(0x7fc00000);
   conf[i] = ok ? w.confidence : 0.0f;
   valid[i] = ok ? 255 : 0;

@@ -24,6 +24,9 @@ constexpr std::uint16_t kPathBig = 0x3FFF;  // "no value" inside path recurrence
 // Per-pixel flags of the left image.
 constexpr std::uint8_t kFlagSaturated = 1;
 constexpr std::uint8_t kFlagTexturePoor = 2;
+constexpr std::uint8_t kFlagLeftMask = kFlagSaturated | kFlagTexturePoor;
+// Set on pixel (x, y) when the right image is saturated there.
+constexpr std::uint8_t kFlagRightSaturated = 4;
 
 struct StereoParams {
   int width = 0;
@@ -67,11 +70,23 @@ NRSLAM_HD std::uint64_t CensusAt(const std::uint8_t* c, int pitch) {
   return bits;
 }
 
-// Flags of the left pixel at `c`: saturation and the texture gate (sum of |horizontal
-// differences| inside the census window).
-NRSLAM_HD std::uint8_t PixelFlags(const std::uint8_t* c, int pitch, int saturation, int texture_min_sum) {
+// True when the pixel at `c` or one of its 8 neighbours is >= saturation (highlight plus a
+// one-pixel margin, where the census windows are corrupted most).
+NRSLAM_HD bool SaturatedAt(const std::uint8_t* c, int pitch, int saturation) {
+  for (int dy = -1; dy <= 1; ++dy)
+    for (int dx = -1; dx <= 1; ++dx)
+      if (c[dy * pitch + dx] >= saturation) return true;
+  return false;
+}
+
+// Flags of pixel (x, y): left saturation, the left texture gate (sum of |horizontal
+// differences| inside the census window) and right saturation; `l`/`r` point at the pixel in
+// the padded left/right images.
+NRSLAM_HD std::uint8_t PixelFlags(const std::uint8_t* c, const std::uint8_t* r, int pitch, int saturation,
+                                  int texture_min_sum) {
   std::uint8_t f = 0;
-  if (c[0] >= saturation) f |= kFlagSaturated;
+  if (SaturatedAt(c, pitch, saturation)) f |= kFlagSaturated;
+  if (SaturatedAt(r, pitch, saturation)) f |= kFlagRightSaturated;
   if (texture_min_sum > 0) {
     int sum = 0;
     for (int dy = -kPadY; dy <= kPadY; ++dy) {
@@ -198,14 +213,16 @@ NRSLAM_HD int WtaRight(const std::uint16_t* srow, int xr, const StereoParams& p)
   return best;
 }
 
-// Final decision for one left pixel: true = valid (unique, not flagged, left-right consistent).
-// `right_row` holds the right-view disparity indices of the row (-1 = none).
-NRSLAM_HD bool FinalizePixel(const WtaResult& w, int x, std::uint8_t flags, const std::int16_t* right_row,
+// Final decision for one left pixel: true = valid (unique, not flagged, its match not
+// saturated, left-right consistent). `flags_row` are the flags of the row, `right_row` the
+// right-view disparity indices of the row (-1 = none).
+NRSLAM_HD bool FinalizePixel(const WtaResult& w, int x, const std::uint8_t* flags_row, const std::int16_t* right_row,
                              const StereoParams& p) {
-  bool ok = w.unique && flags == 0;
+  bool ok = w.unique && (flags_row[x] & kFlagLeftMask) == 0;
+  const float xrf = static_cast<float>(x) - w.disparity;
+  const int xr = static_cast<int>(xrf + 0.5f + 2048.0f) - 2048;  // round half up, also for negatives
+  if (ok && xr >= 0 && xr < p.width && (flags_row[xr] & kFlagRightSaturated) != 0) ok = false;
   if (ok && p.lr_check) {
-    const float xrf = static_cast<float>(x) - w.disparity;
-    const int xr = static_cast<int>(xrf + 0.5f + 1024.0f) - 1024;  // round half up, also for negatives
     if (xr < 0 || xr >= p.width) {
       ok = false;
     } else {
