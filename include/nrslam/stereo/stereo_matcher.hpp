@@ -65,7 +65,7 @@ struct StereoOptions {
   int saturation_level = 250;
   // Texture gate: mean absolute horizontal grey difference inside the 9x7 census window below
   // this is texture-poor and invalid; grey levels, 0 = off, >= 0 and finite.
-  float min_texture = 1.0f;
+  float min_texture = 0.25f;
 
   // Names the first bad field, e.g. "StereoOptions.num_paths = 6: must be 4 or 8".
   NRSLAM_EXPORT Status Validate() const;

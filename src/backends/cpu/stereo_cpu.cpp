@@ -182,23 +182,46 @@ Status ComputeStereo(const Context& ctx, const StereoParams& p, int num_paths, c
         }
       });
     }
-    // 4. Right-view disparities from the same volume, then the left winner-take-all and checks.
-    tbb::parallel_for(tbb::blocked_range<int>(0, p.height, 4), [&](const auto& r) {
-      for (int y = r.begin(); y < r.end(); ++y) {
-        const std::uint16_t* srow = agg + static_cast<std::size_t>(y) * p.width * p.dstride;
-        for (int x = 0; x < p.width; ++x)
-          rdisp[static_cast<std::size_t>(y) * p.width + x] = static_cast<std::int16_t>(kernels::WtaRight(srow, x, p));
-      }
-    });
-    tbb::parallel_for(tbb::blocked_range<int>(0, p.height, 4), [&](const auto& r) {
+    // 4. Per row: left winner-take-all (vectorised minimum search) and, in the same sweep over
+    //    the volume, the right-view disparities (first minimum over k, as kernels::WtaRight).
+    tbb::parallel_for(tbb::blocked_range<int>(0, p.height, 2), [&](const auto& r) {
+      std::vector<int> rcost(p.width);
+      std::vector<kernels::WtaResult> wta(p.width);
+      const V8 kBigV = Splat(0x7FFF);
       for (int y = r.begin(); y < r.end(); ++y) {
         const std::size_t row = static_cast<std::size_t>(y) * p.width;
+        std::int16_t* rrow = rdisp + row;
+        std::fill(rcost.begin(), rcost.end(), 0x7FFFFFFF);
+        std::fill(rrow, rrow + p.width, static_cast<std::int16_t>(-1));
+        for (int x = 0; x < p.width; ++x) {
+          const std::uint16_t* s = agg + (row + x) * p.dstride;
+          const std::int16_t* ss = reinterpret_cast<const std::int16_t*>(s);
+          // Minimum value (padding lanes excluded), then its first index.
+          V8 vm = kBigV;
+          for (int ch = 0; ch < nchunks; ++ch) vm = Min(vm, (Load(ss + ch * 8) & pad_zero[ch]) | (kBigV & ~pad_zero[ch]));
+          const int c1 = HMin(vm);
+          int best = 0;
+          while (s[best] != c1) ++best;
+          int c2 = 0x7FFFFFFF;
+          for (int k = 0; k < best - 1; ++k) c2 = std::min<int>(c2, s[k]);
+          for (int k = best + 2; k < p.num_disp; ++k) c2 = std::min<int>(c2, s[k]);
+          wta[x] = kernels::WtaFromBest(s, best, c1, c2, p);
+          // Right view: left pixel x at index k matches right pixel x - min_disp - k.
+          const int k_lo = std::max(0, x - p.min_disp - (p.width - 1));
+          const int k_hi = std::min(p.num_disp - 1, x - p.min_disp);
+          for (int k = k_lo; k <= k_hi; ++k) {
+            const int xr = x - p.min_disp - k;
+            if (s[k] < rcost[xr]) {
+              rcost[xr] = s[k];
+              rrow[xr] = static_cast<std::int16_t>(k);
+            }
+          }
+        }
         for (int x = 0; x < p.width; ++x) {
           const std::size_t i = row + x;
-          const kernels::WtaResult w = kernels::WtaLeft(agg + i * p.dstride, p);
-          const bool ok = kernels::FinalizePixel(w, x, flags + row, rdisp + row, p);
-          f.out_disparity[i] = ok ? w.disparity : std::numeric_limits<float>::quiet_NaN();
-          f.out_confidence[i] = ok ? w.confidence : 0.0f;
+          const bool ok = kernels::FinalizePixel(wta[x], x, flags + row, rrow, p);
+          f.out_disparity[i] = ok ? wta[x].disparity : std::numeric_limits<float>::quiet_NaN();
+          f.out_confidence[i] = ok ? wta[x].confidence : 0.0f;
           f.out_valid[i] = ok ? 255 : 0;
         }
       }

@@ -165,7 +165,24 @@ struct WtaResult {
   bool unique;
 };
 
-// Winner-take-all over the aggregated costs s[0..num_disp) of one left pixel.
+// The decision from the best index, its cost c1 and the best cost c2 more than one index away
+// (0x7FFFFFFF when there is none).
+NRSLAM_HD WtaResult WtaFromBest(const std::uint16_t* s, int best, int c1, int c2, const StereoParams& p) {
+  WtaResult r;
+  r.best = best;
+  r.unique = c2 == 0x7FFFFFFF || static_cast<long long>(c2) * (100 - p.uniqueness) >= static_cast<long long>(c1) * 100;
+  if (c2 == 0x7FFFFFFF)
+    r.confidence = 1.0f;
+  else
+    r.confidence = c2 > 0 ? static_cast<float>(c2 - c1) / static_cast<float>(c2) : 0.0f;
+  float off = 0.0f;
+  if (best > 0 && best + 1 < p.num_disp) off = SubpixelOffset(s[best - 1], c1, s[best + 1], p.subpixel);
+  r.disparity = static_cast<float>(p.min_disp + best) + off;
+  return r;
+}
+
+// Winner-take-all over the aggregated costs s[0..num_disp) of one left pixel: the first index
+// of the minimum wins.
 NRSLAM_HD WtaResult WtaLeft(const std::uint16_t* s, const StereoParams& p) {
   int best = 0;
   int c1 = s[0];
@@ -183,17 +200,7 @@ NRSLAM_HD WtaResult WtaLeft(const std::uint16_t* s, const StereoParams& p) {
     const int c = s[k];
     if (c < c2) c2 = c;
   }
-  WtaResult r;
-  r.best = best;
-  r.unique = c2 == 0x7FFFFFFF || static_cast<long long>(c2) * (100 - p.uniqueness) >= static_cast<long long>(c1) * 100;
-  if (c2 == 0x7FFFFFFF)
-    r.confidence = 1.0f;
-  else
-    r.confidence = c2 > 0 ? static_cast<float>(c2 - c1) / static_cast<float>(c2) : 0.0f;
-  float off = 0.0f;
-  if (best > 0 && best + 1 < p.num_disp) off = SubpixelOffset(s[best - 1], c1, s[best + 1], p.subpixel);
-  r.disparity = static_cast<float>(p.min_disp + best) + off;
-  return r;
+  return WtaFromBest(s, best, c1, c2, p);
 }
 
 // Integer disparity index of right pixel xr from the same volume: min over k of S(y, xr + d, k).

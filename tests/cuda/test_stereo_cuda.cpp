@@ -1,0 +1,105 @@
+// CUDA stereo matcher against the CPU oracle: >= 99 % of the pixels valid on both backends agree
+// within 1 px, and the validity masks agree on >= 99 % of the pixels; synthetic random-texture
+// pairs and the shared real pairs (skipped when the data is absent).
+#include <catch2/catch.hpp>
+#include <cmath>
+
+#include <opencv2/imgcodecs.hpp>
+
+#include "nrslam/stereo/stereo_matcher.hpp"
+#include "stereo/stereo_synth.hpp"
+#include "support/test_support.hpp"
+
+using namespace nrslam;
+
+namespace {
+
+void CompareBackends(const cv::Mat& l, const cv::Mat& r, const StereoOptions& o, const std::string& what) {
+  auto cpu = StereoMatcher::Create(test::CpuContext(), o);
+  auto gpu = StereoMatcher::Create(test::CudaContext(), o);
+  REQUIRE(cpu.ok());
+  REQUIRE(gpu.ok());
+  auto a = cpu->Compute(l, r);
+  auto b = gpu->Compute(l, r);
+  INFO(what << ": " << a.status().ToString() << " / " << b.status().ToString());
+  REQUIRE(a.ok());
+  REQUIRE(b.ok());
+  CHECK(a->backend == BackendKind::kCpu);
+  CHECK(b->backend == BackendKind::kCuda);
+  long both = 0, agree = 0, same_mask = 0;
+  const long n = static_cast<long>(l.rows) * l.cols;
+  for (int y = 0; y < l.rows; ++y)
+    for (int x = 0; x < l.cols; ++x) {
+      const bool va = a->valid.at<std::uint8_t>(y, x) != 0, vb = b->valid.at<std::uint8_t>(y, x) != 0;
+      same_mask += va == vb;
+      if (!va || !vb) continue;
+      ++both;
+      agree += std::fabs(a->disparity.at<float>(y, x) - b->disparity.at<float>(y, x)) <= 1.0f;
+    }
+  INFO(what << ": valid on both " << both << ", agree " << agree << ", same mask " << same_mask << " / " << n);
+  REQUIRE(both > 0);
+  CHECK(static_cast<double>(agree) / both >= 0.99);
+  CHECK(static_cast<double>(same_mask) / n >= 0.99);
+}
+
+}  // namespace
+
+TEST_CASE("CUDA stereo matches the CPU on random-texture pairs", "[cuda][stereo]") {
+  const auto pair = test::PlanePair(320, 240, 20.0, 0.04, 0.02, 5);
+  for (int paths : {4, 8}) {
+    StereoOptions o;
+    o.max_disparity = 64;
+    o.num_paths = paths;
+    CompareBackends(pair.left, pair.right, o, "plane, " + std::to_string(paths) + " paths");
+  }
+  StereoOptions odd;
+  odd.min_disparity = -7;
+  odd.max_disparity = 50;  // 57 disparities: two per lane, partly padded
+  CompareBackends(pair.left, pair.right, odd, "range [-7, 50)");
+  StereoOptions wide;
+  wide.max_disparity = 200;  // seven per lane
+  const auto big = test::PlanePair(400, 200, 120.0, 0.0, 0.0, 6);
+  CompareBackends(big.left, big.right, wide, "range [0, 200)");
+  odd.min_disparity = 0;
+  odd.max_disparity = 16;  // one per lane
+  const auto small = test::PlanePair(160, 90, 6.0, 0.0, 0.0, 8);
+  CompareBackends(small.left, small.right, odd, "range [0, 16)");
+}
+
+TEST_CASE("CUDA stereo: bad inputs and an explicit backend report", "[cuda][stereo]") {
+  auto gpu = StereoMatcher::Create(test::CudaContext(), {});
+  REQUIRE(gpu.ok());
+  CHECK(gpu->Compute(cv::Mat(), cv::Mat()).status().code() == StatusCode::kInvalidArgument);
+  const cv::Mat a = test::RandomTexture(100, 50, 1);
+  CHECK(gpu->Compute(a, a).status().code() == StatusCode::kInvalidArgument);  // 128 > width 100
+}
+
+TEST_CASE("CUDA stereo matches the CPU on the shared pairs", "[cuda][stereo][data]") {
+  if (const auto dir = test::DataPath("middlebury2003_cones_teddy_Q", "CUDA/CPU stereo comparison (Middlebury)")) {
+    for (const char* scene : {"cones", "teddy"}) {
+      const cv::Mat l = cv::imread(*dir + "/" + scene + "/im2.png", cv::IMREAD_COLOR);
+      const cv::Mat r = cv::imread(*dir + "/" + scene + "/im6.png", cv::IMREAD_COLOR);
+      REQUIRE(!l.empty());
+      StereoOptions o;
+      o.max_disparity = 64;
+      CompareBackends(l, r, o, scene);
+    }
+  }
+  if (const auto dir = test::DataPath("middlebury2006_aloe_opencv", "CUDA/CPU stereo comparison (aloe)")) {
+    const cv::Mat l = cv::imread(*dir + "/aloeL.jpg", cv::IMREAD_COLOR);
+    const cv::Mat r = cv::imread(*dir + "/aloeR.jpg", cv::IMREAD_COLOR);
+    REQUIRE(!l.empty());
+    StereoOptions o;
+    o.max_disparity = 224;
+    CompareBackends(l, r, o, "aloe");
+  }
+  if (const auto dir = test::DataPath("scared_sttr_sample", "CUDA/CPU stereo comparison (SCARED)")) {
+    const std::string name = "dataset_1_keyframe_2_frame_data000000.png";
+    const cv::Mat l = cv::imread(*dir + "/left/" + name, cv::IMREAD_COLOR);
+    const cv::Mat r = cv::imread(*dir + "/right/" + name, cv::IMREAD_COLOR);
+    REQUIRE(!l.empty());
+    StereoOptions o;
+    o.max_disparity = 128;
+    CompareBackends(l, r, o, "SCARED");
+  }
+}
