@@ -55,66 +55,109 @@ __attribute__((target_clones("popcnt", "default"))) void CostRow(const std::uint
   }
 }
 
-// Aggregates one path line starting at (x0, y0) in direction (dx, dy); adds (or, when `first`,
-// writes) the path costs into the aggregated volume.
-void AggregateLine(const StereoParams& p, const std::uint8_t* left_padded, const std::uint8_t* cost,
-                   std::uint16_t* agg, int x0, int y0, int dx, int dy, bool first, std::int16_t* prev_buf,
-                   std::int16_t* cur_buf, const V8* pad_big, const V8* pad_zero) {
+// One SGM step at one pixel: cur[1 + k] = C(k) + min(prev[1 + k], prev[k] + P1, prev[2 + k] + P1,
+// min(prev) + P2) - min(prev), or C(k) at a path start; adds (or, when `first`, writes) the
+// result into the aggregated costs `s`. prev/cur carry kPathBig sentinels at [0] and
+// [dstride + 1]. Returns min(cur).
+inline int Step(const std::uint8_t* c, const std::int16_t* prev, int prev_min, int p2, bool start, std::int16_t* cur,
+                std::int16_t* s, bool first, int nchunks, const V8* pad_big, const V8* pad_zero, V8 p1v) {
+  V8 vmin = Splat(kernels::kPathBig);
+  if (start) {
+    for (int ch = 0; ch < nchunks; ++ch) {
+      const V8 lr_store = LoadCost(c + ch * 8) & pad_zero[ch];
+      const V8 lr = lr_store | pad_big[ch];
+      Store(cur + 1 + ch * 8, lr);
+      vmin = Min(vmin, lr);
+      Store(s + ch * 8, first ? lr_store : Load(s + ch * 8) + lr_store);
+    }
+  } else {
+    const V8 jump = Splat(prev_min + p2);
+    const V8 pm = Splat(prev_min);
+    for (int ch = 0; ch < nchunks; ++ch) {
+      const V8 a = Load(prev + 1 + ch * 8);
+      const V8 b = Load(prev + ch * 8);
+      const V8 d = Load(prev + 2 + ch * 8);
+      const V8 t = Min(Min(a, Min(b, d) + p1v), jump);
+      const V8 lr_store = (LoadCost(c + ch * 8) + t - pm) & pad_zero[ch];
+      const V8 lr = lr_store | pad_big[ch];
+      Store(cur + 1 + ch * 8, lr);
+      vmin = Min(vmin, lr);
+      Store(s + ch * 8, first ? lr_store : Load(s + ch * 8) + lr_store);
+    }
+  }
+  return HMin(vmin);
+}
+
+inline int Intensity(const StereoParams& p, const std::uint8_t* left_padded, int x, int y) {
+  return left_padded[static_cast<std::size_t>(y + kernels::kPadY) * p.pitch + x + kernels::kPadX];
+}
+
+// Aggregates one horizontal path line (row y) in direction dx.
+void AggregateRow(const StereoParams& p, const std::uint8_t* left_padded, const std::uint8_t* cost,
+                  std::uint16_t* agg, int y, int dx, bool first, std::int16_t* prev, std::int16_t* cur,
+                  const V8* pad_big, const V8* pad_zero) {
   const int nchunks = p.dstride / 8;
   const std::size_t dstride = static_cast<std::size_t>(p.dstride);
-  std::int16_t* prev = prev_buf;
-  std::int16_t* cur = cur_buf;
-  // Sentinels at [0] and [dstride + 1]; values at [1 + k].
   prev[0] = prev[p.dstride + 1] = cur[0] = cur[p.dstride + 1] = kernels::kPathBig;
   const V8 p1v = Splat(p.p1);
-  int x = x0, y = y0;
-  int prev_min = 0;
-  int prev_intensity = 0;
-  bool start = true;
-  while (x >= 0 && x < p.width && y >= 0 && y < p.height) {
+  int prev_min = 0, prev_intensity = 0;
+  const int x0 = dx > 0 ? 0 : p.width - 1;
+  for (int x = x0; x >= 0 && x < p.width; x += dx) {
     const std::size_t pix = static_cast<std::size_t>(y) * p.width + x;
-    const std::uint8_t* c = cost + pix * dstride;
-    std::int16_t* s = reinterpret_cast<std::int16_t*>(agg + pix * dstride);
-    const int intensity = left_padded[static_cast<std::size_t>(y + kernels::kPadY) * p.pitch + x + kernels::kPadX];
-    V8 vmin = Splat(kernels::kPathBig);
-    if (start) {
-      for (int ch = 0; ch < nchunks; ++ch) {
-        V8 lr = LoadCost(c + ch * 8);
-        V8 lr_store = (lr & pad_zero[ch]);
-        lr = (lr & pad_zero[ch]) | pad_big[ch];
-        Store(cur + 1 + ch * 8, lr);
-        vmin = Min(vmin, lr);
-        if (first)
-          Store(s + ch * 8, lr_store);
-        else
-          Store(s + ch * 8, Load(s + ch * 8) + lr_store);
-      }
-      start = false;
-    } else {
-      const int p2 = kernels::EdgeP2(p.p1, p.p2, p.p2_gamma, intensity, prev_intensity);
-      const V8 jump = Splat(prev_min + p2);
-      const V8 pm = Splat(prev_min);
-      for (int ch = 0; ch < nchunks; ++ch) {
-        const V8 a = Load(prev + 1 + ch * 8);
-        const V8 b = Load(prev + ch * 8);
-        const V8 d = Load(prev + 2 + ch * 8);
-        V8 t = Min(Min(a, Min(b, d) + p1v), jump);
-        V8 lr = LoadCost(c + ch * 8) + t - pm;
-        V8 lr_store = (lr & pad_zero[ch]);
-        lr = lr_store | pad_big[ch];
-        Store(cur + 1 + ch * 8, lr);
-        vmin = Min(vmin, lr);
-        if (first)
-          Store(s + ch * 8, lr_store);
-        else
-          Store(s + ch * 8, Load(s + ch * 8) + lr_store);
-      }
-    }
-    prev_min = HMin(vmin);
+    const int intensity = Intensity(p, left_padded, x, y);
+    const int p2 = kernels::EdgeP2(p.p1, p.p2, p.p2_gamma, intensity, prev_intensity);
+    prev_min = Step(cost + pix * dstride, prev, prev_min, p2, x == x0, cur,
+                    reinterpret_cast<std::int16_t*>(agg + pix * dstride), first, nchunks, pad_big, pad_zero, p1v);
     prev_intensity = intensity;
     std::swap(prev, cur);
-    x += dx;
-    y += dy;
+  }
+}
+
+// Row state of one vertical or diagonal direction during a sweep.
+struct SweepDir {
+  int dx = 0, dy = 0;
+  std::vector<std::int16_t> prev, cur;  // width x (dstride + 2), sentinels kPathBig
+  std::vector<int> prev_min, cur_min;   // width
+};
+
+// Sweeps the rows top-down (dy = 1) or bottom-up (dy = -1) for the given directions (all with
+// that dy); pixels of a row run in parallel, each reading the previous row's path costs.
+void Sweep(const StereoParams& p, const std::uint8_t* left_padded, const std::uint8_t* cost, std::uint16_t* agg,
+           std::vector<SweepDir>& dirs, int dy, const V8* pad_big, const V8* pad_zero) {
+  const int nchunks = p.dstride / 8;
+  const std::size_t slot = static_cast<std::size_t>(p.dstride) + 2;
+  const std::size_t dstride = static_cast<std::size_t>(p.dstride);
+  for (auto& d : dirs) {
+    d.prev.assign(slot * p.width, static_cast<std::int16_t>(kernels::kPathBig));
+    d.cur.assign(slot * p.width, static_cast<std::int16_t>(kernels::kPathBig));
+    d.prev_min.assign(p.width, 0);
+    d.cur_min.assign(p.width, 0);
+  }
+  const V8 p1v = Splat(p.p1);
+  const int y0 = dy > 0 ? 0 : p.height - 1;
+  for (int y = y0; y >= 0 && y < p.height; y += dy) {
+    tbb::parallel_for(tbb::blocked_range<int>(0, p.width, 32), [&](const auto& r) {
+      for (int x = r.begin(); x < r.end(); ++x) {
+        const std::size_t pix = static_cast<std::size_t>(y) * p.width + x;
+        const int intensity = Intensity(p, left_padded, x, y);
+        const std::uint8_t* c = cost + pix * dstride;
+        std::int16_t* s = reinterpret_cast<std::int16_t*>(agg + pix * dstride);
+        for (auto& d : dirs) {
+          const int px = x - d.dx;
+          const bool start = y == y0 || px < 0 || px >= p.width;
+          const int p2 = start ? p.p2
+                               : kernels::EdgeP2(p.p1, p.p2, p.p2_gamma, intensity,
+                                                 Intensity(p, left_padded, px, y - dy));
+          const std::int16_t* prev = start ? d.prev.data() : d.prev.data() + px * slot;
+          d.cur_min[x] = Step(c, prev, start ? 0 : d.prev_min[px], p2, start, d.cur.data() + x * slot, s, false,
+                              nchunks, pad_big, pad_zero, p1v);
+        }
+      }
+    });
+    for (auto& d : dirs) {
+      std::swap(d.prev, d.cur);
+      std::swap(d.prev_min, d.cur_min);
+    }
   }
 }
 
@@ -167,20 +210,29 @@ Status ComputeStereo(const Context& ctx, const StereoParams& p, int num_paths, c
         CostRow(cl + row, cr + row, p, cost + row * p.dstride);
       }
     });
-    // 3. Path aggregation, one direction after the other; lines of a direction in parallel.
-    for (int dir = 0; dir < num_paths; ++dir) {
-      int dx, dy;
-      kernels::PathDirection(dir, &dx, &dy);
-      const int nlines = kernels::PathStartCount(dx, dy, p.width, p.height);
-      tbb::parallel_for(tbb::blocked_range<int>(0, nlines, 4), [&](const auto& r) {
-        std::vector<std::int16_t> bufs(2 * (p.dstride + 2));
-        for (int i = r.begin(); i < r.end(); ++i) {
-          int x0, y0;
-          kernels::PathStart(i, dx, dy, p.width, p.height, &x0, &y0);
-          AggregateLine(p, f.left_padded, cost, agg, x0, y0, dx, dy, dir == 0, bufs.data(),
-                        bufs.data() + p.dstride + 2, pad_big.data(), pad_zero.data());
-        }
-      });
+    // 3. Path aggregation. Horizontal paths per row (rows in parallel; left-to-right writes the
+    //    volume, right-to-left adds), then a top-down and a bottom-up sweep over the rows for the
+    //    vertical and diagonal paths, so each row of the volume is visited three times in all.
+    tbb::parallel_for(tbb::blocked_range<int>(0, p.height, 2), [&](const auto& r) {
+      std::vector<std::int16_t> bufs(2 * (p.dstride + 2));
+      for (int y = r.begin(); y < r.end(); ++y) {
+        AggregateRow(p, f.left_padded, cost, agg, y, 1, true, bufs.data(), bufs.data() + p.dstride + 2,
+                     pad_big.data(), pad_zero.data());
+        AggregateRow(p, f.left_padded, cost, agg, y, -1, false, bufs.data(), bufs.data() + p.dstride + 2,
+                     pad_big.data(), pad_zero.data());
+      }
+    });
+    for (int dy : {1, -1}) {
+      std::vector<SweepDir> dirs;
+      for (int dir = 2; dir < num_paths; ++dir) {
+        int ddx, ddy;
+        kernels::PathDirection(dir, &ddx, &ddy);
+        if (ddy != dy) continue;
+        dirs.emplace_back();
+        dirs.back().dx = ddx;
+        dirs.back().dy = ddy;
+      }
+      Sweep(p, f.left_padded, cost, agg, dirs, dy, pad_big.data(), pad_zero.data());
     }
     // 4. Per row: left winner-take-all (vectorised minimum search) and, in the same sweep over
     //    the volume, the right-view disparities (first minimum over k, as kernels::WtaRight).
