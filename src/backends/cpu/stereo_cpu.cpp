@@ -237,38 +237,58 @@ Status ComputeStereo(const Context& ctx, const StereoParams& p, int num_paths, c
     // 4. Per row: left winner-take-all (vectorised minimum search) and, in the same sweep over
     //    the volume, the right-view disparities (first minimum over k, as kernels::WtaRight).
     tbb::parallel_for(tbb::blocked_range<int>(0, p.height, 2), [&](const auto& r) {
-      std::vector<int> rcost(p.width);
+      // Right-view minima indexed j = (width - 1) - xr, so that the disparities of one left
+      // pixel map to consecutive j and can be compared 8 at a time.
+      std::vector<std::int16_t> rcost(p.width + 8), rk(p.width + 8);
       std::vector<kernels::WtaResult> wta(p.width);
       const V8 kBigV = Splat(0x7FFF);
+      const V8 lane_idx = {0, 1, 2, 3, 4, 5, 6, 7};
       for (int y = r.begin(); y < r.end(); ++y) {
         const std::size_t row = static_cast<std::size_t>(y) * p.width;
         std::int16_t* rrow = rdisp + row;
-        std::fill(rcost.begin(), rcost.end(), 0x7FFFFFFF);
-        std::fill(rrow, rrow + p.width, static_cast<std::int16_t>(-1));
+        std::fill(rcost.begin(), rcost.end(), static_cast<std::int16_t>(0x7FFF));
+        std::fill(rk.begin(), rk.end(), static_cast<std::int16_t>(-1));
         for (int x = 0; x < p.width; ++x) {
           const std::uint16_t* s = agg + (row + x) * p.dstride;
           const std::int16_t* ss = reinterpret_cast<const std::int16_t*>(s);
-          // Minimum value (padding lanes excluded), then its first index.
+          // Minimum value (padding lanes excluded), its first index, then the minimum more
+          // than one index away.
           V8 vm = kBigV;
           for (int ch = 0; ch < nchunks; ++ch) vm = Min(vm, (Load(ss + ch * 8) & pad_zero[ch]) | (kBigV & ~pad_zero[ch]));
           const int c1 = HMin(vm);
           int best = 0;
           while (s[best] != c1) ++best;
-          int c2 = 0x7FFFFFFF;
-          for (int k = 0; k < best - 1; ++k) c2 = std::min<int>(c2, s[k]);
-          for (int k = best + 2; k < p.num_disp; ++k) c2 = std::min<int>(c2, s[k]);
+          const V8 lo = Splat(best - 1), hi = Splat(best + 1);
+          V8 vm2 = kBigV;
+          for (int ch = 0; ch < nchunks; ++ch) {
+            const V8 idx = lane_idx + static_cast<std::int16_t>(ch * 8);
+            const V8 excluded = ((idx >= lo) & (idx <= hi)) | ~pad_zero[ch];
+            vm2 = Min(vm2, (Load(ss + ch * 8) & ~excluded) | (kBigV & excluded));
+          }
+          const int m2 = HMin(vm2);
+          const int c2 = m2 == 0x7FFF ? 0x7FFFFFFF : m2;
           wta[x] = kernels::WtaFromBest(s, best, c1, c2, p);
-          // Right view: left pixel x at index k matches right pixel x - min_disp - k.
+          // Right view: left pixel x at index k matches right pixel xr = x - min_disparity - k.
           const int k_lo = std::max(0, x - p.min_disp - (p.width - 1));
           const int k_hi = std::min(p.num_disp - 1, x - p.min_disp);
-          for (int k = k_lo; k <= k_hi; ++k) {
-            const int xr = x - p.min_disp - k;
-            if (s[k] < rcost[xr]) {
-              rcost[xr] = s[k];
-              rrow[xr] = static_cast<std::int16_t>(k);
+          const int j0 = (p.width - 1) - x + p.min_disp;  // j = j0 + k
+          int k = k_lo;
+          for (; k + 7 <= k_hi; k += 8) {
+            const V8 c = Load(ss + k);
+            const V8 cur = Load(rcost.data() + j0 + k);
+            const V8 upd = c < cur;
+            Store(rcost.data() + j0 + k, (c & upd) | (cur & ~upd));
+            const V8 kv = lane_idx + static_cast<std::int16_t>(k);
+            Store(rk.data() + j0 + k, (kv & upd) | (Load(rk.data() + j0 + k) & ~upd));
+          }
+          for (; k <= k_hi; ++k) {
+            if (ss[k] < rcost[j0 + k]) {
+              rcost[j0 + k] = ss[k];
+              rk[j0 + k] = static_cast<std::int16_t>(k);
             }
           }
         }
+        for (int xr = 0; xr < p.width; ++xr) rrow[xr] = rk[(p.width - 1) - xr];
         for (int x = 0; x < p.width; ++x) {
           const std::size_t i = row + x;
           const bool ok = kernels::FinalizePixel(wta[x], x, flags + row, rrow, p);
