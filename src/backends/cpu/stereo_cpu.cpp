@@ -40,18 +40,26 @@ inline int HMin(V8 v) {
   return m;
 }
 
-// One row of matching costs. Cloned for CPUs with POPCNT (picked at load time) and without.
-__attribute__((target_clones("popcnt", "default"))) void CostRow(const std::uint64_t* cl, const std::uint64_t* cr,
+// One row of matching costs. On x86-64 cloned for CPUs with POPCNT (picked at load time) and
+// without.
+#if defined(__x86_64__) && defined(__GNUC__)
+#define NRSLAM_POPCNT_CLONES __attribute__((target_clones("popcnt", "default")))
+#else
+#define NRSLAM_POPCNT_CLONES
+#endif
+NRSLAM_POPCNT_CLONES void CostRow(const std::uint64_t* cl, const std::uint64_t* cr,
                                                                    const StereoParams& p, std::uint8_t* out) {
   const int w = p.width;
   for (int x = 0; x < w; ++x) {
     std::uint8_t* c = out + static_cast<std::size_t>(x) * p.dstride;
     const std::uint64_t l = cl[x];
-    for (int k = 0; k < p.num_disp; ++k) {
-      const int xr = x - p.min_disp - k;
-      c[k] = static_cast<std::uint8_t>(xr < 0 || xr >= w ? kernels::kMaxCensusCost : __builtin_popcountll(l ^ cr[xr]));
-    }
-    for (int k = p.num_disp; k < p.dstride; ++k) c[k] = kernels::kMaxCensusCost;
+    // Indices k with a right pixel xr = x - min_disp - k inside the image.
+    const int k_lo = std::clamp(x - p.min_disp - (w - 1), 0, p.num_disp);
+    const int k_hi = std::clamp(x - p.min_disp + 1, k_lo, p.num_disp);  // exclusive
+    for (int k = 0; k < k_lo; ++k) c[k] = kernels::kMaxCensusCost;
+    const int xr0 = x - p.min_disp;
+    for (int k = k_lo; k < k_hi; ++k) c[k] = static_cast<std::uint8_t>(__builtin_popcountll(l ^ cr[xr0 - k]));
+    for (int k = k_hi; k < p.dstride; ++k) c[k] = kernels::kMaxCensusCost;
   }
 }
 
