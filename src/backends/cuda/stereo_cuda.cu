@@ -55,6 +55,31 @@ __device__ __forceinline__ int WarpMin(int v) {
   return v;
 }
 
+// The loads of one path step: matching costs of the lane's K disparities, the aggregated costs
+// so far (unless this is the first direction) and the left intensity. Issued one step ahead so
+// that their latency overlaps the previous step's arithmetic.
+template <int K>
+__device__ __forceinline__ void LoadStep(const std::uint8_t* __restrict__ left_padded,
+                                         const std::uint64_t* __restrict__ cl, const std::uint64_t* __restrict__ cr,
+                                         const std::uint16_t* __restrict__ agg, const StereoParams& p, int first,
+                                         int kbase, int x, int y, int* c, int* s, int* intensity) {
+  const std::size_t row = static_cast<std::size_t>(y) * p.width;
+  const std::uint64_t l = __ldg(cl + row + x);
+  *intensity = __ldg(left_padded + static_cast<std::size_t>(y + kernels::kPadY) * p.pitch + x + kernels::kPadX);
+  const std::uint16_t* sp = agg + (row + x) * p.dstride;
+#pragma unroll
+  for (int j = 0; j < K; ++j) {
+    const int k = kbase + j;
+    c[j] = 0;
+    s[j] = 0;
+    if (k < p.num_disp) {
+      const int xr = x - p.min_disp - k;
+      c[j] = (xr < 0 || xr >= p.width) ? kernels::kMaxCensusCost : __popcll(l ^ __ldg(cr + row + xr));
+      if (!first) s[j] = sp[k];
+    }
+  }
+}
+
 template <int K>
 __global__ void __launch_bounds__(128) PathKernel(const std::uint8_t* __restrict__ left_padded,
                                                   const std::uint64_t* __restrict__ cl,
@@ -73,49 +98,55 @@ __global__ void __launch_bounds__(128) PathKernel(const std::uint8_t* __restrict
   int prev_intensity = 0;
   bool start = true;
   const int kbase = lane * K;
-  while (x >= 0 && x < p.width && y >= 0 && y < p.height) {
-    const std::size_t row = static_cast<std::size_t>(y) * p.width;
-    const std::uint64_t l = cl[row + x];
-    const int intensity = left_padded[static_cast<std::size_t>(y + kernels::kPadY) * p.pitch + x + kernels::kPadX];
-    int cur[K];
-    const int p2 = kernels::EdgeP2(p.p1, p.p2, p.p2_gamma, intensity, prev_intensity);
+  int c_cur[K], s_cur[K], i_cur;
+  LoadStep<K>(left_padded, cl, cr, agg, p, first, kbase, x, y, c_cur, s_cur, &i_cur);
+  bool inside = true;  // the path start is inside the image by construction
+  while (inside) {
+    const int nx = x + dx, ny = y + dy;
+    const bool next_inside = nx >= 0 && nx < p.width && ny >= 0 && ny < p.height;  // warp-uniform
+    int c_nxt[K], s_nxt[K], i_nxt = 0;
+    if (next_inside) LoadStep<K>(left_padded, cl, cr, agg, p, first, kbase, nx, ny, c_nxt, s_nxt, &i_nxt);
+    const int p2 = kernels::EdgeP2(p.p1, p.p2, p.p2_gamma, i_cur, prev_intensity);
     const int left_nb = __shfl_up_sync(0xffffffffu, prev[K - 1], 1);
     const int right_nb = __shfl_down_sync(0xffffffffu, prev[0], 1);
+    int cur[K];
     int vmin = big;
 #pragma unroll
     for (int j = 0; j < K; ++j) {
       const int k = kbase + j;
-      int c = 0;
-      if (k < p.num_disp) {
-        const int xr = x - p.min_disp - k;
-        c = (xr < 0 || xr >= p.width) ? kernels::kMaxCensusCost : __popcll(l ^ __ldg(cr + row + xr));
-      }
       int lr;
       if (start) {
-        lr = c;
+        lr = c_cur[j];
       } else {
         const int a = prev[j];
         const int b = j > 0 ? prev[j - 1] : (lane > 0 ? left_nb : big);
         const int d = j + 1 < K ? prev[j + 1] : (lane < 31 ? right_nb : big);
         const int t = min(min(a, min(b, d) + p.p1), prev_min + p2);
-        lr = c + t - prev_min;
+        lr = c_cur[j] + t - prev_min;
       }
       if (k >= p.num_disp) lr = big;
       cur[j] = lr;
       vmin = min(vmin, lr);
     }
-    std::uint16_t* s = agg + (row + x) * p.dstride;
+    std::uint16_t* sp = agg + (static_cast<std::size_t>(y) * p.width + x) * p.dstride;
 #pragma unroll
     for (int j = 0; j < K; ++j) {
       const int k = kbase + j;
-      if (k < p.num_disp) s[k] = static_cast<std::uint16_t>(first ? cur[j] : s[k] + cur[j]);
+      if (k < p.num_disp) sp[k] = static_cast<std::uint16_t>(first ? cur[j] : s_cur[j] + cur[j]);
       prev[j] = cur[j];
     }
     prev_min = WarpMin(vmin);
-    prev_intensity = intensity;
+    prev_intensity = i_cur;
     start = false;
-    x += dx;
-    y += dy;
+#pragma unroll
+    for (int j = 0; j < K; ++j) {
+      c_cur[j] = c_nxt[j];
+      s_cur[j] = s_nxt[j];
+    }
+    i_cur = i_nxt;
+    x = nx;
+    y = ny;
+    inside = next_inside;
   }
 }
 
