@@ -363,10 +363,33 @@ TEST_CASE("StereoMatcher: SCARED pair with GT", "[stereo][data]") {
   REQUIRE(gt.type() == CV_32FC1);
   REQUIRE(gt.size() == l.size());
   StereoOptions o;
-  o.max_disparity = 128;
+  o.max_disparity = 96;
   const StereoResult res = Run(l, r, o);
-  double bad3 = 0, density = 0;
-  Score(res.disparity, res.valid, gt, 3.0f, &bad3, &density);
-  INFO("bad-3 " << bad3 << " %, density " << density << " %");
-  CHECK(bad3 < 30.0);
+  double bad2 = 0, density = 0;
+  Score(res.disparity, res.valid, gt, 2.0f, &bad2, &density);
+  // Measured 11.0 % with the defaults; OpenCV StereoSGBM (baseline parameters): 13.7 %.
+  INFO("bad-2 " << bad2 << " %, density " << density << " %");
+  CHECK(bad2 < 12.5);
+  CHECK(density > 85.0);
+}
+
+TEST_CASE("StereoMatcher: Middlebury 2006 aloe, 224 disparities", "[stereo][data]") {
+  const auto dir = test::DataPath("middlebury2006_aloe_opencv", "Middlebury aloe stereo accuracy test");
+  if (!dir) return;
+  const cv::Mat l = cv::imread(*dir + "/aloeL.jpg", cv::IMREAD_COLOR);
+  const cv::Mat r = cv::imread(*dir + "/aloeR.jpg", cv::IMREAD_COLOR);
+  cv::Mat gt8 = cv::imread(*dir + "/aloeGT.png", cv::IMREAD_UNCHANGED);
+  REQUIRE(!l.empty());
+  REQUIRE(gt8.type() == CV_8UC1);
+  cv::Mat gt;
+  gt8.convertTo(gt, CV_32F);
+  StereoOptions o;
+  o.max_disparity = 224;
+  const StereoResult res = Run(l, r, o);
+  double bad2 = 0, density = 0;
+  Score(res.disparity, res.valid, gt, 2.0f, &bad2, &density);
+  // Measured 24.0 % with the defaults; OpenCV StereoSGBM (baseline parameters): 29.8 %.
+  INFO("bad-2 " << bad2 << " %, density " << density << " %");
+  CHECK(bad2 < 26.0);
+  CHECK(density > 72.0);
 }
