@@ -1,9 +1,9 @@
 // nrslam: dense disparity and depth from a rectified stereo pair (semi-global matching).
 //
 // Method (identical on the CPU and CUDA backends):
-//   1. 9x7 census transform of both grey images (bit = neighbour darker than the centre);
-//   2. matching cost = Hamming distance of the census strings (0..63) for every disparity
-//      d in [min_disparity, max_disparity); a right pixel outside the image costs 63;
+//   1. 9x7 census transform of both grey images (62 bits: neighbour darker than the centre);
+//   2. matching cost = Hamming distance of the census strings (0..62) for every disparity
+//      d in [min_disparity, max_disparity); a right pixel outside the image costs 62;
 //   3. SGM aggregation over 4 or 8 paths with penalties P1 (|dd| = 1) and P2 (|dd| > 1), P2
 //      lowered across intensity edges: P2' = max(P1, P2 * g / (g + |I(p) - I(p - r)|)), g =
 //      p2_edge_gamma (0 = constant P2);
@@ -42,7 +42,7 @@ struct StereoOptions {
   int max_disparity = 128;
   // SGM aggregation paths: 4 (horizontal + vertical) or 8 (plus diagonals).
   int num_paths = 8;
-  // Penalty for a disparity change of 1 px between neighbours, census-Hamming units (cost 0..63).
+  // Penalty for a disparity change of 1 px between neighbours, census-Hamming units (cost 0..62).
   // 0 <= p1 < p2.
   int p1 = 10;
   // Penalty for a disparity jump of more than 1 px, same units. p1 < p2 <= 2000.
