@@ -211,19 +211,15 @@ Status ComputeStereo(const Context& ctx, const StereoParams& p, int num_paths, c
         }
       }
     });
-    // 2. Cost volume.
-    tbb::parallel_for(tbb::blocked_range<int>(0, p.height, 4), [&](const auto& r) {
-      for (int y = r.begin(); y < r.end(); ++y) {
-        const std::size_t row = static_cast<std::size_t>(y) * p.width;
-        CostRow(cl + row, cr + row, p, cost + row * p.dstride);
-      }
-    });
-    // 3. Path aggregation. Horizontal paths per row (rows in parallel; left-to-right writes the
-    //    volume, right-to-left adds), then a top-down and a bottom-up sweep over the rows for the
+    // 2./3. Per row (rows in parallel): the row of matching costs, then its horizontal paths
+    //    while the row is in cache (left-to-right writes the aggregated volume, right-to-left
+    //    adds); then a top-down and a bottom-up sweep over the rows for the
     //    vertical and diagonal paths, so each row of the volume is visited three times in all.
     tbb::parallel_for(tbb::blocked_range<int>(0, p.height, 2), [&](const auto& r) {
       std::vector<std::int16_t> bufs(2 * (p.dstride + 2));
       for (int y = r.begin(); y < r.end(); ++y) {
+        const std::size_t row = static_cast<std::size_t>(y) * p.width;
+        CostRow(cl + row, cr + row, p, cost + row * p.dstride);
         AggregateRow(p, f.left_padded, cost, agg, y, 1, true, bufs.data(), bufs.data() + p.dstride + 2,
                      pad_big.data(), pad_zero.data());
         AggregateRow(p, f.left_padded, cost, agg, y, -1, false, bufs.data(), bufs.data() + p.dstride + 2,
