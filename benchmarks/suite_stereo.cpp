@@ -72,15 +72,19 @@ void Run(const SuiteEnv& env, Reporter& reporter) {
     const Pair pair = MakePair(w, h);
     const std::string size = std::to_string(w) + "x" + std::to_string(h) + "x" + std::to_string(kDisp);
     for (const Context& ctx : env.contexts) {
-      for (int paths : {4, 8}) {
+      // On CUDA also without the host speckle filter, to separate the device pipeline from it.
+      std::vector<std::pair<int, bool>> configs = {{4, true}, {8, true}};
+      if (ctx.is_cuda()) configs.insert(configs.end(), {{4, false}, {8, false}});
+      for (const auto& [paths, speckle] : configs) {
         StereoOptions o;
         o.max_disparity = kDisp;
         o.num_paths = paths;
+        if (!speckle) o.speckle_window = 0;
         auto m = Check(StereoMatcher::Create(ctx, o), "StereoMatcher::Create");
         StereoResult res;
         Record r;
         r.suite = "stereo";
-        r.case_name = "nrslam_sgm_" + size + "_" + std::to_string(paths) + "paths";
+        r.case_name = "nrslam_sgm_" + size + "_" + std::to_string(paths) + "paths" + (speckle ? "" : "_nospeckle");
         r.samples_ms = TimeRepeated(ctx, 1, repeats, [&] { res = Check(m.Compute(pair.left, pair.right), "Compute"); });
         r.backend = std::string(ToString(res.backend));
         r.device = ctx.device_name();
@@ -92,6 +96,7 @@ void Run(const SuiteEnv& env, Reporter& reporter) {
         r.Metric("height", static_cast<double>(h));
         r.Metric("disparities", static_cast<double>(kDisp));
         r.Metric("paths", static_cast<double>(paths));
+        r.Metric("speckle_filter", speckle);
         r.Metric("bad1_pct", bad1);
         r.Metric("density_pct", density);
         r.Metric("includes", std::string("grey conversion, upload, all stages, download, host speckle filter"));
