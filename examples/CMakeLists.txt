@@ -1,6 +1,7 @@
-add_executable(nrslam_info nrslam_info.cpp)
-target_link_libraries(nrslam_info PRIVATE nrslam::nrslam nrslam_warnings)
-add_executable(nrslam_stereo_eval nrslam_stereo_eval.cpp)
-target_link_libraries(nrslam_stereo_eval PRIVATE nrslam::nrslam nrslam_warnings opencv_imgcodecs opencv_imgproc opencv_calib3d)
-add_executable(nrslam_stereo_sequence nrslam_stereo_sequence.cpp)
-target_link_libraries(nrslam_stereo_sequence PRIVATE nrslam::nrslam nrslam_warnings opencv_imgcodecs opencv_imgproc opencv_calib3d)
+# Every examples/nrslam_*.cpp is one program of the same name (in <build>/bin).
+file(GLOB NRSLAM_EXAMPLE_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/nrslam_*.cpp)
+foreach(src ${NRSLAM_EXAMPLE_SOURCES})
+  get_filename_component(name ${src} NAME_WE)
+  add_executable(${name} ${src})
+  target_link_libraries(${name} PRIVATE nrslam::nrslam nrslam_warnings ${OpenCV_LIBS})
+endforeach()

@@ -208,8 +208,9 @@ std::vector<Eigen::Vector3f> SamplePoissonDisk(std::span<const Eigen::Vector3f> 
 
 Status DeformationGraph::Impl::Rebuild() {
   const std::size_t m = nodes.size();
-  // Spatial hash, cell = node spacing.
-  cell = static_cast<float>(options.node_spacing);
+  // Spatial hash with cells of twice the node spacing: the 8-9 nearest nodes of a surface point
+  // then usually lie within the first ring (27 cells).
+  cell = static_cast<float>(2.0 * options.node_spacing);
   std::uint32_t table = 64;
   while (table < 2 * m) table <<= 1;
   table_mask = table - 1;
@@ -370,6 +371,7 @@ Expected<Skinning> DeformationGraph::ComputeSkinning(const Buffer<Float3>& point
   a.max_d2 = static_cast<float>(sup * sup);
   a.inv_two_sigma2 = static_cast<float>(1.0 / (2.0 * im.options.sigma() * im.options.sigma()));
   a.min_weight = static_cast<float>(im.options.min_weight);
+  a.continuous = im.options.continuous_weights;
   a.out_ids = s.node_index.data();
   a.out_w = s.weight.data();
   backends::SkinningResult r;
