@@ -282,7 +282,12 @@ std::string RecordJson(const Record& r) {
   return os.str();
 }
 
-std::string Str(const std::string& s) { return "\"" + JsonEscape(s) + "\""; }
+std::string Str(const std::string& s) {
+  std::string o = JsonEscape(s);
+  o.insert(o.begin(), '"');
+  o.push_back('"');
+  return o;
+}
 template <typename T>
 std::string Num(T v) {
   std::ostringstream os;
