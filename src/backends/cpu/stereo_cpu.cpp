@@ -1,0 +1,309 @@
+// CPU (TBB) backend of the stereo matcher: census, cost volume, SGM path aggregation with
+// 8-lane 16-bit vectors (GCC vector extensions: SSE2 on x86-64, NEON on arm64, no -march
+// needed), winner-take-all and the left-right check. The per-pixel decisions are the shared
+// element functions of kernels/stereo_kernels.hpp, so the CUDA backend computes the same result.
+#include <tbb/parallel_for.h>
+
+#include <algorithm>
+#include <cmath>
+#include <cstring>
+#include <limits>
+#include <vector>
+
+#include "backends/stereo_ops.hpp"
+#include "context_impl.hpp"
+
+namespace nrslam::backends::cpu {
+namespace {
+
+using kernels::StereoParams;
+
+typedef std::int16_t V8 __attribute__((vector_size(16)));
+typedef std::uint8_t V8u8 __attribute__((vector_size(8)));
+
+inline V8 Load(const std::int16_t* p) {
+  V8 v;
+  std::memcpy(&v, p, sizeof(v));
+  return v;
+}
+inline void Store(std::int16_t* p, V8 v) { std::memcpy(p, &v, sizeof(v)); }
+inline V8 LoadCost(const std::uint8_t* p) {
+  V8u8 v;
+  std::memcpy(&v, p, sizeof(v));
+  return __builtin_convertvector(v, V8);
+}
+inline V8 Min(V8 a, V8 b) { return a < b ? a : b; }
+inline V8 Splat(int v) { return V8{} + static_cast<std::int16_t>(v); }
+inline int HMin(V8 v) {
+  int m = v[0];
+  for (int i = 1; i < 8; ++i) m = std::min<int>(m, v[i]);
+  return m;
+}
+
+// One row of matching costs. On x86-64 cloned for CPUs with POPCNT (picked at load time) and
+// without.
+#if defined(__x86_64__) && defined(__GNUC__)
+#define NRSLAM_POPCNT_CLONES __attribute__((target_clones("popcnt", "default")))
+#else
+#define NRSLAM_POPCNT_CLONES
+#endif
+NRSLAM_POPCNT_CLONES void CostRow(const std::uint64_t* cl, const std::uint64_t* cr,
+                                                                   const StereoParams& p, std::uint8_t* out) {
+  const int w = p.width;
+  for (int x = 0; x < w; ++x) {
+    std::uint8_t* c = out + static_cast<std::size_t>(x) * p.dstride;
+    const std::uint64_t l = cl[x];
+    // Indices k with a right pixel xr = x - min_disp - k inside the image.
+    const int k_lo = std::clamp(x - p.min_disp - (w - 1), 0, p.num_disp);
+    const int k_hi = std::clamp(x - p.min_disp + 1, k_lo, p.num_disp);  // exclusive
+    for (int k = 0; k < k_lo; ++k) c[k] = kernels::kMaxCensusCost;
+    const int xr0 = x - p.min_disp;
+    for (int k = k_lo; k < k_hi; ++k) c[k] = static_cast<std::uint8_t>(__builtin_popcountll(l ^ cr[xr0 - k]));
+    for (int k = k_hi; k < p.dstride; ++k) c[k] = kernels::kMaxCensusCost;
+  }
+}
+
+// One SGM step at one pixel: cur[1 + k] = C(k) + min(prev[1 + k], prev[k] + P1, prev[2 + k] + P1,
+// min(prev) + P2) - min(prev), or C(k) at a path start; adds (or, when `first`, writes) the
+// result into the aggregated costs `s`. prev/cur carry kPathBig sentinels at [0] and
+// [dstride + 1]. Returns min(cur).
+inline int Step(const std::uint8_t* c, const std::int16_t* prev, int prev_min, int p2, bool start, std::int16_t* cur,
+                std::int16_t* s, bool first, int nchunks, const V8* pad_big, const V8* pad_zero, V8 p1v) {
+  V8 vmin = Splat(kernels::kPathBig);
+  if (start) {
+    for (int ch = 0; ch < nchunks; ++ch) {
+      const V8 lr_store = LoadCost(c + ch * 8) & pad_zero[ch];
+      const V8 lr = lr_store | pad_big[ch];
+      Store(cur + 1 + ch * 8, lr);
+      vmin = Min(vmin, lr);
+      Store(s + ch * 8, first ? lr_store : Load(s + ch * 8) + lr_store);
+    }
+  } else {
+    const V8 jump = Splat(prev_min + p2);
+    const V8 pm = Splat(prev_min);
+    for (int ch = 0; ch < nchunks; ++ch) {
+      const V8 a = Load(prev + 1 + ch * 8);
+      const V8 b = Load(prev + ch * 8);
+      const V8 d = Load(prev + 2 + ch * 8);
+      const V8 t = Min(Min(a, Min(b, d) + p1v), jump);
+      const V8 lr_store = (LoadCost(c + ch * 8) + t - pm) & pad_zero[ch];
+      const V8 lr = lr_store | pad_big[ch];
+      Store(cur + 1 + ch * 8, lr);
+      vmin = Min(vmin, lr);
+      Store(s + ch * 8, first ? lr_store : Load(s + ch * 8) + lr_store);
+    }
+  }
+  return HMin(vmin);
+}
+
+inline int Intensity(const StereoParams& p, const std::uint8_t* left_padded, int x, int y) {
+  return left_padded[static_cast<std::size_t>(y + kernels::kPadY) * p.pitch + x + kernels::kPadX];
+}
+
+// Aggregates one horizontal path line (row y) in direction dx.
+void AggregateRow(const StereoParams& p, const std::uint8_t* left_padded, const std::uint8_t* cost,
+                  std::uint16_t* agg, int y, int dx, bool first, std::int16_t* prev, std::int16_t* cur,
+                  const V8* pad_big, const V8* pad_zero) {
+  const int nchunks = p.dstride / 8;
+  const std::size_t dstride = static_cast<std::size_t>(p.dstride);
+  prev[0] = prev[p.dstride + 1] = cur[0] = cur[p.dstride + 1] = kernels::kPathBig;
+  const V8 p1v = Splat(p.p1);
+  int prev_min = 0, prev_intensity = 0;
+  const int x0 = dx > 0 ? 0 : p.width - 1;
+  for (int x = x0; x >= 0 && x < p.width; x += dx) {
+    const std::size_t pix = static_cast<std::size_t>(y) * p.width + x;
+    const int intensity = Intensity(p, left_padded, x, y);
+    const int p2 = kernels::EdgeP2(p.p1, p.p2, p.p2_gamma, intensity, prev_intensity);
+    prev_min = Step(cost + pix * dstride, prev, prev_min, p2, x == x0, cur,
+                    reinterpret_cast<std::int16_t*>(agg + pix * dstride), first, nchunks, pad_big, pad_zero, p1v);
+    prev_intensity = intensity;
+    std::swap(prev, cur);
+  }
+}
+
+// Row state of one vertical or diagonal direction during a sweep.
+struct SweepDir {
+  int dx = 0, dy = 0;
+  std::vector<std::int16_t> prev, cur;  // width x (dstride + 2), sentinels kPathBig
+  std::vector<int> prev_min, cur_min;   // width
+};
+
+// Sweeps the rows top-down (dy = 1) or bottom-up (dy = -1) for the given directions (all with
+// that dy); pixels of a row run in parallel, each reading the previous row's path costs.
+void Sweep(const StereoParams& p, const std::uint8_t* left_padded, const std::uint8_t* cost, std::uint16_t* agg,
+           std::vector<SweepDir>& dirs, int dy, const V8* pad_big, const V8* pad_zero) {
+  const int nchunks = p.dstride / 8;
+  const std::size_t slot = static_cast<std::size_t>(p.dstride) + 2;
+  const std::size_t dstride = static_cast<std::size_t>(p.dstride);
+  for (auto& d : dirs) {
+    d.prev.assign(slot * p.width, static_cast<std::int16_t>(kernels::kPathBig));
+    d.cur.assign(slot * p.width, static_cast<std::int16_t>(kernels::kPathBig));
+    d.prev_min.assign(p.width, 0);
+    d.cur_min.assign(p.width, 0);
+  }
+  const V8 p1v = Splat(p.p1);
+  const int y0 = dy > 0 ? 0 : p.height - 1;
+  for (int y = y0; y >= 0 && y < p.height; y += dy) {
+    tbb::parallel_for(tbb::blocked_range<int>(0, p.width, 32), [&](const auto& r) {
+      for (int x = r.begin(); x < r.end(); ++x) {
+        const std::size_t pix = static_cast<std::size_t>(y) * p.width + x;
+        const int intensity = Intensity(p, left_padded, x, y);
+        const std::uint8_t* c = cost + pix * dstride;
+        std::int16_t* s = reinterpret_cast<std::int16_t*>(agg + pix * dstride);
+        for (auto& d : dirs) {
+          const int px = x - d.dx;
+          const bool start = y == y0 || px < 0 || px >= p.width;
+          const int p2 = start ? p.p2
+                               : kernels::EdgeP2(p.p1, p.p2, p.p2_gamma, intensity,
+                                                 Intensity(p, left_padded, px, y - dy));
+          const std::int16_t* prev = start ? d.prev.data() : d.prev.data() + px * slot;
+          d.cur_min[x] = Step(c, prev, start ? 0 : d.prev_min[px], p2, start, d.cur.data() + x * slot, s, false,
+                              nchunks, pad_big, pad_zero, p1v);
+        }
+      }
+    });
+    for (auto& d : dirs) {
+      std::swap(d.prev, d.cur);
+      std::swap(d.prev_min, d.cur_min);
+    }
+  }
+}
+
+}  // namespace
+
+Status ComputeStereo(const Context& ctx, const StereoParams& p, int num_paths, const StereoFrame& f,
+                     StereoWorkspace* ws) {
+  const std::size_t npix = static_cast<std::size_t>(p.width) * p.height;
+  const std::size_t nvol = npix * p.dstride;
+  NRSLAM_RETURN_IF_ERROR(ws->census_left.Resize(npix));
+  NRSLAM_RETURN_IF_ERROR(ws->census_right.Resize(npix));
+  NRSLAM_RETURN_IF_ERROR(ws->flags.Resize(npix));
+  NRSLAM_RETURN_IF_ERROR(ws->cost.Resize(nvol));
+  NRSLAM_RETURN_IF_ERROR(ws->aggregated.Resize(nvol));
+  NRSLAM_RETURN_IF_ERROR(ws->right_disp.Resize(npix));
+  std::uint64_t* cl = ws->census_left.data();
+  std::uint64_t* cr = ws->census_right.data();
+  std::uint8_t* flags = ws->flags.data();
+  std::uint8_t* cost = ws->cost.data();
+  std::uint16_t* agg = ws->aggregated.data();
+  std::int16_t* rdisp = ws->right_disp.data();
+
+  // Lane masks of the last chunk: lanes k >= num_disp are padding.
+  const int nchunks = p.dstride / 8;
+  std::vector<V8> pad_big(nchunks), pad_zero(nchunks);
+  for (int ch = 0; ch < nchunks; ++ch)
+    for (int i = 0; i < 8; ++i) {
+      const bool pad = ch * 8 + i >= p.num_disp;
+      pad_big[ch][i] = pad ? kernels::kPathBig : 0;
+      pad_zero[ch][i] = pad ? 0 : static_cast<std::int16_t>(-1);
+    }
+
+  ctx.impl().Run([&] {
+    // 1. Census of both images, flags of the left one.
+    tbb::parallel_for(tbb::blocked_range<int>(0, p.height, 8), [&](const auto& r) {
+      for (int y = r.begin(); y < r.end(); ++y) {
+        const std::size_t off = static_cast<std::size_t>(y + kernels::kPadY) * p.pitch + kernels::kPadX;
+        for (int x = 0; x < p.width; ++x) {
+          const std::size_t i = static_cast<std::size_t>(y) * p.width + x;
+          cl[i] = kernels::CensusAt(f.left_padded + off + x, p.pitch);
+          cr[i] = kernels::CensusAt(f.right_padded + off + x, p.pitch);
+          flags[i] = kernels::PixelFlags(f.left_padded + off + x, f.right_padded + off + x, p.pitch, p.saturation, p.texture_min_sum);
+        }
+      }
+    });
+    // 2./3. Per row (rows in parallel): the row of matching costs, then its horizontal paths
+    //    while the row is in cache (left-to-right writes the aggregated volume, right-to-left
+    //    adds); then a top-down and a bottom-up sweep over the rows for the
+    //    vertical and diagonal paths, so each row of the volume is visited three times in all.
+    tbb::parallel_for(tbb::blocked_range<int>(0, p.height, 2), [&](const auto& r) {
+      std::vector<std::int16_t> bufs(2 * (p.dstride + 2));
+      for (int y = r.begin(); y < r.end(); ++y) {
+        const std::size_t row = static_cast<std::size_t>(y) * p.width;
+        CostRow(cl + row, cr + row, p, cost + row * p.dstride);
+        AggregateRow(p, f.left_padded, cost, agg, y, 1, true, bufs.data(), bufs.data() + p.dstride + 2,
+                     pad_big.data(), pad_zero.data());
+        AggregateRow(p, f.left_padded, cost, agg, y, -1, false, bufs.data(), bufs.data() + p.dstride + 2,
+                     pad_big.data(), pad_zero.data());
+      }
+    });
+    for (int dy : {1, -1}) {
+      std::vector<SweepDir> dirs;
+      for (int dir = 2; dir < num_paths; ++dir) {
+        int ddx, ddy;
+        kernels::PathDirection(dir, &ddx, &ddy);
+        if (ddy != dy) continue;
+        dirs.emplace_back();
+        dirs.back().dx = ddx;
+        dirs.back().dy = ddy;
+      }
+      Sweep(p, f.left_padded, cost, agg, dirs, dy, pad_big.data(), pad_zero.data());
+    }
+    // 4. Per row: left winner-take-all (vectorised minimum search) and, in the same sweep over
+    //    the volume, the right-view disparities (first minimum over k, as kernels::WtaRight).
+    tbb::parallel_for(tbb::blocked_range<int>(0, p.height, 2), [&](const auto& r) {
+      // Right-view minima indexed j = (width - 1) - xr, so that the disparities of one left
+      // pixel map to consecutive j and can be compared 8 at a time.
+      std::vector<std::int16_t> rcost(p.width + 8), rk(p.width + 8);
+      std::vector<kernels::WtaResult> wta(p.width);
+      const V8 kBigV = Splat(0x7FFF);
+      const V8 lane_idx = {0, 1, 2, 3, 4, 5, 6, 7};
+      for (int y = r.begin(); y < r.end(); ++y) {
+        const std::size_t row = static_cast<std::size_t>(y) * p.width;
+        std::int16_t* rrow = rdisp + row;
+        std::fill(rcost.begin(), rcost.end(), static_cast<std::int16_t>(0x7FFF));
+        std::fill(rk.begin(), rk.end(), static_cast<std::int16_t>(-1));
+        for (int x = 0; x < p.width; ++x) {
+          const std::uint16_t* s = agg + (row + x) * p.dstride;
+          const std::int16_t* ss = reinterpret_cast<const std::int16_t*>(s);
+          // Minimum value (padding lanes excluded), its first index, then the minimum more
+          // than one index away.
+          V8 vm = kBigV;
+          for (int ch = 0; ch < nchunks; ++ch) vm = Min(vm, (Load(ss + ch * 8) & pad_zero[ch]) | (kBigV & ~pad_zero[ch]));
+          const int c1 = HMin(vm);
+          int best = 0;
+          while (s[best] != c1) ++best;
+          const V8 lo = Splat(best - 1), hi = Splat(best + 1);
+          V8 vm2 = kBigV;
+          for (int ch = 0; ch < nchunks; ++ch) {
+            const V8 idx = lane_idx + static_cast<std::int16_t>(ch * 8);
+            const V8 excluded = ((idx >= lo) & (idx <= hi)) | ~pad_zero[ch];
+            vm2 = Min(vm2, (Load(ss + ch * 8) & ~excluded) | (kBigV & excluded));
+          }
+          const int m2 = HMin(vm2);
+          const int c2 = m2 == 0x7FFF ? 0x7FFFFFFF : m2;
+          wta[x] = kernels::WtaFromBest(s, best, c1, c2, p);
+          // Right view: left pixel x at index k matches right pixel xr = x - min_disparity - k.
+          const int k_lo = std::max(0, x - p.min_disp - (p.width - 1));
+          const int k_hi = std::min(p.num_disp - 1, x - p.min_disp);
+          const int j0 = (p.width - 1) - x + p.min_disp;  // j = j0 + k
+          int k = k_lo;
+          for (; k + 7 <= k_hi; k += 8) {
+            const V8 c = Load(ss + k);
+            const V8 cur = Load(rcost.data() + j0 + k);
+            const V8 upd = c < cur;
+            Store(rcost.data() + j0 + k, (c & upd) | (cur & ~upd));
+            const V8 kv = lane_idx + static_cast<std::int16_t>(k);
+            Store(rk.data() + j0 + k, (kv & upd) | (Load(rk.data() + j0 + k) & ~upd));
+          }
+          for (; k <= k_hi; ++k) {
+            if (ss[k] < rcost[j0 + k]) {
+              rcost[j0 + k] = ss[k];
+              rk[j0 + k] = static_cast<std::int16_t>(k);
+            }
+          }
+        }
+        for (int xr = 0; xr < p.width; ++xr) rrow[xr] = rk[(p.width - 1) - xr];
+        for (int x = 0; x < p.width; ++x) {
+          const std::size_t i = row + x;
+          const bool ok = kernels::FinalizePixel(wta[x], x, flags + row, rrow, p);
+          f.out_disparity[i] = ok ? wta[x].disparity : std::numeric_limits<float>::quiet_NaN();
+          f.out_confidence[i] = ok ? wta[x].confidence : 0.0f;
+          f.out_valid[i] = ok ? 255 : 0;
+        }
+      }
+    });
+  });
+  return Status::Ok();
+}
+
+}  // namespace nrslam::backends::cpu
