@@ -24,3 +24,4 @@
 #include "nrslam/sim/common.hpp"
 #include "nrslam/sim/generate.hpp"
 #include "nrslam/sim/tissue_scene.hpp"
+#include "nrslam/stereo/stereo_matcher.hpp"
