@@ -13,6 +13,7 @@
 #include "nrslam/config.hpp"
 #include "context_impl.hpp"
 #include "emdq/emdq_kernels.hpp"
+#include "emdq/grid_knn.hpp"
 #include "emdq/kdtree.hpp"
 #include "validate.hpp"
 
@@ -149,22 +150,6 @@ Status CheckInputs(const std::vector<ke::V3>& a, const std::vector<ke::V3>& b, i
   return Status::Ok();
 }
 
-// Weighted Procrustes S1 ~ R S2 (shared with the CUDA backend): 2D closed form (rotation about z),
-// 3D Horn's quaternion method (proper rotation).
-void FitRotation(const std::vector<ke::V3>& s1, const std::vector<ke::V3>& s2, const std::vector<double>& w2,
-                 int dims, double* R) {
-  double A[9] = {0, 0, 0, 0, 0, 0, 0, 0, 0};
-  for (std::size_t j = 0; j < s1.size(); ++j) {
-    const double a[3] = {s1[j].x, s1[j].y, s1[j].z}, b[3] = {s2[j].x, s2[j].y, s2[j].z};
-    for (int r = 0; r < 3; ++r)
-      for (int c = 0; c < 3; ++c) A[r * 3 + c] += w2[j] * a[r] * b[c];
-  }
-  if (dims == 2)
-    ke::FitRotation2D(A, R);
-  else
-    ke::FitRotationHorn(A, R);
-}
-
 ke::V3 Rot(const double* R, ke::V3 v) {
   return {R[0] * v.x + R[1] * v.y + R[2] * v.z, R[3] * v.x + R[4] * v.y + R[5] * v.z,
           R[6] * v.x + R[7] * v.y + R[8] * v.z};
@@ -260,7 +245,7 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
   double ratio = 0;
   int scored = 0, rejected_scale = 0, rejected_count = 0;
   std::vector<ke::V3> s1(n), s2(n);
-  std::vector<double> dist(n), w2(n);
+  std::vector<double> dist(n);
   const double log_fail = std::log(1.0 - opt.r1p_confidence);
   // On CUDA all T trials are scored at once on the device; the accept/stop logic below replays them
   // in order, exactly as the CPU path that scores each trial on demand.
@@ -312,17 +297,26 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
         s2[j] = ke::Sub(p2[j], p2[b]);
       }
       for (int it = 0; it < opt.irls_iterations; ++it) {
+        // One pass: residual, IRLS weight and the weighted cross-covariance (same summation order
+        // as a separate FitRotation pass).
         double num = 0, den = 0;
+        double A[9] = {0, 0, 0, 0, 0, 0, 0, 0, 0};
         for (int j = 0; j < n; ++j) {
           const ke::V3 rs = Rot(R, s2[j]);
           const ke::V3 e{s1[j].x - m * rs.x, s1[j].y - m * rs.y, s1[j].z - m * rs.z};
           dist[j] = std::sqrt(ke::Norm2(e));
           const double w = dist[j] > 0 ? std::clamp(H / dist[j], 1e-8, 1.0) : 1.0;
-          w2[j] = w * w;
-          num += w2[j] * ke::Norm2(s1[j]);
-          den += w2[j] * ke::Norm2(s2[j]);
+          const double ww = w * w;
+          num += ww * ke::Norm2(s1[j]);
+          den += ww * ke::Norm2(s2[j]);
+          const double a3[3] = {s1[j].x, s1[j].y, s1[j].z}, b3[3] = {s2[j].x, s2[j].y, s2[j].z};
+          for (int r = 0; r < 3; ++r)
+            for (int c = 0; c < 3; ++c) A[r * 3 + c] += ww * a3[r] * b3[c];
         }
-        FitRotation(s1, s2, w2, d, R);
+        if (d == 2)
+          ke::FitRotation2D(A, R);
+        else
+          ke::FitRotationHorn(A, R);
         m = den > 0 ? std::sqrt(num / den) : 1.0;
       }
       for (int j = 0; j < n; ++j) {
@@ -382,9 +376,11 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
   const int m2 = 2 * m_nb;
   std::vector<std::int32_t> nb_ids(static_cast<std::size_t>(n) * m2, -1);
   std::vector<double> nb_w(static_cast<std::size_t>(n) * m2, 0.0);
-  emdq_detail::KdTree tree1;
-  tree1.Build(p1.data(), n, d);
-  tree_all.Build(p2.data(), n, d);  // p2 is moved into this->x2 below; the tree is rebuilt there
+  // All-points kNN on uniform bucket grids (same neighbour sets as the kd-tree's, fewer operations).
+  emdq_detail::GridKnn grid1, grid2;
+  grid1.Build(p1.data(), n, d, m_nb);
+  grid2.Build(p2.data(), n, d, m_nb);
+  tree_all.Build(p2.data(), n, d);  // for field uncertainty queries; p2's storage moves into x2 below
   ctx.impl().Run([&] {
     tbb::parallel_for(tbb::blocked_range<int>(0, n, 64), [&](const tbb::blocked_range<int>& rg) {
       std::vector<std::int32_t> ids(m_nb);
@@ -392,8 +388,8 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
       std::vector<std::uint64_t> keys;
       for (int i = rg.begin(); i < rg.end(); ++i) {
         for (int space = 0; space < 2; ++space) {
-          const auto& tree = space == 0 ? tree1 : tree_all;
-          const int c = tree.KnnUnordered(space == 0 ? p1[i] : p2[i], m_nb, ids.data(), dd.data(), keys);
+          const auto& grid = space == 0 ? grid1 : grid2;
+          const int c = grid.KnnUnordered(space == 0 ? p1[i] : p2[i], m_nb, ids.data(), dd.data(), keys);
           for (int t = 0; t < c; ++t) {
             const std::size_t slot = static_cast<std::size_t>(i) * m2 + space * m_nb + t;
             const int j = ids[t];
@@ -479,7 +475,7 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
 
   // Keep the field.
   x2 = std::move(p2);
-  tree_all.Build(x2.data(), n, d);
+  tree_all.Rebind(x2.data());  // same points (moved storage): no rebuild
   dq = std::move(dq_v);
   mu = std::move(mu_v);
   err2 = e2;

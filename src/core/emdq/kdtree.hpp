@@ -114,6 +114,9 @@ class KdTree {
     return k;
   }
 
+  // Points the tree reads (after the caller moved their storage, e.g. a std::vector move).
+  void Rebind(const kernels::emdq::V3* pts) { pts_ = pts; }
+
  private:
   static constexpr int kLeaf = 16;
   struct Node {

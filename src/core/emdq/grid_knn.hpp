@@ -1,0 +1,154 @@
+// Internal: all-points k-nearest-neighbour queries on a uniform 2D bucket grid (host only), for the
+// EMDQ neighbour graph. Points are bucketed on their two widest axes (so a 3D surface seen by a camera
+// still fills the grid); distances are full 2D/3D. A query scans the block of cells around its cell,
+// grown ring by ring until the k-th candidate is provably closer than anything outside the block.
+// The result is the k smallest keys (float(d2) bits, id): the same set as KdTree::KnnUnordered.
+#pragma once
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <limits>
+#include <vector>
+
+#include "emdq_kernels.hpp"
+
+namespace nrslam::emdq_detail {
+
+class GridKnn {
+ public:
+  // `pts` must outlive the grid. `k` is the neighbour count the cell size is tuned for.
+  void Build(const kernels::emdq::V3* pts, std::size_t n, int dims, int k) {
+    pts_ = pts;
+    dims_ = dims;
+    n_ = static_cast<std::int32_t>(n);
+    if (n == 0) return;
+    double lo[3] = {1e300, 1e300, 1e300}, hi[3] = {-1e300, -1e300, -1e300};
+    for (std::size_t i = 0; i < n; ++i) {
+      const double c[3] = {pts[i].x, pts[i].y, pts[i].z};
+      for (int a = 0; a < 3; ++a) {
+        lo[a] = std::min(lo[a], c[a]);
+        hi[a] = std::max(hi[a], c[a]);
+      }
+    }
+    // The two widest axes.
+    int ax[3] = {0, 1, 2};
+    const int na = dims == 3 ? 3 : 2;
+    std::sort(ax, ax + na, [&](int a, int b) { return hi[a] - lo[a] > hi[b] - lo[b] || (hi[a] - lo[a] == hi[b] - lo[b] && a < b); });
+    a0_ = ax[0];
+    a1_ = ax[1];
+    lo0_ = lo[a0_];
+    lo1_ = lo[a1_];
+    const double e0 = hi[a0_] - lo0_;
+    const double e1 = std::max(hi[a1_] - lo1_, 1e-3 * e0);
+    // Cell side: a disc of that radius holds about k points at the mean density.
+    // Cell side: kCellFactor x the radius of a disc holding about k points at the mean density.
+    double c = e0 > 0 ? kCellFactor * std::sqrt(e0 * e1 * std::max(k, 1) / (3.14159265358979 * static_cast<double>(n))) : 1.0;
+    if (!(c > 0) || !std::isfinite(c)) c = 1.0;
+    nx_ = std::clamp(static_cast<int>(e0 / c) + 1, 1, 1 << 12);
+    ny_ = std::clamp(static_cast<int>(e1 / c) + 1, 1, 1 << 12);
+    cell_ = c;
+    inv_cell_ = 1.0 / c;
+    const std::size_t cells = static_cast<std::size_t>(nx_) * ny_;
+    start_.assign(cells + 1, 0);
+    std::vector<std::int32_t> cell_of(n);
+    for (std::size_t i = 0; i < n; ++i) {
+      cell_of[i] = CellIndex(pts[i]);
+      ++start_[cell_of[i] + 1];
+    }
+    for (std::size_t k2 = 0; k2 < cells; ++k2) start_[k2 + 1] += start_[k2];
+    std::vector<std::int32_t> fill(start_.begin(), start_.end() - 1);
+    ids_.resize(n);
+    sorted_.resize(n);
+    for (std::size_t i = 0; i < n; ++i) {  // stable: ids ascending within a cell
+      const std::int32_t slot = fill[cell_of[i]]++;
+      ids_[slot] = static_cast<std::int32_t>(i);
+      sorted_[slot] = pts[i];
+    }
+  }
+
+  // The k nearest points to q (unordered; ties within float rounding broken by index): ids and exact
+  // double squared distances. Returns min(k, n). `keys` is per caller scratch.
+  int KnnUnordered(const kernels::emdq::V3& q, int k, std::int32_t* ids, double* d2, std::vector<std::uint64_t>& keys) const {
+    if (n_ == 0 || k <= 0) return 0;
+    k = std::min(k, static_cast<int>(n_));
+    keys.clear();
+    const double q0 = Axis(q, a0_), q1 = Axis(q, a1_);
+    const int cx = std::clamp(static_cast<int>(std::floor((q0 - lo0_) * inv_cell_)), 0, nx_ - 1);
+    const int cy = std::clamp(static_cast<int>(std::floor((q1 - lo1_) * inv_cell_)), 0, ny_ - 1);
+    const int rmax = std::max({cx, nx_ - 1 - cx, cy, ny_ - 1 - cy});
+    for (int r = 0;; ++r) {
+      // Cells of ring r (Chebyshev distance r from the query's cell), clipped to the grid.
+      const int x0 = cx - r, x1 = cx + r, y0 = cy - r, y1 = cy + r;
+      for (int y = std::max(y0, 0); y <= std::min(y1, ny_ - 1); ++y) {
+        if (y == y0 || y == y1) {
+          for (int x = std::max(x0, 0); x <= std::min(x1, nx_ - 1); ++x) Scan(x, y, q, keys);
+        } else {
+          if (x0 >= 0) Scan(x0, y, q, keys);
+          if (x1 < nx_ && x1 != x0) Scan(x1, y, q, keys);
+        }
+      }
+      if (r >= rmax) break;  // the block covers the grid: every point is a candidate
+      if (static_cast<int>(keys.size()) < k) continue;
+      // Lower bound on the distance of any point outside the block (sides at the grid edge hold none).
+      double bd = std::numeric_limits<double>::infinity();
+      if (x0 > 0) bd = std::min(bd, q0 - (lo0_ + x0 * cell_));
+      if (x1 < nx_ - 1) bd = std::min(bd, lo0_ + (x1 + 1) * cell_ - q0);
+      if (y0 > 0) bd = std::min(bd, q1 - (lo1_ + y0 * cell_));
+      if (y1 < ny_ - 1) bd = std::min(bd, lo1_ + (y1 + 1) * cell_ - q1);
+      std::nth_element(keys.begin(), keys.begin() + (k - 1), keys.end());
+      // Strict with a margin far above float rounding: no outside point can tie with the k-th key.
+      if (bd >= 0 && KeyDist(keys[k - 1]) < bd * bd * (1.0 - 1e-6)) break;
+    }
+    if (static_cast<int>(keys.size()) > k) std::nth_element(keys.begin(), keys.begin() + (k - 1), keys.end());
+    for (int t = 0; t < k; ++t) {
+      ids[t] = static_cast<std::int32_t>(keys[t] & 0xffffffffu);
+      const auto& p = pts_[ids[t]];
+      const double dx = p.x - q.x, dy = p.y - q.y, dz = dims_ == 3 ? p.z - q.z : 0.0;
+      d2[t] = dx * dx + dy * dy + dz * dz;
+    }
+    return k;
+  }
+
+ private:
+  // 0.5 measured best of 0.4-1.0 by instruction count (callgrind, N = 500-5000, 2D and 3D).
+  static constexpr double kCellFactor = 0.5;
+  static double Axis(const kernels::emdq::V3& p, int a) { return a == 0 ? p.x : (a == 1 ? p.y : p.z); }
+  std::int32_t CellIndex(const kernels::emdq::V3& p) const {
+    const int x = std::clamp(static_cast<int>(std::floor((Axis(p, a0_) - lo0_) * inv_cell_)), 0, nx_ - 1);
+    const int y = std::clamp(static_cast<int>(std::floor((Axis(p, a1_) - lo1_) * inv_cell_)), 0, ny_ - 1);
+    return y * nx_ + x;
+  }
+  static std::uint64_t Key(double d2, std::int32_t id) {
+    const float f = static_cast<float>(d2);
+    std::uint32_t bits;
+    std::memcpy(&bits, &f, sizeof(bits));
+    return (static_cast<std::uint64_t>(bits) << 32) | static_cast<std::uint32_t>(id);
+  }
+  static double KeyDist(std::uint64_t key) {
+    const auto bits = static_cast<std::uint32_t>(key >> 32);
+    float f;
+    std::memcpy(&f, &bits, sizeof(f));
+    return f;
+  }
+  void Scan(int x, int y, const kernels::emdq::V3& q, std::vector<std::uint64_t>& keys) const {
+    const std::size_t c = static_cast<std::size_t>(y) * nx_ + x;
+    for (std::int32_t t = start_[c]; t < start_[c + 1]; ++t) {
+      const auto& p = sorted_[t];
+      const double dx = p.x - q.x, dy = p.y - q.y, dz = dims_ == 3 ? p.z - q.z : 0.0;
+      keys.push_back(Key(dx * dx + dy * dy + dz * dz, ids_[t]));
+    }
+  }
+
+  const kernels::emdq::V3* pts_ = nullptr;
+  int dims_ = 2;
+  std::int32_t n_ = 0;
+  int a0_ = 0, a1_ = 1;
+  int nx_ = 1, ny_ = 1;
+  double lo0_ = 0, lo1_ = 0, cell_ = 1, inv_cell_ = 1;
+  std::vector<std::int32_t> start_, ids_;
+  std::vector<kernels::emdq::V3> sorted_;
+};
+
+}  // namespace nrslam::emdq_detail
