@@ -11,7 +11,8 @@
 //   nrslam_match_eval --sequence DIR --frames I J      (not available yet: see docs/emdq.md)
 // Options: --scale S (EMDQ 2D scale; default from the image size, else the bounding box),
 //          --emdq-threshold PX (EMDQ's inlier threshold H; default 0 = EMDQ's own 20 px * scale;
-//          negative = the evaluation threshold below), --mask-out FILE, --out-png FILE, --json FILE, --seed S.
+//          negative = the evaluation threshold below), --emdq-decision PX (EMDQ's final decision
+//          threshold Hd; default 0 = H; negative = the evaluation threshold), --mask-out FILE, --out-png FILE, --json FILE, --seed S.
 // A match is a GT inlier when its transfer error is < 3 px (homography) or its Sampson distance is
 // < 2 px (fundamental). OpenCV's methods use the same threshold, confidence 0.999 and 10000 iterations.
 #include <opencv2/calib3d.hpp>
@@ -52,6 +53,7 @@ struct Args {
   int frame_i = -1, frame_j = -1;
   double scale = 0;
   double emdq_threshold = 0;  // px; 0 = EMDQ's own 20 px * scale; < 0 = the evaluation threshold (3 or 2 px)
+  double emdq_decision = 0;   // px; 0 = H; < 0 = the evaluation threshold (3 or 2 px)
   std::optional<double> synthetic;
   int num = 1000, dims = 2;
   std::uint64_t seed = 0;
@@ -139,6 +141,7 @@ int main(int argc, char** argv) {
     else if (k == "--model-type") a.model_type = next();
     else if (k == "--scale") a.scale = std::atof(next().c_str());
     else if (k == "--emdq-threshold") a.emdq_threshold = std::atof(next().c_str());
+    else if (k == "--emdq-decision") a.emdq_decision = std::atof(next().c_str());
     else if (k == "--mask-out") a.mask_out = next();
     else if (k == "--out-png") a.out_png = next();
     else if (k == "--json") a.json = next();
@@ -297,8 +300,8 @@ int main(int argc, char** argv) {
   const double emdq_h = a.emdq_threshold < 0 ? threshold : a.emdq_threshold;
   std::optional<double> fixed_h;
   if (emdq_h > 0) fixed_h = emdq_h;
-  if (fixed_h) {
-    // H = threshold_px * scale: resolve the scale first, as Emdq does.
+  // Pixel values are converted to scale-1 options with the scale Emdq will use.
+  auto resolved_scale = [&]() {
     double s = eo.scale;
     if (!(s > 0)) {
       if (eo.image_width > 0)
@@ -315,7 +318,17 @@ int main(int argc, char** argv) {
         s = 0.5 * ((hx - lx) / eo.scale_ref_width + (hy - ly) / eo.scale_ref_height);
       }
     }
+    return s;
+  };
+  if (fixed_h) {  // H = threshold_px * scale
+    const double s = resolved_scale();
     if (s > 0) eo.threshold_px = *fixed_h / s;
+  }
+  // --emdq-decision PX: the final decision threshold Hd in pixels (< 0: the evaluation threshold).
+  const double emdq_hd = a.emdq_decision < 0 ? threshold : a.emdq_decision;
+  if (emdq_hd > 0) {
+    const double s = resolved_scale();
+    if (s > 0) eo.decision_threshold_px = emdq_hd / s;
   }
   auto emdq = Emdq::Create(nrslam::Context::Cpu(), eo);
   if (!emdq.ok()) Fail(emdq.status().ToString());

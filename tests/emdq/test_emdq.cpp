@@ -1,6 +1,7 @@
 #include <Eigen/Geometry>
 #include <algorithm>
 #include <catch2/catch.hpp>
+#include <limits>
 #include <random>
 
 #include "../../src/core/emdq/emdq_kernels.hpp"  // element functions under test
@@ -399,4 +400,56 @@ TEST_CASE("emdq random, duplicated and degenerate inputs never crash or return N
     for (const auto& s : *f) REQUIRE(std::isfinite(s.x_mapped.x()));
   }
   WARN("random small inputs: " << successes << " of 60 runs succeeded, the others failed with a typed status");
+}
+
+TEST_CASE("emdq final decision threshold: 0 and H give the EM rule, a tighter one keeps only close matches", "[emdq]") {
+  EmdqOptions bad;
+  bad.decision_threshold_px = -1;
+  auto eb = Emdq::Create(test::CpuContext(), bad);
+  REQUIRE(!eb.ok());
+  CHECK(eb.status().code() == StatusCode::kInvalidArgument);
+  CHECK_THAT(eb.status().message(), Catch::Contains("decision_threshold_px"));
+  bad = EmdqOptions{};
+  bad.decision_threshold_rel_3d = std::numeric_limits<double>::quiet_NaN();
+  CHECK_THAT(Emdq::Create(test::CpuContext(), bad).status().message(), Catch::Contains("decision_threshold_rel_3d"));
+
+  for (int dims : {2, 3}) {
+    SyntheticMatchOptions so = dims == 3 ? SyntheticMatchOptions3D() : SyntheticMatchOptions();
+    so.num_matches = 600;
+    so.outlier_ratio = 0.5;
+    so.seed = 3;
+    const SyntheticMatches m = MakeSyntheticMatches(so, dims);
+    EmdqOptions o;
+    o.image_width = 800;
+    o.image_height = 600;
+    auto e0 = Emdq::Create(test::CpuContext(), o).value();
+    const auto r0 = Run(e0, m, dims).value();
+    // Hd = H explicitly: the same decision as the default.
+    EmdqOptions oh = o;
+    oh.decision_threshold_px = o.threshold_px;
+    oh.decision_threshold_rel_3d = o.threshold_rel_3d;
+    auto eh = Emdq::Create(test::CpuContext(), oh).value();
+    const auto rh = Run(eh, m, dims).value();
+    CHECK(rh.inlier == r0.inlier);
+    // Hd = H / 4: a subset of the default inliers, each with e < Hd; the EM quantities are unchanged.
+    EmdqOptions ot = o;
+    ot.decision_threshold_px = o.threshold_px / 4;
+    ot.decision_threshold_rel_3d = o.threshold_rel_3d / 4;
+    auto et = Emdq::Create(test::CpuContext(), ot).value();
+    const auto rt = Run(et, m, dims).value();
+    const double hd = r0.threshold / 4;
+    int kept = 0;
+    for (std::size_t i = 0; i < rt.inlier.size(); ++i) {
+      CHECK(rt.p[i] == r0.p[i]);
+      if (rt.inlier[i]) {
+        ++kept;
+        CHECK(r0.inlier[i]);
+        CHECK(rt.error2[i] < hd * hd);
+      } else if (r0.inlier[i]) {
+        CHECK(rt.error2[i] >= hd * hd);
+      }
+    }
+    CHECK(kept > 0);
+    CHECK(kept <= r0.num_inliers);
+  }
 }

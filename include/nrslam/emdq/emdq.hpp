@@ -56,6 +56,11 @@ struct NRSLAM_EXPORT EmdqOptions {
   double scale_ref_height = 270.0;
   // Inlier threshold H at scale 1, pixels (H = 20 px * scale). > 0
   double threshold_px = 20.0;
+  // Final inlier decision p > 0.5 and e^2 < Hd^2 with Hd = decision_threshold_px * scale, pixels at
+  // scale 1; 0 = H (the EM threshold, the authors' rule). A tighter Hd keeps R1P and the EM loop at H
+  // but rejects matches the smooth field misses by more than Hd (e.g. rigid scenes scored at 3 px).
+  // >= 0
+  double decision_threshold_px = 0.0;
   // EM neighbour kernel radius r at scale 1, pixels (K = exp(-d^2 / r^2)). > 0
   double kernel_radius_px = 80.0;
   // Outlier density a at scale 1, per px^2 (a = 1e-5 / scale^2). > 0
@@ -68,6 +73,7 @@ struct NRSLAM_EXPORT EmdqOptions {
   double scale_3d = 0.0;
   double threshold_rel_3d = 0.1;       // H = threshold_rel_3d * s. > 0
   double kernel_radius_rel_3d = 0.3;   // r = kernel_radius_rel_3d * s. > 0
+  double decision_threshold_rel_3d = 0.0;  // final decision Hd = this * s; 0 = H. >= 0
   // a = outlier_density_rel_3d / s^3 (per m^3). > 0. The authors use 20; with the (2 pi sigma^2)^(3/2)
   // normaliser and the count-based gamma that value makes every posterior < 0.5 at 85 % outliers
   // (gamma collapses to its floor), so nrslam defaults to 1 (docs/emdq.md). The presets keep 20.

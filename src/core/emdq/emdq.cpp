@@ -60,6 +60,10 @@ Status EmdqOptions::Validate() const {
   NRSLAM_OPTION_GT(kOwner, scale_ref_height, 0);
   NRSLAM_OPTION_GT(kOwner, threshold_px, 0);
   NRSLAM_OPTION_FINITE(kOwner, threshold_px);
+  NRSLAM_OPTION_FINITE(kOwner, decision_threshold_px);
+  NRSLAM_OPTION_GE(kOwner, decision_threshold_px, 0);
+  NRSLAM_OPTION_FINITE(kOwner, decision_threshold_rel_3d);
+  NRSLAM_OPTION_GE(kOwner, decision_threshold_rel_3d, 0);
   NRSLAM_OPTION_GT(kOwner, kernel_radius_px, 0);
   NRSLAM_OPTION_FINITE(kOwner, kernel_radius_px);
   NRSLAM_OPTION_GT(kOwner, outlier_density_px, 0);
@@ -220,6 +224,9 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
     return InvalidArgument("Emdq: the inlier threshold H = " + std::to_string(H) +
                            " is not positive (scale from degenerate points?)");
   const double H2 = H * H;
+  // Final decision threshold (0 = H).
+  const double Hd_opt = d == 2 ? opt.decision_threshold_px * scale : opt.decision_threshold_rel_3d * scale;
+  const double Hd2 = Hd_opt > 0 ? Hd_opt * Hd_opt : H2;
   const double beta = 1.0 / (r_kernel * r_kernel);
 
   EmdqResult res;
@@ -467,7 +474,7 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
   res.dq.resize(n);
   res.mu = mu_v;
   for (int i = 0; i < n; ++i) {
-    res.inlier[i] = p[i] > 0.5 && e2[i] < H2;
+    res.inlier[i] = p[i] > 0.5 && e2[i] < Hd2;
     res.num_inliers += res.inlier[i];
     res.error2_normalised[i] = e2[i] / H2;
     std::copy(dq_v[i].v, dq_v[i].v + 8, res.dq[i].begin());
