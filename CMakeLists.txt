@@ -19,6 +19,7 @@ option(NRSLAM_BUILD_EXAMPLES "Build the example programs" ${PROJECT_IS_TOP_LEVEL
 option(NRSLAM_BUILD_BENCHMARKS "Build nrslam_bench" ${PROJECT_IS_TOP_LEVEL})
 option(NRSLAM_INSTALL "Generate the install target" ${PROJECT_IS_TOP_LEVEL})
 option(NRSLAM_WERROR "Treat warnings as errors" OFF)
+option(NRSLAM_WITH_VIDEOIO "Read side-by-side stereo video files (OpenCV videoio)" ON)
 
 set(CMAKE_CXX_STANDARD 20)
 set(CMAKE_CXX_STANDARD_REQUIRED ON)
@@ -68,12 +69,21 @@ else()
   set(NRSLAM_CUDA_ENABLED_01 0)
   set(NRSLAM_CUDA_ARCHS_STRING "")
 endif()
+if(NRSLAM_WITH_VIDEOIO)
+  set(NRSLAM_WITH_VIDEOIO_01 1)
+else()
+  set(NRSLAM_WITH_VIDEOIO_01 0)
+endif()
 message(STATUS "nrslam ${PROJECT_VERSION}: CUDA backend ${NRSLAM_CUDA_ENABLED} (NRSLAM_WITH_CUDA=${NRSLAM_WITH_CUDA})"
                " architectures '${NRSLAM_CUDA_ARCHS_STRING}'")
 
 # ---- dependencies (Debian packages; scripts/setup installs them) --------------------------------
 find_package(Eigen3 3.4 REQUIRED NO_MODULE)
-find_package(OpenCV 4 REQUIRED COMPONENTS core imgproc imgcodecs features2d calib3d videoio)
+set(_nrslam_cv_components core imgproc imgcodecs features2d calib3d)
+if(NRSLAM_WITH_VIDEOIO)
+  list(APPEND _nrslam_cv_components videoio)
+endif()
+find_package(OpenCV 4 REQUIRED COMPONENTS ${_nrslam_cv_components})
 find_package(Ceres 2 REQUIRED)
 find_package(TBB REQUIRED)
 

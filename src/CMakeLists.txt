@@ -25,7 +25,7 @@ target_include_directories(nrslam
   PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/core ${CMAKE_CURRENT_SOURCE_DIR})
 target_link_libraries(nrslam
   PUBLIC Eigen3::Eigen opencv_core
-  PRIVATE TBB::tbb Ceres::ceres opencv_imgproc opencv_imgcodecs opencv_features2d opencv_calib3d opencv_videoio
+  PRIVATE TBB::tbb Ceres::ceres opencv_imgproc opencv_imgcodecs opencv_features2d opencv_calib3d $<$<BOOL:${NRSLAM_WITH_VIDEOIO}>:opencv_videoio>
           $<BUILD_INTERFACE:nrslam_warnings>)
 set_target_properties(nrslam PROPERTIES
   CXX_VISIBILITY_PRESET hidden CUDA_VISIBILITY_PRESET hidden VISIBILITY_INLINES_HIDDEN ON

@@ -3,7 +3,10 @@
 #include <opencv2/core.hpp>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
+#include "nrslam/config.hpp"
+#if NRSLAM_WITH_VIDEOIO
 #include <opencv2/videoio.hpp>
+#endif
 #include <random>
 
 #include "io/io_test_util.hpp"
@@ -379,6 +382,7 @@ TEST_CASE("image folders + calibration file", "[io][sequence]") {
   }
 }
 
+#if NRSLAM_WITH_VIDEOIO
 TEST_CASE("side-by-side stereo video", "[io][sequence]") {
   test::TempDir tmp("seq");
   const std::string video = tmp / "pair.avi";
@@ -444,6 +448,8 @@ TEST_CASE("side-by-side stereo video", "[io][sequence]") {
                  Catch::Contains("pair.yaml") && Catch::Contains("size mismatch"));
   }
 }
+
+#endif
 
 TEST_CASE("Redwood and TUM layouts: bad inputs name the file", "[io][sequence]") {
   test::TempDir tmp("rgbd");

@@ -7,7 +7,10 @@
 #include <opencv2/core.hpp>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
+#include "nrslam/config.hpp"
+#if NRSLAM_WITH_VIDEOIO
 #include <opencv2/videoio.hpp>
+#endif
 
 #include "io/calibration.hpp"
 #include "io/io_util.hpp"
@@ -612,6 +615,7 @@ Expected<std::unique_ptr<SequenceReader>> OpenTum(const fs::path& dir, const std
 
 // ---- side-by-side video -----------------------------------------------------------------------
 
+#if NRSLAM_WITH_VIDEOIO
 class SideBySideReader final : public SequenceReader {
  public:
   SequenceInfo info_;
@@ -718,6 +722,12 @@ Expected<std::unique_ptr<SequenceReader>> OpenSideBySide(const fs::path& file, c
   }
   return std::unique_ptr<SequenceReader>(std::move(reader));
 }
+#else
+Expected<std::unique_ptr<SequenceReader>> OpenSideBySide(const fs::path& file, const std::string&) {
+  return Unavailable("side-by-side video " + file.string() +
+                     ": this nrslam was built without OpenCV videoio (NRSLAM_WITH_VIDEOIO=OFF)");
+}
+#endif
 
 Expected<SequenceFormat> Detect(const fs::path& p) {
   if (IsFile(p)) return SequenceFormat::kSideBySide;
