@@ -42,7 +42,7 @@ struct Args {
   std::string left, right, gt, gt_format, backend = "auto", json, out_png;
   bool has_min = false, has_max = false;
   int min_disp = 0, max_disp = 0;
-  int paths = 8;
+  int paths = nrslam::StereoOptions{}.num_paths;  // the library default
   int repeats = 3;
 };
 

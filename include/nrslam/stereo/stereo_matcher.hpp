@@ -40,8 +40,9 @@ struct StereoOptions {
   // max > min, max - min <= 1024, |min| < image width and max <= image width.
   int min_disparity = 0;
   int max_disparity = 128;
-  // SGM aggregation paths: 4 (horizontal + vertical) or 8 (plus diagonals).
-  int num_paths = 8;
+  // SGM aggregation paths: 4 (horizontal + vertical) or 8 (plus diagonals). 4 is the default:
+  // on the shared pairs 8 paths change bad-2 by at most 1 percentage point at 1.3-5x the CPU time.
+  int num_paths = 4;
   // Penalty for a disparity change of 1 px between neighbours, census-Hamming units (cost 0..62).
   // 0 <= p1 < p2.
   int p1 = 10;
@@ -70,7 +71,7 @@ struct StereoOptions {
   // Names the first bad field, e.g. "StereoOptions.num_paths = 6: must be 4 or 8".
   NRSLAM_EXPORT Status Validate() const;
 
-  // The defaults above: 8 paths, equiangular sub-pixel, left-right check, speckle filter.
+  // The defaults above: 4 paths, equiangular sub-pixel, left-right check, speckle filter.
   static StereoOptions Default() { return {}; }
   // 4 paths, no speckle filter: the fastest configuration.
   static StereoOptions Fast() {
@@ -82,6 +83,7 @@ struct StereoOptions {
   // 8 paths, larger speckle window and stricter uniqueness: fewer, more reliable pixels.
   static StereoOptions Accurate() {
     StereoOptions o;
+    o.num_paths = 8;
     o.uniqueness_ratio = 10;
     o.speckle_window = 200;
     return o;

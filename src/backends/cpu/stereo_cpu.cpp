@@ -169,6 +169,45 @@ void Sweep(const StereoParams& p, const std::uint8_t* left_padded, const std::ui
   }
 }
 
+// Vertical paths only (4-path aggregation): columns are independent, so strips of columns run
+// in parallel, each sweeping all rows top-down and then bottom-up with its path state in cache.
+// One parallel loop in all instead of one per row (no per-row synchronisation).
+void SweepVerticalStrips(const StereoParams& p, const std::uint8_t* left_padded, const std::uint8_t* cost,
+                         std::uint16_t* agg, const V8* pad_big, const V8* pad_zero) {
+  constexpr int kStrip = 16;
+  const int nchunks = p.dstride / 8;
+  const std::size_t slot = static_cast<std::size_t>(p.dstride) + 2;
+  const std::size_t dstride = static_cast<std::size_t>(p.dstride);
+  const int nstrips = (p.width + kStrip - 1) / kStrip;
+  const V8 p1v = Splat(p.p1);
+  tbb::parallel_for(tbb::blocked_range<int>(0, nstrips, 1), [&](const auto& r) {
+    std::vector<std::int16_t> prev(slot * kStrip, static_cast<std::int16_t>(kernels::kPathBig));
+    std::vector<std::int16_t> cur(slot * kStrip, static_cast<std::int16_t>(kernels::kPathBig));
+    int prev_min[kStrip] = {}, cur_min[kStrip] = {};
+    for (int strip = r.begin(); strip < r.end(); ++strip) {
+      const int xa = strip * kStrip, xb = std::min(p.width, xa + kStrip);
+      for (int dy : {1, -1}) {
+        const int y0 = dy > 0 ? 0 : p.height - 1;
+        for (int y = y0; y >= 0 && y < p.height; y += dy) {
+          const bool start = y == y0;
+          for (int x = xa; x < xb; ++x) {
+            const int i = x - xa;
+            const std::size_t pix = static_cast<std::size_t>(y) * p.width + x;
+            const int p2 = start ? p.p2
+                                 : kernels::EdgeP2(p.p1, p.p2, p.p2_gamma, Intensity(p, left_padded, x, y),
+                                                   Intensity(p, left_padded, x, y - dy));
+            cur_min[i] = Step(cost + pix * dstride, prev.data() + i * slot, start ? 0 : prev_min[i], p2, start,
+                              cur.data() + i * slot, reinterpret_cast<std::int16_t*>(agg + pix * dstride), false,
+                              nchunks, pad_big, pad_zero, p1v);
+          }
+          std::swap(prev, cur);
+          std::swap(prev_min, cur_min);
+        }
+      }
+    }
+  });
+}
+
 }  // namespace
 
 Status ComputeStereo(const Context& ctx, const StereoParams& p, int num_paths, const StereoFrame& f,
@@ -226,7 +265,9 @@ Status ComputeStereo(const Context& ctx, const StereoParams& p, int num_paths, c
                      pad_big.data(), pad_zero.data());
       }
     });
+    if (num_paths == 4) SweepVerticalStrips(p, f.left_padded, cost, agg, pad_big.data(), pad_zero.data());
     for (int dy : {1, -1}) {
+      if (num_paths == 4) break;
       std::vector<SweepDir> dirs;
       for (int dir = 2; dir < num_paths; ++dir) {
         int ddx, ddy;
