@@ -40,6 +40,40 @@ inline int HMin(V8 v) {
   return m;
 }
 
+typedef std::uint16_t VU8 __attribute__((vector_size(16)));
+
+// Census strings of one row, 8 pixels at a time: the same bits as kernels::CensusAt (the 62
+// comparisons shifted in window order, first at the top), collected in four 16-bit lanes per
+// pixel (14 + 16 + 16 + 16 bits) and packed at the end. `c` is the padded-image pointer of
+// pixel 0 of the row.
+void CensusRow(const std::uint8_t* c, int pitch, int width, std::uint64_t* out) {
+  static_assert(kernels::kCensusW * kernels::kCensusH - 1 == 62, "census of 62 bits");
+  int x = 0;
+  for (; x + 8 <= width; x += 8) {
+    V8u8 cb;
+    std::memcpy(&cb, c + x, sizeof(cb));
+    const VU8 centre = __builtin_convertvector(cb, VU8);
+    VU8 acc[4] = {};
+    int t = 0;
+    for (int dy = -kernels::kPadY; dy <= kernels::kPadY; ++dy) {
+      const std::uint8_t* row = c + x + static_cast<std::ptrdiff_t>(dy) * pitch;
+      for (int dx = -kernels::kPadX; dx <= kernels::kPadX; ++dx) {
+        if (dx == 0 && dy == 0) continue;
+        V8u8 nb;
+        std::memcpy(&nb, row + dx, sizeof(nb));
+        const VU8 lt = reinterpret_cast<VU8>(__builtin_convertvector(nb, VU8) < centre);  // 0xFFFF or 0
+        const int a = t < 14 ? 0 : 1 + (t - 14) / 16;
+        acc[a] = (acc[a] << 1) | (lt & 1);
+        ++t;
+      }
+    }
+    for (int i = 0; i < 8; ++i)
+      out[x + i] = (static_cast<std::uint64_t>(acc[0][i]) << 48) | (static_cast<std::uint64_t>(acc[1][i]) << 32) |
+                   (static_cast<std::uint64_t>(acc[2][i]) << 16) | acc[3][i];
+  }
+  for (; x < width; ++x) out[x] = kernels::CensusAt(c + x, pitch);
+}
+
 // One row of matching costs. On x86-64 cloned for CPUs with POPCNT (picked at load time) and
 // without.
 #if defined(__x86_64__) && defined(__GNUC__)
@@ -242,10 +276,11 @@ Status ComputeStereo(const Context& ctx, const StereoParams& p, int num_paths, c
     tbb::parallel_for(tbb::blocked_range<int>(0, p.height, 8), [&](const auto& r) {
       for (int y = r.begin(); y < r.end(); ++y) {
         const std::size_t off = static_cast<std::size_t>(y + kernels::kPadY) * p.pitch + kernels::kPadX;
+        const std::size_t row = static_cast<std::size_t>(y) * p.width;
+        CensusRow(f.left_padded + off, p.pitch, p.width, cl + row);
+        CensusRow(f.right_padded + off, p.pitch, p.width, cr + row);
         for (int x = 0; x < p.width; ++x) {
-          const std::size_t i = static_cast<std::size_t>(y) * p.width + x;
-          cl[i] = kernels::CensusAt(f.left_padded + off + x, p.pitch);
-          cr[i] = kernels::CensusAt(f.right_padded + off + x, p.pitch);
+          const std::size_t i = row + x;
           flags[i] = kernels::PixelFlags(f.left_padded + off + x, f.right_padded + off + x, p.pitch, p.saturation, p.texture_min_sum);
         }
       }
