@@ -48,30 +48,63 @@ typedef std::uint16_t VU8 __attribute__((vector_size(16)));
 // pixel 0 of the row.
 void CensusRow(const std::uint8_t* c, int pitch, int width, std::uint64_t* out) {
   static_assert(kernels::kCensusW * kernels::kCensusH - 1 == 62, "census of 62 bits");
+  std::ptrdiff_t offs[62];
+  int t = 0;
+  for (int dy = -kernels::kPadY; dy <= kernels::kPadY; ++dy)
+    for (int dx = -kernels::kPadX; dx <= kernels::kPadX; ++dx)
+      if (dx != 0 || dy != 0) offs[t++] = static_cast<std::ptrdiff_t>(dy) * pitch + dx;
   int x = 0;
   for (; x + 8 <= width; x += 8) {
+    const std::uint8_t* cx = c + x;
     V8u8 cb;
-    std::memcpy(&cb, c + x, sizeof(cb));
+    std::memcpy(&cb, cx, sizeof(cb));
     const VU8 centre = __builtin_convertvector(cb, VU8);
-    VU8 acc[4] = {};
-    int t = 0;
-    for (int dy = -kernels::kPadY; dy <= kernels::kPadY; ++dy) {
-      const std::uint8_t* row = c + x + static_cast<std::ptrdiff_t>(dy) * pitch;
-      for (int dx = -kernels::kPadX; dx <= kernels::kPadX; ++dx) {
-        if (dx == 0 && dy == 0) continue;
-        V8u8 nb;
-        std::memcpy(&nb, row + dx, sizeof(nb));
-        const VU8 lt = reinterpret_cast<VU8>(__builtin_convertvector(nb, VU8) < centre);  // 0xFFFF or 0
-        const int a = t < 14 ? 0 : 1 + (t - 14) / 16;
-        acc[a] = (acc[a] << 1) | (lt & 1);
-        ++t;
-      }
-    }
+    auto bit = [&](int i) {
+      V8u8 nb;
+      std::memcpy(&nb, cx + offs[i], sizeof(nb));
+      return reinterpret_cast<VU8>(__builtin_convertvector(nb, VU8) < centre) & 1;  // 1 or 0
+    };
+    VU8 a0 = {}, a1 = {}, a2 = {}, a3 = {};
+    for (int i = 0; i < 14; ++i) a0 = (a0 << 1) | bit(i);
+    for (int i = 14; i < 30; ++i) a1 = (a1 << 1) | bit(i);
+    for (int i = 30; i < 46; ++i) a2 = (a2 << 1) | bit(i);
+    for (int i = 46; i < 62; ++i) a3 = (a3 << 1) | bit(i);
     for (int i = 0; i < 8; ++i)
-      out[x + i] = (static_cast<std::uint64_t>(acc[0][i]) << 48) | (static_cast<std::uint64_t>(acc[1][i]) << 32) |
-                   (static_cast<std::uint64_t>(acc[2][i]) << 16) | acc[3][i];
+      out[x + i] = (static_cast<std::uint64_t>(a0[i]) << 48) | (static_cast<std::uint64_t>(a1[i]) << 32) |
+                   (static_cast<std::uint64_t>(a2[i]) << 16) | a3[i];
   }
   for (; x < width; ++x) out[x] = kernels::CensusAt(c + x, pitch);
+}
+
+// Flags of one row, the same as kernels::PixelFlags: saturation per pixel, the texture sum
+// (|horizontal grey differences| in the census window) from per-column sums slid along the row.
+// `c`, `r` are the padded-image pointers of pixel 0 of the row; `colsum` has width + 8 entries.
+void FlagsRow(const std::uint8_t* c, const std::uint8_t* r, int pitch, int width, int saturation,
+              int texture_min_sum, int* colsum, std::uint8_t* out) {
+  for (int x = 0; x < width; ++x) {
+    std::uint8_t f = 0;
+    if (kernels::SaturatedAt(c + x, pitch, saturation)) f |= kernels::kFlagSaturated;
+    if (kernels::SaturatedAt(r + x, pitch, saturation)) f |= kernels::kFlagRightSaturated;
+    out[x] = f;
+  }
+  if (texture_min_sum <= 0) return;
+  // colsum[j] = sum over dy of |I(y + dy, j - kPadX) - I(y + dy, j - kPadX + 1)|, j in [0, width + 7).
+  const int ncols = width + 2 * kernels::kPadX - 1;
+  for (int j = 0; j < ncols; ++j) colsum[j] = 0;
+  for (int dy = -kernels::kPadY; dy <= kernels::kPadY; ++dy) {
+    const std::uint8_t* row = c + static_cast<std::ptrdiff_t>(dy) * pitch - kernels::kPadX;
+    for (int j = 0; j < ncols; ++j) {
+      const int a = row[j], b = row[j + 1];
+      colsum[j] += a > b ? a - b : b - a;
+    }
+  }
+  // Pixel x uses columns dx in [-kPadX, kPadX): j = x + dx + kPadX in [x, x + 2 kPadX).
+  int sum = 0;
+  for (int j = 0; j < 2 * kernels::kPadX; ++j) sum += colsum[j];
+  for (int x = 0; x < width; ++x) {
+    if (sum < texture_min_sum) out[x] |= kernels::kFlagTexturePoor;
+    if (x + 1 < width) sum += colsum[x + 2 * kernels::kPadX] - colsum[x];
+  }
 }
 
 // One row of matching costs. On x86-64 cloned for CPUs with POPCNT (picked at load time) and
@@ -274,15 +307,14 @@ Status ComputeStereo(const Context& ctx, const StereoParams& p, int num_paths, c
   ctx.impl().Run([&] {
     // 1. Census of both images, flags of the left one.
     tbb::parallel_for(tbb::blocked_range<int>(0, p.height, 8), [&](const auto& r) {
+      std::vector<int> colsum(p.width + 2 * kernels::kPadX);
       for (int y = r.begin(); y < r.end(); ++y) {
         const std::size_t off = static_cast<std::size_t>(y + kernels::kPadY) * p.pitch + kernels::kPadX;
         const std::size_t row = static_cast<std::size_t>(y) * p.width;
         CensusRow(f.left_padded + off, p.pitch, p.width, cl + row);
         CensusRow(f.right_padded + off, p.pitch, p.width, cr + row);
-        for (int x = 0; x < p.width; ++x) {
-          const std::size_t i = row + x;
-          flags[i] = kernels::PixelFlags(f.left_padded + off + x, f.right_padded + off + x, p.pitch, p.saturation, p.texture_min_sum);
-        }
+        FlagsRow(f.left_padded + off, f.right_padded + off, p.pitch, p.width, p.saturation, p.texture_min_sum,
+                 colsum.data(), flags + row);
       }
     });
     // 2./3. Per row (rows in parallel): the row of matching costs, then its horizontal paths
