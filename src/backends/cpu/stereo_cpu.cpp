@@ -368,8 +368,21 @@ Status ComputeStereo(const Context& ctx, const StereoParams& p, int num_paths, c
           V8 vm = kBigV;
           for (int ch = 0; ch < nchunks; ++ch) vm = Min(vm, (Load(ss + ch * 8) & pad_zero[ch]) | (kBigV & ~pad_zero[ch]));
           const int c1 = HMin(vm);
+          // First index of c1: the first chunk holding it (8 lanes compared at once), then its lane.
           int best = 0;
-          while (s[best] != c1) ++best;
+          {
+            const V8 target = Splat(c1);
+            for (int ch = 0; ch < nchunks; ++ch) {
+              const V8 eq = Load(ss + ch * 8) == target;
+              std::uint64_t half[2];
+              std::memcpy(half, &eq, sizeof(half));
+              if ((half[0] | half[1]) != 0) {
+                best = ch * 8;
+                break;
+              }
+            }
+            while (s[best] != c1) ++best;
+          }
           const V8 lo = Splat(best - 1), hi = Splat(best + 1);
           V8 vm2 = kBigV;
           for (int ch = 0; ch < nchunks; ++ch) {
