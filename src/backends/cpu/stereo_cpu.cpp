@@ -40,6 +40,73 @@ inline int HMin(V8 v) {
   return m;
 }
 
+typedef std::uint16_t VU8 __attribute__((vector_size(16)));
+
+// Census strings of one row, 8 pixels at a time: the same bits as kernels::CensusAt (the 62
+// comparisons shifted in window order, first at the top), collected in four 16-bit lanes per
+// pixel (14 + 16 + 16 + 16 bits) and packed at the end. `c` is the padded-image pointer of
+// pixel 0 of the row.
+void CensusRow(const std::uint8_t* c, int pitch, int width, std::uint64_t* out) {
+  static_assert(kernels::kCensusW * kernels::kCensusH - 1 == 62, "census of 62 bits");
+  std::ptrdiff_t offs[62];
+  int t = 0;
+  for (int dy = -kernels::kPadY; dy <= kernels::kPadY; ++dy)
+    for (int dx = -kernels::kPadX; dx <= kernels::kPadX; ++dx)
+      if (dx != 0 || dy != 0) offs[t++] = static_cast<std::ptrdiff_t>(dy) * pitch + dx;
+  int x = 0;
+  for (; x + 8 <= width; x += 8) {
+    const std::uint8_t* cx = c + x;
+    V8u8 cb;
+    std::memcpy(&cb, cx, sizeof(cb));
+    const VU8 centre = __builtin_convertvector(cb, VU8);
+    auto bit = [&](int i) {
+      V8u8 nb;
+      std::memcpy(&nb, cx + offs[i], sizeof(nb));
+      return reinterpret_cast<VU8>(__builtin_convertvector(nb, VU8) < centre) & 1;  // 1 or 0
+    };
+    VU8 a0 = {}, a1 = {}, a2 = {}, a3 = {};
+    for (int i = 0; i < 14; ++i) a0 = (a0 << 1) | bit(i);
+    for (int i = 14; i < 30; ++i) a1 = (a1 << 1) | bit(i);
+    for (int i = 30; i < 46; ++i) a2 = (a2 << 1) | bit(i);
+    for (int i = 46; i < 62; ++i) a3 = (a3 << 1) | bit(i);
+    for (int i = 0; i < 8; ++i)
+      out[x + i] = (static_cast<std::uint64_t>(a0[i]) << 48) | (static_cast<std::uint64_t>(a1[i]) << 32) |
+                   (static_cast<std::uint64_t>(a2[i]) << 16) | a3[i];
+  }
+  for (; x < width; ++x) out[x] = kernels::CensusAt(c + x, pitch);
+}
+
+// Flags of one row, the same as kernels::PixelFlags: saturation per pixel, the texture sum
+// (|horizontal grey differences| in the census window) from per-column sums slid along the row.
+// `c`, `r` are the padded-image pointers of pixel 0 of the row; `colsum` has width + 8 entries.
+void FlagsRow(const std::uint8_t* c, const std::uint8_t* r, int pitch, int width, int saturation,
+              int texture_min_sum, int* colsum, std::uint8_t* out) {
+  for (int x = 0; x < width; ++x) {
+    std::uint8_t f = 0;
+    if (kernels::SaturatedAt(c + x, pitch, saturation)) f |= kernels::kFlagSaturated;
+    if (kernels::SaturatedAt(r + x, pitch, saturation)) f |= kernels::kFlagRightSaturated;
+    out[x] = f;
+  }
+  if (texture_min_sum <= 0) return;
+  // colsum[j] = sum over dy of |I(y + dy, j - kPadX) - I(y + dy, j - kPadX + 1)|, j in [0, width + 7).
+  const int ncols = width + 2 * kernels::kPadX - 1;
+  for (int j = 0; j < ncols; ++j) colsum[j] = 0;
+  for (int dy = -kernels::kPadY; dy <= kernels::kPadY; ++dy) {
+    const std::uint8_t* row = c + static_cast<std::ptrdiff_t>(dy) * pitch - kernels::kPadX;
+    for (int j = 0; j < ncols; ++j) {
+      const int a = row[j], b = row[j + 1];
+      colsum[j] += a > b ? a - b : b - a;
+    }
+  }
+  // Pixel x uses columns dx in [-kPadX, kPadX): j = x + dx + kPadX in [x, x + 2 kPadX).
+  int sum = 0;
+  for (int j = 0; j < 2 * kernels::kPadX; ++j) sum += colsum[j];
+  for (int x = 0; x < width; ++x) {
+    if (sum < texture_min_sum) out[x] |= kernels::kFlagTexturePoor;
+    if (x + 1 < width) sum += colsum[x + 2 * kernels::kPadX] - colsum[x];
+  }
+}
+
 // One row of matching costs. On x86-64 cloned for CPUs with POPCNT (picked at load time) and
 // without.
 #if defined(__x86_64__) && defined(__GNUC__)
@@ -169,6 +236,45 @@ void Sweep(const StereoParams& p, const std::uint8_t* left_padded, const std::ui
   }
 }
 
+// Vertical paths only (4-path aggregation): columns are independent, so strips of columns run
+// in parallel, each sweeping all rows top-down and then bottom-up with its path state in cache.
+// One parallel loop in all instead of one per row (no per-row synchronisation).
+void SweepVerticalStrips(const StereoParams& p, const std::uint8_t* left_padded, const std::uint8_t* cost,
+                         std::uint16_t* agg, const V8* pad_big, const V8* pad_zero) {
+  constexpr int kStrip = 16;
+  const int nchunks = p.dstride / 8;
+  const std::size_t slot = static_cast<std::size_t>(p.dstride) + 2;
+  const std::size_t dstride = static_cast<std::size_t>(p.dstride);
+  const int nstrips = (p.width + kStrip - 1) / kStrip;
+  const V8 p1v = Splat(p.p1);
+  tbb::parallel_for(tbb::blocked_range<int>(0, nstrips, 1), [&](const auto& r) {
+    std::vector<std::int16_t> prev(slot * kStrip, static_cast<std::int16_t>(kernels::kPathBig));
+    std::vector<std::int16_t> cur(slot * kStrip, static_cast<std::int16_t>(kernels::kPathBig));
+    int prev_min[kStrip] = {}, cur_min[kStrip] = {};
+    for (int strip = r.begin(); strip < r.end(); ++strip) {
+      const int xa = strip * kStrip, xb = std::min(p.width, xa + kStrip);
+      for (int dy : {1, -1}) {
+        const int y0 = dy > 0 ? 0 : p.height - 1;
+        for (int y = y0; y >= 0 && y < p.height; y += dy) {
+          const bool start = y == y0;
+          for (int x = xa; x < xb; ++x) {
+            const int i = x - xa;
+            const std::size_t pix = static_cast<std::size_t>(y) * p.width + x;
+            const int p2 = start ? p.p2
+                                 : kernels::EdgeP2(p.p1, p.p2, p.p2_gamma, Intensity(p, left_padded, x, y),
+                                                   Intensity(p, left_padded, x, y - dy));
+            cur_min[i] = Step(cost + pix * dstride, prev.data() + i * slot, start ? 0 : prev_min[i], p2, start,
+                              cur.data() + i * slot, reinterpret_cast<std::int16_t*>(agg + pix * dstride), false,
+                              nchunks, pad_big, pad_zero, p1v);
+          }
+          std::swap(prev, cur);
+          std::swap(prev_min, cur_min);
+        }
+      }
+    }
+  });
+}
+
 }  // namespace
 
 Status ComputeStereo(const Context& ctx, const StereoParams& p, int num_paths, const StereoFrame& f,
@@ -201,14 +307,14 @@ Status ComputeStereo(const Context& ctx, const StereoParams& p, int num_paths, c
   ctx.impl().Run([&] {
     // 1. Census of both images, flags of the left one.
     tbb::parallel_for(tbb::blocked_range<int>(0, p.height, 8), [&](const auto& r) {
+      std::vector<int> colsum(p.width + 2 * kernels::kPadX);
       for (int y = r.begin(); y < r.end(); ++y) {
         const std::size_t off = static_cast<std::size_t>(y + kernels::kPadY) * p.pitch + kernels::kPadX;
-        for (int x = 0; x < p.width; ++x) {
-          const std::size_t i = static_cast<std::size_t>(y) * p.width + x;
-          cl[i] = kernels::CensusAt(f.left_padded + off + x, p.pitch);
-          cr[i] = kernels::CensusAt(f.right_padded + off + x, p.pitch);
-          flags[i] = kernels::PixelFlags(f.left_padded + off + x, f.right_padded + off + x, p.pitch, p.saturation, p.texture_min_sum);
-        }
+        const std::size_t row = static_cast<std::size_t>(y) * p.width;
+        CensusRow(f.left_padded + off, p.pitch, p.width, cl + row);
+        CensusRow(f.right_padded + off, p.pitch, p.width, cr + row);
+        FlagsRow(f.left_padded + off, f.right_padded + off, p.pitch, p.width, p.saturation, p.texture_min_sum,
+                 colsum.data(), flags + row);
       }
     });
     // 2./3. Per row (rows in parallel): the row of matching costs, then its horizontal paths
@@ -226,7 +332,9 @@ Status ComputeStereo(const Context& ctx, const StereoParams& p, int num_paths, c
                      pad_big.data(), pad_zero.data());
       }
     });
+    if (num_paths == 4) SweepVerticalStrips(p, f.left_padded, cost, agg, pad_big.data(), pad_zero.data());
     for (int dy : {1, -1}) {
+      if (num_paths == 4) break;
       std::vector<SweepDir> dirs;
       for (int dir = 2; dir < num_paths; ++dir) {
         int ddx, ddy;
@@ -260,8 +368,21 @@ Status ComputeStereo(const Context& ctx, const StereoParams& p, int num_paths, c
           V8 vm = kBigV;
           for (int ch = 0; ch < nchunks; ++ch) vm = Min(vm, (Load(ss + ch * 8) & pad_zero[ch]) | (kBigV & ~pad_zero[ch]));
           const int c1 = HMin(vm);
+          // First index of c1: the first chunk holding it (8 lanes compared at once), then its lane.
           int best = 0;
-          while (s[best] != c1) ++best;
+          {
+            const V8 target = Splat(c1);
+            for (int ch = 0; ch < nchunks; ++ch) {
+              const V8 eq = Load(ss + ch * 8) == target;
+              std::uint64_t half[2];
+              std::memcpy(half, &eq, sizeof(half));
+              if ((half[0] | half[1]) != 0) {
+                best = ch * 8;
+                break;
+              }
+            }
+            while (s[best] != c1) ++best;
+          }
           const V8 lo = Splat(best - 1), hi = Splat(best + 1);
           V8 vm2 = kBigV;
           for (int ch = 0; ch < nchunks; ++ch) {
