@@ -25,3 +25,4 @@
 #include "nrslam/sim/generate.hpp"
 #include "nrslam/sim/tissue_scene.hpp"
 #include "nrslam/stereo/stereo_matcher.hpp"
+#include "nrslam/volumetric/space_warp.hpp"
