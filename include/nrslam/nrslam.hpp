@@ -26,3 +26,5 @@
 #include "nrslam/sim/tissue_scene.hpp"
 #include "nrslam/stereo/stereo_matcher.hpp"
 #include "nrslam/volumetric/space_warp.hpp"
+#include "nrslam/slam/stereo_slam.hpp"
+#include "nrslam/slam/evaluation.hpp"

@@ -1,0 +1,361 @@
+// nrslam_stereo_slam: stereo non-rigid SLAM on a recorded sequence, or on a renderer sequence made
+// on the fly.
+//
+//   nrslam_stereo_slam [--input DIR|VIDEO] [--format auto|nrslam|scared|image_folders|side_by_side]
+//                      [--calibration FILE] [--out DIR] [--backend auto|cpu|cuda] [--max-frames N]
+//                      [--variant full|emdq-only|refine-only] [--preset default|paper]
+//                      [--solver ceres-cgnr|ceres-eigen-sparse|ceres-suitesparse|gn-pcg]
+//                      [--threads N] [--quiet]
+//                      [--sim-frames N] [--sim-deformation breathing,heartbeat,tool|none]
+//                      [--sim-trajectory scan|hover|orbit] [--sim-seed S]
+//
+// Without --input a tissue sequence is rendered in memory (default 60 frames, breathing, scanning
+// camera) and processed frame by frame. Writes to --out (default out/stereo_slam):
+//   trajectory.txt  one TUM line per input frame: t tx ty tz qx qy qz qw, T_world_camera
+//                   (camera-to-world; world = left camera at the first frame; metres). Lost frames
+//                   repeat the last good pose (summary.json counts them).
+//   summary.json    frames, ms_per_frame {mean, median} of Process() alone, ms per stage, status
+//                   counts, backend, the options that ran, and with ground truth
+//                   tracking_error_mm {mean, median, p95} and ate_mm.
+//   frames.csv      per frame: index, status, ms, matches, inliers, nodes, error, reason.
+#include <algorithm>
+#include <chrono>
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+#include <iostream>
+#include <map>
+#include <numeric>
+#include <sstream>
+#include <string>
+#include <vector>
+
+#include "nrslam/io/sequence.hpp"
+#include "nrslam/io/trajectory.hpp"
+#include "nrslam/sim/tissue_scene.hpp"
+#include "nrslam/slam/evaluation.hpp"
+#include "nrslam/slam/stereo_slam.hpp"
+
+using namespace nrslam;
+
+namespace {
+
+void Usage() {
+  std::cerr << "usage: nrslam_stereo_slam [--input DIR|VIDEO] [--format F] [--calibration FILE] [--out DIR]\n"
+               "                          [--backend auto|cpu|cuda] [--max-frames N]\n"
+               "                          [--variant full|emdq-only|refine-only] [--preset default|paper]\n"
+               "                          [--solver ceres-cgnr|ceres-eigen-sparse|ceres-suitesparse|gn-pcg]\n"
+               "                          [--threads N] [--quiet]\n"
+               "                          [--sim-frames N] [--sim-deformation breathing,heartbeat,tool|none]\n"
+               "                          [--sim-trajectory scan|hover|orbit] [--sim-seed S]\n"
+               "  without --input: renders a tissue sequence in memory (60 frames) and runs on it\n";
+}
+
+int Fail(const std::string& what) {
+  std::cerr << "nrslam_stereo_slam: " << what << "\n";
+  return 1;
+}
+
+bool ParseInt(const std::string& s, long long* v) {
+  try {
+    std::size_t pos = 0;
+    *v = std::stoll(s, &pos);
+    return pos == s.size();
+  } catch (...) {
+    return false;
+  }
+}
+
+// Frames from a reader or from the renderer.
+class FrameSource {
+ public:
+  virtual ~FrameSource() = default;
+  virtual int num_frames() const = 0;
+  virtual const StereoRig& rig() const = 0;
+  virtual Expected<io::Frame> Read(int i) = 0;
+  virtual std::string description() const = 0;
+};
+
+class ReaderSource final : public FrameSource {
+ public:
+  explicit ReaderSource(std::unique_ptr<io::SequenceReader> r) : r_(std::move(r)) {}
+  int num_frames() const override { return r_->info().num_frames; }
+  const StereoRig& rig() const override { return r_->info().rig; }
+  Expected<io::Frame> Read(int i) override { return r_->Read(i); }
+  std::string description() const override {
+    return r_->info().path + " (" + std::string(io::ToString(r_->info().format)) + ")";
+  }
+
+ private:
+  std::unique_ptr<io::SequenceReader> r_;
+};
+
+class SimSource final : public FrameSource {
+ public:
+  SimSource(sim::TissueScene s, int n, std::string d) : s_(std::move(s)), n_(n), d_(std::move(d)) {}
+  int num_frames() const override { return n_; }
+  const StereoRig& rig() const override { return s_.rig(); }
+  Expected<io::Frame> Read(int i) override { return s_.Render(i); }
+  std::string description() const override { return d_; }
+
+ private:
+  sim::TissueScene s_;
+  int n_;
+  std::string d_;
+};
+
+std::string JsonEscape(const std::string& s) {
+  std::string o;
+  for (char c : s) {
+    if (c == '"' || c == '\\') o += '\\';
+    if (static_cast<unsigned char>(c) < 0x20) continue;
+    o += c;
+  }
+  return o;
+}
+
+std::string Num(double v) {
+  if (!std::isfinite(v)) return "null";
+  std::ostringstream os;
+  os.precision(6);
+  os << v;
+  return os.str();
+}
+
+double Median(std::vector<double> v) {
+  if (v.empty()) return 0;
+  std::sort(v.begin(), v.end());
+  return v.size() % 2 ? v[v.size() / 2] : 0.5 * (v[v.size() / 2 - 1] + v[v.size() / 2]);
+}
+
+std::string OptionsJson(const StereoSlamOptions& o, const std::string& preset) {
+  std::ostringstream j;
+  j << "{\"preset\": \"" << preset << "\", \"variant\": \"" << ToString(o.variant()) << "\""
+    << ", \"emdq_tracking\": " << (o.emdq_tracking ? "true" : "false")
+    << ", \"refinement\": " << (o.refinement ? "true" : "false")
+    << ", \"features\": {\"type\": \"" << ToString(o.features.type) << "\", \"max_features\": " << o.features.max_features
+    << ", \"max_matches\": " << o.features.max_matches << ", \"ratio\": " << Num(o.features.ratio)
+    << ", \"mutual_check\": " << (o.features.mutual_check ? "true" : "false") << "}"
+    << ", \"stereo\": {\"min_disparity\": " << o.stereo.min_disparity << ", \"max_disparity\": " << o.stereo.max_disparity
+    << ", \"num_paths\": " << o.stereo.num_paths << "}"
+    << ", \"graph\": {\"node_spacing_m\": " << Num(o.graph.node_spacing) << ", \"nodes_per_point\": "
+    << o.graph.nodes_per_point << ", \"edges_per_node\": " << o.graph.edges_per_node << "}"
+    << ", \"tracking\": {\"min_matches\": " << o.tracking.min_matches << ", \"min_inlier_ratio\": "
+    << Num(o.tracking.min_inlier_ratio) << ", \"degraded_inlier_ratio\": " << Num(o.tracking.degraded_inlier_ratio)
+    << ", \"uncertainty_gate\": " << Num(o.tracking.uncertainty_gate) << ", \"min_depth_m\": " << Num(o.tracking.min_depth)
+    << ", \"max_depth_m\": " << Num(o.tracking.max_depth) << "}"
+    << ", \"refine\": {\"solver\": \"" << ToString(o.refine.solver) << "\", \"max_iterations\": " << o.refine.max_iterations
+    << ", \"arap_weight\": " << Num(o.refine.arap_weight) << ", \"huber_delta_m\": " << Num(o.refine.huber_delta)
+    << ", \"prior_weight\": " << Num(o.refine.prior_weight) << "}"
+    << ", \"template\": {\"stride\": " << o.templ.stride << ", \"cell_px\": " << o.templ.cell_px << "}}";
+  return j.str();
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  std::string input, format_s = "auto", calibration, out = "out/stereo_slam", backend_s = "auto", variant_s = "full",
+              preset = "default", solver_s, sim_def = "breathing", sim_traj = "scan";
+  long long max_frames = -1, threads = 0, sim_frames = 60, sim_seed = 1;
+  bool quiet = false;
+  for (int i = 1; i < argc; ++i) {
+    const std::string a = argv[i];
+    if (a == "-h" || a == "--help") {
+      Usage();
+      return 0;
+    }
+    if (a == "--quiet") {
+      quiet = true;
+      continue;
+    }
+    if (i + 1 >= argc) {
+      std::cerr << "nrslam_stereo_slam: " << a << " needs a value\n";
+      Usage();
+      return 2;
+    }
+    const std::string v = argv[++i];
+    long long* num = nullptr;
+    if (a == "--input") input = v;
+    else if (a == "--format") format_s = v;
+    else if (a == "--calibration") calibration = v;
+    else if (a == "--out") out = v;
+    else if (a == "--backend") backend_s = v;
+    else if (a == "--variant") variant_s = v;
+    else if (a == "--preset") preset = v;
+    else if (a == "--solver") solver_s = v;
+    else if (a == "--sim-deformation") sim_def = v;
+    else if (a == "--sim-trajectory") sim_traj = v;
+    else if (a == "--max-frames") num = &max_frames;
+    else if (a == "--threads") num = &threads;
+    else if (a == "--sim-frames") num = &sim_frames;
+    else if (a == "--sim-seed") num = &sim_seed;
+    else {
+      std::cerr << "nrslam_stereo_slam: unknown option " << a << "\n";
+      Usage();
+      return 2;
+    }
+    if (num && !ParseInt(v, num)) {
+      std::cerr << "nrslam_stereo_slam: " << a << " expects an integer, got '" << v << "'\n";
+      return 2;
+    }
+  }
+  if (sim_frames < 1 || sim_seed < 0 || threads < 0) {
+    std::cerr << "nrslam_stereo_slam: --sim-frames must be >= 1, --sim-seed and --threads >= 0\n";
+    return 2;
+  }
+  auto variant = ParseSlamVariant(variant_s);
+  if (!variant.ok()) return Fail("--variant: " + variant.status().message());
+  auto backend = ParseBackendKind(backend_s);
+  if (!backend.ok()) return Fail("--backend: " + backend.status().message());
+  StereoSlamOptions base;
+  if (preset == "default") base = StereoSlamOptions::Default();
+  else if (preset == "paper") base = StereoSlamOptions::Paper();
+  else return Fail("--preset: unknown preset '" + preset + "' (default, paper)");
+  if (!solver_s.empty()) {
+    auto s = ParseRefineSolver(solver_s);
+    if (!s.ok()) return Fail("--solver: " + s.status().message());
+    base.refine.solver = *s;
+  }
+  StereoSlamOptions opt = StereoSlamOptions::ForVariant(*variant, base);
+
+  ContextOptions copt;
+  copt.backend = *backend;
+  copt.num_threads = static_cast<int>(threads);
+  auto ctx = Context::Create(copt);
+  if (!ctx.ok()) return Fail(ctx.status().ToString());
+
+  std::unique_ptr<FrameSource> source;
+  if (!input.empty()) {
+    auto fmt = io::ParseSequenceFormat(format_s);
+    if (!fmt.ok()) return Fail("--format: " + fmt.status().message());
+    auto reader = io::OpenSequence(input, *fmt, calibration);
+    if (!reader.ok()) return Fail(reader.status().ToString());
+    if ((*reader)->info().kind != io::SequenceKind::kStereo)
+      return Fail(input + " is an RGB-D sequence; nrslam_stereo_slam needs stereo pairs (see nrslam_rgbd_fusion)");
+    source = std::make_unique<ReaderSource>(std::move(reader).value());
+  } else {
+    sim::TissueSceneOptions so;
+    so.seed = static_cast<std::uint64_t>(sim_seed);
+    auto traj = sim::ParseTrajectory(sim_traj);
+    if (!traj.ok()) return Fail("--sim-trajectory: " + traj.status().message());
+    so.trajectory = *traj;
+    so.breathing = so.heartbeat = so.tool = false;
+    std::stringstream ss(sim_def);
+    std::string item;
+    while (std::getline(ss, item, ',')) {
+      if (item == "breathing") so.breathing = true;
+      else if (item == "heartbeat") so.heartbeat = true;
+      else if (item == "tool") so.tool = true;
+      else if (item != "none") return Fail("--sim-deformation: unknown mode '" + item + "' (breathing, heartbeat, tool, none)");
+    }
+    auto cpu = Context::Cpu(static_cast<int>(threads));
+    auto scene = sim::TissueScene::Create(cpu, so);
+    if (!scene.ok()) return Fail(scene.status().ToString());
+    source = std::make_unique<SimSource>(std::move(scene).value(), static_cast<int>(sim_frames),
+                                         "rendered tissue scene (" + sim_def + ", " + sim_traj + ", seed " +
+                                             std::to_string(sim_seed) + ")");
+  }
+  int frames = source->num_frames();
+  if (max_frames >= 0) frames = std::min<long long>(frames, max_frames);
+  if (frames < 1) return Fail("no frames to process");
+
+  auto slam = StereoSlam::Create(*ctx, source->rig(), opt);
+  if (!slam.ok()) return Fail(slam.status().ToString());
+  auto evaluator = SlamEvaluator::Create(source->rig().left);
+  if (!evaluator.ok()) return Fail(evaluator.status().ToString());
+
+  std::error_code ec;
+  std::filesystem::create_directories(out, ec);
+  if (ec) return Fail(out + ": cannot create: " + ec.message());
+  std::ofstream csv(out + "/frames.csv");
+  if (!csv) return Fail(out + "/frames.csv: cannot write");
+  csv << "index,timestamp,status,ms,matches,inliers,nodes,refine_initial_cost,refine_final_cost,error_mm,points_in_view,"
+         "position_error_mm,reason\n";
+
+  if (!quiet)
+    std::cerr << "nrslam_stereo_slam: " << source->description() << ", " << frames << " frames, variant "
+              << ToString(opt.variant()) << ", backend " << ctx->device_name() << "\n";
+  std::vector<io::TimedPose> trajectory;
+  std::vector<double> ms;
+  std::map<std::string, std::vector<double>> stage_ms;
+  std::map<std::string, int> status_counts{{"ok", 0}, {"degraded", 0}, {"lost", 0}};
+  bool any_cuda_stage = false, any_gt = false;
+  const auto wall0 = std::chrono::steady_clock::now();
+  for (int i = 0; i < frames; ++i) {
+    auto frame = source->Read(i);
+    if (!frame.ok()) return Fail("frame " + std::to_string(i) + ": " + frame.status().ToString());
+    const auto t0 = std::chrono::steady_clock::now();
+    auto r = slam->Process(frame->left, frame->right, frame->timestamp);
+    const double process_ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
+    if (!r.ok()) return Fail("frame " + std::to_string(i) + ": " + r.status().ToString());
+    ms.push_back(process_ms);
+    for (const auto& st : r->timings) {
+      stage_ms[st.stage].push_back(st.ms);
+      any_cuda_stage = any_cuda_stage || st.backend == BackendKind::kCuda;
+    }
+    ++status_counts[std::string(ToString(r->status))];
+    trajectory.push_back({frame->timestamp, r->T_world_camera});
+    SlamFrameError fe;
+    fe.index = i;
+    if (!frame->gt_canonical.empty() || frame->gt_T_world_camera) {
+      auto e = evaluator->AddFrame(*slam, *r, *frame);
+      if (!e.ok()) return Fail("frame " + std::to_string(i) + ": " + e.status().ToString());
+      fe = *e;
+      any_gt = true;
+    }
+    csv << i << "," << Num(frame->timestamp) << "," << ToString(r->status) << "," << Num(process_ms) << ","
+        << r->matches.size() << "," << r->num_inliers << "," << r->num_nodes << "," << Num(r->refine.initial_cost) << ","
+        << Num(r->refine.final_cost) << "," << Num(fe.mean_mm) << "," << fe.points_in_view << ","
+        << Num(fe.position_error_mm) << ",\"" << JsonEscape(r->reason) << "\"\n";
+    if (!quiet) {
+      const double wall = std::chrono::duration<double>(std::chrono::steady_clock::now() - wall0).count();
+      const int done = i + 1, bar = 30, filled = done * bar / frames;
+      std::cerr << "\r[" << std::string(filled, '#') << std::string(bar - filled, ' ') << "] " << done << "/" << frames
+                << "  " << Num(done / std::max(wall, 1e-9)) << " fps  " << ToString(r->status) << "        " << std::flush;
+    }
+  }
+  if (!quiet) std::cerr << "\n";
+
+  Status s = io::WriteTumTrajectory(out + "/trajectory.txt", trajectory);
+  if (!s.ok()) return Fail(s.ToString());
+
+  const double mean_ms = std::accumulate(ms.begin(), ms.end(), 0.0) / static_cast<double>(ms.size());
+  std::ostringstream j;
+  j << "{\n  \"program\": \"nrslam_stereo_slam\",\n  \"input\": \"" << JsonEscape(source->description()) << "\",\n"
+    << "  \"frames\": " << frames << ",\n"
+    << "  \"ms_per_frame\": {\"mean\": " << Num(mean_ms) << ", \"median\": " << Num(Median(ms)) << "},\n"
+    << "  \"ms_per_stage\": {";
+  bool first = true;
+  for (const auto& [stage, v] : stage_ms) {
+    j << (first ? "" : ", ") << "\"" << stage << "\": {\"mean\": "
+      << Num(std::accumulate(v.begin(), v.end(), 0.0) / static_cast<double>(v.size())) << ", \"median\": " << Num(Median(v))
+      << ", \"frames\": " << v.size() << "}";
+    first = false;
+  }
+  j << "},\n  \"status_counts\": {\"ok\": " << status_counts["ok"] << ", \"degraded\": " << status_counts["degraded"]
+    << ", \"lost\": " << status_counts["lost"] << "},\n"
+    << "  \"backend\": \"" << ToString(ctx->backend()) << "\",\n"
+    << "  \"device\": \"" << JsonEscape(ctx->device_name()) << "\",\n"
+    << "  \"stages_on_device\": " << (any_cuda_stage ? "true" : "false") << ",\n"
+    << "  \"template_points\": " << slam->template_points().size() << ",\n"
+    << "  \"nodes\": " << (slam->initialised() ? slam->graph().num_nodes() : 0) << ",\n"
+    << "  \"options\": " << OptionsJson(opt, preset);
+  if (any_gt) {
+    const SlamErrorStats e = evaluator->PointErrors();
+    j << ",\n  \"tracking_error_mm\": {\"mean\": " << Num(e.mean_mm) << ", \"median\": " << Num(e.median_mm)
+      << ", \"p95\": " << Num(e.p95_mm) << ", \"samples\": " << e.samples << "}";
+    auto ate = evaluator->AteMm();
+    j << ",\n  \"ate_mm\": " << (ate ? Num(*ate) : "null");
+    std::printf("tracking error (template points in view): mean %.3f mm, median %.3f mm, p95 %.3f mm (%zu samples)\n",
+                e.mean_mm, e.median_mm, e.p95_mm, e.samples);
+    if (ate) std::printf("camera trajectory error (ATE, RMS): %.3f mm\n", *ate);
+  }
+  j << "\n}\n";
+  std::ofstream js(out + "/summary.json");
+  js << j.str();
+  if (!js) return Fail(out + "/summary.json: write failed");
+  std::printf("frames %d: ok %d, degraded %d, lost %d; process() %.1f ms/frame mean, %.1f median\n", frames,
+              status_counts["ok"], status_counts["degraded"], status_counts["lost"], mean_ms, Median(ms));
+  std::printf("wrote %s/trajectory.txt, %s/summary.json, %s/frames.csv\n", out.c_str(), out.c_str(), out.c_str());
+  return 0;
+}

@@ -1,0 +1,70 @@
+// nrslam: accuracy of StereoSlam against ground truth (sequences with gt/, see
+// docs/sequence_format.md): 3D error of template points in view and camera trajectory error.
+//
+// Template point error. When StereoSlam creates a template point from pixel (u, v) of a frame, the
+// frame's gt/canonical map names the true material point c_p seen there. At a later frame the point
+// is "in view" when c_p is seen by that frame's GT (its gt/canonical map holds a pixel whose
+// canonical position, refined to sub-pixel by a local linear fit, lies within `match_tolerance` of
+// c_p); its true camera-frame position is the GT depth at that sub-pixel, and its error is the
+// distance to nrslam's estimate R_t (x_p0 + sum w d) + t_t. The lookup is global (a hash grid over
+// all GT pixels), so large errors are measured, not missed.
+// Trajectory error (ATE): RMS of the camera-position differences; both trajectories share the
+// world frame (the left camera at the first frame, or nrslam's initialising frame mapped through
+// its GT pose), so no alignment is applied.
+#pragma once
+
+#include <Eigen/Core>
+#include <memory>
+#include <optional>
+#include <vector>
+
+#include "nrslam/core/camera.hpp"
+#include "nrslam/core/se3.hpp"
+#include "nrslam/core/status.hpp"
+#include "nrslam/export.hpp"
+#include "nrslam/io/sequence.hpp"
+#include "nrslam/slam/stereo_slam.hpp"
+
+namespace nrslam {
+
+struct NRSLAM_EXPORT SlamEvaluationOptions {
+  double match_tolerance = 2.5e-4;  // metres, > 0
+  double grid_cell = 5e-4;          // hash cell of the GT lookup, metres, > 0
+  Status Validate() const;
+};
+
+struct SlamErrorStats {
+  std::size_t samples = 0;   // (point, frame) pairs
+  double mean_mm = 0, median_mm = 0, p95_mm = 0;
+};
+
+struct SlamFrameError {
+  int index = 0;
+  std::size_t points_in_view = 0;
+  double mean_mm = 0;        // over the frame's points in view; 0 when none
+  double position_error_mm = -1;  // camera position error; -1 without GT pose
+};
+
+class NRSLAM_EXPORT SlamEvaluator {
+ public:
+  static Expected<SlamEvaluator> Create(const CameraIntrinsics& camera, const SlamEvaluationOptions& o = {});
+  SlamEvaluator(SlamEvaluator&&) noexcept;
+  SlamEvaluator& operator=(SlamEvaluator&&) noexcept;
+  ~SlamEvaluator();
+  // Call after every StereoSlam::Process with the frame as read (gt_canonical, gt_depth,
+  // gt_T_world_camera). Frames without GT are skipped (kFailedPrecondition only if no frame ever
+  // had GT, from Summary()). Errors: GT maps of the wrong size or type.
+  Expected<SlamFrameError> AddFrame(const StereoSlam& slam, const StereoSlamFrame& result, const io::Frame& gt);
+  // Over all frames added: template-point error statistics (tracked frames only: lost frames are
+  // counted in `lost_frames`, not in the error) and ATE.
+  SlamErrorStats PointErrors() const;
+  std::optional<double> AteMm() const;  // nullopt without GT poses
+  int frames_with_gt() const;
+
+ private:
+  struct Impl;
+  explicit SlamEvaluator(std::unique_ptr<Impl> impl);
+  std::unique_ptr<Impl> impl_;
+};
+
+}  // namespace nrslam

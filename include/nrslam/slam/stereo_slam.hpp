@@ -1,0 +1,236 @@
+// nrslam: stereo non-rigid SLAM (EMDQ-SLAM, pipeline 1 of design/PIPELINES.md), frame by frame.
+//
+// State: world = the left camera at the first frame that initialised the template. The camera at
+// time t is (R_t, t_t), world -> camera; T_world_camera is its inverse. Deformation is carried by
+// the nodes of a DeformationGraph with canonical positions x_i0 and displacements d_i,t (world
+// frame, metres): a canonical point x_0 is seen at x_c = R_t (x_0 + sum_i w_i(x_0) d_i,t) + t_t.
+//
+// Per frame:
+//   1. stereo depth of the left image (StereoMatcher), unless ProcessDepth() is given depth;
+//   2. feature matches between the reference frame (the last tracked frame) and this one, lifted
+//      to 3D with both depth maps;
+//   3. EMDQ on the 3D matches: a deformation field and per-match inlier decisions and errors e_m;
+//   4. the field moves every node whose field uncertainty is low (nodes out of view keep their
+//      displacement); a least-squares rigid fit of the moved nodes (SVD, det +1) splits rigid from
+//      non-rigid motion: R_{t+1} = R_rel R_t, t_{t+1} = R_rel t_t + t_rel and
+//      d_{i,t+1} = d_{i,t} + R_{t+1}^T (x^c_{i,t+1} - (R_rel x^c_{i,t} + t_rel));
+//   5. refinement of the pose and all displacements (Ceres, or Gauss-Newton/PCG on the device):
+//      match edges (canonical positions from frame t and from t+1 agree, weight 1/(e_m + 1), Huber)
+//      plus ARAP edges between neighbouring nodes (design/PIPELINES.md step 6 and
+//      src/core/slam/refine_problem.hpp);
+//   6. template growth: pixels no template point reaches become template points, and nodes are
+//      added where they are not covered (new nodes take the displacement of their neighbours).
+// Tracking status: kLost when the frame cannot be placed (too few matches, low EMDQ inlier ratio,
+// no nodes in view, depth missing); the pose is then the last good one and the next frame is
+// matched against the last tracked frame again (relocalisation against the existing template, same
+// world frame). kDegraded when tracking worked but a warning threshold was crossed or the
+// refinement was rejected. Thresholds are documented defaults (docs/stereo_slam.md).
+#pragma once
+
+#include <Eigen/Core>
+#include <cstdint>
+#include <memory>
+#include <opencv2/core.hpp>
+#include <string>
+#include <string_view>
+#include <vector>
+
+#include "nrslam/core/backend.hpp"
+#include "nrslam/core/buffer.hpp"
+#include "nrslam/core/camera.hpp"
+#include "nrslam/core/se3.hpp"
+#include "nrslam/core/status.hpp"
+#include "nrslam/core/types.hpp"
+#include "nrslam/deformation/deformation_graph.hpp"
+#include "nrslam/emdq/emdq.hpp"
+#include "nrslam/export.hpp"
+#include "nrslam/features/feature_matcher.hpp"
+#include "nrslam/stereo/stereo_matcher.hpp"
+
+namespace nrslam {
+
+enum class TrackingStatus { kOk, kDegraded, kLost };
+NRSLAM_EXPORT std::string_view ToString(TrackingStatus s);  // "ok", "degraded", "lost"
+
+// The three variants of the accuracy study; each differs from kFull by one switch.
+enum class SlamVariant {
+  kFull,        // EMDQ tracking, then refinement
+  kEmdqOnly,    // refinement off
+  kRefineOnly,  // EMDQ off: refinement initialised from the previous frame, all matches, Huber
+};
+NRSLAM_EXPORT std::string_view ToString(SlamVariant v);  // "full", "emdq-only", "refine-only"
+NRSLAM_EXPORT Expected<SlamVariant> ParseSlamVariant(std::string_view text);
+
+// Linear solver of the refinement.
+enum class RefineSolver {
+  kCeresCgnr,              // Ceres, CGNR with Jacobi preconditioner
+  kCeresEigenSparse,       // Ceres, SPARSE_NORMAL_CHOLESKY with Eigen's sparse Cholesky
+  kCeresSuiteSparse,       // Ceres, SPARSE_NORMAL_CHOLESKY with SuiteSparse (CHOLMOD)
+  kGaussNewtonPcg,         // nrslam's Gauss-Newton / PCG (the CUDA backend's solver), when built in
+};
+NRSLAM_EXPORT std::string_view ToString(RefineSolver s);
+NRSLAM_EXPORT Expected<RefineSolver> ParseRefineSolver(std::string_view text);
+
+struct NRSLAM_EXPORT SlamTrackingOptions {
+  // Depths outside (min_depth, max_depth) are no depth, metres. 0 <= min < max.
+  double min_depth = 0.01;
+  double max_depth = 0.5;
+  // Share of valid depth pixels below which the frame is lost ("depth missing"). In [0, 1).
+  double min_depth_fraction = 0.02;
+  // Lifted 3D matches below this: lost ("too few matches"). >= EmdqOptions.min_inliers.
+  int min_matches = 20;
+  // EMDQ inliers / matches below min_inlier_ratio: lost; below degraded_inlier_ratio: degraded.
+  // 0 <= min_inlier_ratio <= degraded_inlier_ratio <= 1.
+  double min_inlier_ratio = 0.2;
+  double degraded_inlier_ratio = 0.4;
+  // Nodes whose EMDQ field uncertainty sigma^2(x) exceeds uncertainty_gate * H^2 (H: EMDQ's
+  // inlier threshold) are out of reach of the matches: they keep their displacement. > 0.
+  double uncertainty_gate = 1.0;
+  // Fewer nodes than this inside the gate and the view: lost ("no nodes in view"). >= 3.
+  int min_tracked_nodes = 4;
+  // A frame whose pose jumps more than this from the reference frame is rejected as lost
+  // ("implausible motion"), metres and degrees. > 0.
+  double max_translation_step = 0.03;
+  double max_rotation_step_deg = 20.0;
+};
+
+struct NRSLAM_EXPORT SlamRefineOptions {
+  RefineSolver solver = RefineSolver::kCeresCgnr;
+  int max_iterations = 6;        // >= 1
+  double max_time_ms = 0;        // Ceres time budget per frame, ms; 0 = none. >= 0
+  double arap_weight = 1.0;      // lambda, > 0
+  // Huber scale of sqrt(w_m) |r_m|, metres; 0 = plain least squares. >= 0
+  double huber_delta = 0.0015;
+  // mu of the displacement prior |d - d_init|^2 (removes the pose/displacement translation gauge),
+  // relative to arap_weight. >= 0
+  double prior_weight = 1e-3;
+  // Fixed-point steps for a match's canonical position x_0 = R^T (x_c - t) - sum w_i(x_0) d_i. >= 1
+  int canonical_iterations = 3;
+  // Refinement is rejected (tracking kept, status degraded) when it moves the pose by more than
+  // this from the tracking estimate, metres / degrees. > 0
+  double max_pose_change = 0.01;
+  double max_rotation_change_deg = 5.0;
+  int threads = 0;               // Ceres threads; 0 = the context's thread count. >= 0
+};
+
+struct NRSLAM_EXPORT SlamTemplateOptions {
+  // Template points are taken on every stride-th pixel (both axes) with valid depth. >= 1
+  int stride = 8;
+  // A pixel cell of cell_px x cell_px that no template point reaches becomes a new point. >= stride
+  int cell_px = 8;
+};
+
+struct NRSLAM_EXPORT StereoSlamOptions {
+  StereoOptions stereo;
+  FeatureMatcherOptions features;
+  EmdqOptions emdq;
+  DeformationGraphOptions graph;
+  SlamTrackingOptions tracking;
+  SlamRefineOptions refine;
+  SlamTemplateOptions templ;
+  bool emdq_tracking = true;  // false: refine-only
+  bool refinement = true;     // false: EMDQ-only
+
+  // The defaults: ORB features, 4-path SGM, 5 mm nodes, CGNR refinement.
+  static StereoSlamOptions Default();
+  // As close to seed 000 as nrslam allows: SIFT (SURF is not in Debian's OpenCV) with at most 1500
+  // features and 500 matches, 5 mm nodes, Huber match edges with 1/(e_m+1) weights, ARAP edges, no
+  // dense point-to-plane term, 6 iterations.
+  static StereoSlamOptions Paper();
+  // Default() with the switch of a variant applied.
+  static StereoSlamOptions ForVariant(SlamVariant v, const StereoSlamOptions& base = Default());
+  SlamVariant variant() const;
+
+  // Names the first bad field of any sub-struct.
+  Status Validate() const;
+};
+
+// One 3D match of a frame.
+struct SlamMatch {
+  Eigen::Vector2d uv_ref = Eigen::Vector2d::Zero(), uv = Eigen::Vector2d::Zero();  // pixels
+  Eigen::Vector3d p_ref = Eigen::Vector3d::Zero(), p = Eigen::Vector3d::Zero();    // camera frames, m
+  bool inlier = false;   // EMDQ decision (refine-only: true for all)
+  double error = 0;      // e_m: EMDQ squared residual / H^2 (unit-free); 0 without EMDQ
+};
+
+struct SlamStageTime {
+  std::string stage;  // "stereo", "features", "lift", "emdq", "tracking", "refine", "template"
+  double ms = 0;
+  BackendKind backend = BackendKind::kCpu;  // where the stage ran
+};
+
+// A template point created this frame, with the pixel it came from (for ground-truth lookups).
+struct SlamNewPoint {
+  std::int32_t index = 0;  // into StereoSlam::template_points()
+  int u = 0, v = 0;
+};
+
+struct SlamRefineSummary {
+  bool ran = false;
+  bool accepted = false;
+  double initial_cost = 0, final_cost = 0;
+  int iterations = 0;
+  int match_edges = 0, arap_edges = 0;
+  std::string solver;
+};
+
+struct StereoSlamFrame {
+  int index = 0;                 // 0-based count of Process calls
+  double timestamp = 0;
+  TrackingStatus status = TrackingStatus::kLost;
+  std::string reason;            // why degraded / lost; empty when ok
+  bool initialised_template = false;  // this frame created the template
+  SE3 T_world_camera;            // camera-to-world (the last good pose when lost)
+  std::vector<Eigen::Vector3f> node_displacements;  // d_i,t, world frame, metres (host copy)
+  int num_nodes = 0, nodes_added = 0;
+  std::vector<SlamMatch> matches;
+  int num_inliers = 0;
+  SlamRefineSummary refine;
+  std::vector<SlamNewPoint> new_points;
+  std::vector<SlamStageTime> timings;
+  double total_ms = 0;           // sum of the stages
+  BackendKind backend = BackendKind::kCpu;  // what the frame's stages ran on (cpu if any fell back)
+  cv::Mat depth;                 // CV_32FC1 metres of the left image, 0 = none
+};
+
+class NRSLAM_EXPORT StereoSlam {
+ public:
+  // Validates the rig and options. Errors name the bad field.
+  static Expected<StereoSlam> Create(const Context& ctx, const StereoRig& rig,
+                                     const StereoSlamOptions& options = StereoSlamOptions::Default());
+  StereoSlam(StereoSlam&&) noexcept;
+  StereoSlam& operator=(StereoSlam&&) noexcept;
+  ~StereoSlam();
+
+  // One rectified stereo pair (CV_8UC3 BGR or CV_8UC1, the rig's size). Bad input (empty images,
+  // wrong size or type, non-finite timestamp) is an error and leaves the state unchanged; frames
+  // that cannot be tracked are a result with status kLost and a reason.
+  Expected<StereoSlamFrame> Process(const cv::Mat& left, const cv::Mat& right, double timestamp);
+  // The same entry under the spelling.
+  Expected<StereoSlamFrame> process(const cv::Mat& left, const cv::Mat& right, double timestamp) {
+    return Process(left, right, timestamp);
+  }
+  // With depth given (CV_32FC1 metres of the left image, 0 / NaN = none), e.g. from another
+  // matcher or an RGB-D camera; skips the stereo stage.
+  Expected<StereoSlamFrame> ProcessDepth(const cv::Mat& left, const cv::Mat& depth, double timestamp);
+
+  const StereoSlamOptions& options() const;
+  const StereoRig& rig() const;
+  const Context& context() const;
+  bool initialised() const;
+  // The deformation graph (canonical nodes) and the current displacements on its backend; valid
+  // once initialised().
+  const DeformationGraph& graph() const;
+  const Buffer<Float3>& node_displacements() const;
+  // Canonical positions of the sparse tracking template (world frame, metres).
+  const std::vector<Eigen::Vector3f>& template_points() const;
+  // Current (deformed) world positions x_0 + sum_i w_i d_i of all template points.
+  Expected<std::vector<Eigen::Vector3f>> DeformedTemplatePoints() const;
+
+ private:
+  struct Impl;
+  explicit StereoSlam(std::unique_ptr<Impl> impl);
+  std::unique_ptr<Impl> impl_;
+};
+
+}  // namespace nrslam

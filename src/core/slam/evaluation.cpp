@@ -1,0 +1,202 @@
+#include "nrslam/slam/evaluation.hpp"
+
+#include <algorithm>
+#include <cmath>
+#include <limits>
+
+#include "validate.hpp"
+
+namespace nrslam {
+
+Status SlamEvaluationOptions::Validate() const {
+  constexpr const char* kOwner = "SlamEvaluationOptions";
+  NRSLAM_CHECK_OPTION(kOwner, match_tolerance, match_tolerance > 0 && std::isfinite(match_tolerance), "> 0");
+  NRSLAM_CHECK_OPTION(kOwner, grid_cell, grid_cell > 0 && std::isfinite(grid_cell), "> 0");
+  return Status::Ok();
+}
+
+namespace {
+
+std::int64_t Key(int x, int y, int z) {
+  constexpr std::int64_t kOff = 1 << 20;
+  return ((x + kOff) << 42) | ((y + kOff) << 21) | (z + kOff);
+}
+
+// GT canonical positions of a frame's pixels, hashed by cell.
+struct CanonicalGrid {
+  double cell = 5e-4;
+  std::vector<std::pair<std::int64_t, std::int32_t>> entries;
+  void Build(const cv::Mat& canon, double c) {
+    cell = c;
+    entries.clear();
+    for (int v = 0; v < canon.rows; ++v) {
+      const cv::Vec3f* row = canon.ptr<cv::Vec3f>(v);
+      for (int u = 0; u < canon.cols; ++u) {
+        const cv::Vec3f& p = row[u];
+        if (p[0] == 0 && p[1] == 0 && p[2] == 0) continue;
+        if (!std::isfinite(p[0]) || !std::isfinite(p[1]) || !std::isfinite(p[2])) continue;
+        entries.push_back({Key(static_cast<int>(std::floor(p[0] / cell)), static_cast<int>(std::floor(p[1] / cell)),
+                               static_cast<int>(std::floor(p[2] / cell))),
+                           v * canon.cols + u});
+      }
+    }
+    std::sort(entries.begin(), entries.end());
+  }
+  // Nearest pixel (index) to c, or -1.
+  int Nearest(const cv::Mat& canon, const Eigen::Vector3d& c, double* dist) const {
+    const int ix = static_cast<int>(std::floor(c.x() / cell)), iy = static_cast<int>(std::floor(c.y() / cell)),
+              iz = static_cast<int>(std::floor(c.z() / cell));
+    int best = -1;
+    double bd = std::numeric_limits<double>::infinity();
+    for (int dz = -1; dz <= 1; ++dz)
+      for (int dy = -1; dy <= 1; ++dy)
+        for (int dx = -1; dx <= 1; ++dx) {
+          const std::int64_t k = Key(ix + dx, iy + dy, iz + dz);
+          auto it = std::lower_bound(entries.begin(), entries.end(), std::pair<std::int64_t, std::int32_t>{k, -1});
+          for (; it != entries.end() && it->first == k; ++it) {
+            const cv::Vec3f& p = canon.at<cv::Vec3f>(it->second / canon.cols, it->second % canon.cols);
+            const double d = (Eigen::Vector3d(p[0], p[1], p[2]) - c).squaredNorm();
+            if (d < bd) {
+              bd = d;
+              best = it->second;
+            }
+          }
+        }
+    *dist = std::sqrt(bd);
+    return best;
+  }
+};
+
+bool ValidCanon(const cv::Vec3f& p) { return !(p[0] == 0 && p[1] == 0 && p[2] == 0) && std::isfinite(p[0]); }
+
+}  // namespace
+
+struct SlamEvaluator::Impl {
+  CameraIntrinsics K;
+  SlamEvaluationOptions o;
+  std::vector<Eigen::Vector3d> gt_canon;  // per template point; NaN = unknown
+  std::optional<SE3> T_gtworld_world;
+  std::vector<float> errors_mm;
+  double ate_sum2 = 0;
+  int ate_n = 0;
+  int frames_gt = 0;
+  CanonicalGrid grid;
+};
+
+SlamEvaluator::SlamEvaluator(std::unique_ptr<Impl> impl) : impl_(std::move(impl)) {}
+SlamEvaluator::SlamEvaluator(SlamEvaluator&&) noexcept = default;
+SlamEvaluator& SlamEvaluator::operator=(SlamEvaluator&&) noexcept = default;
+SlamEvaluator::~SlamEvaluator() = default;
+
+Expected<SlamEvaluator> SlamEvaluator::Create(const CameraIntrinsics& camera, const SlamEvaluationOptions& o) {
+  NRSLAM_RETURN_IF_ERROR(camera.Validate());
+  NRSLAM_RETURN_IF_ERROR(o.Validate());
+  auto im = std::make_unique<Impl>();
+  im->K = camera;
+  im->o = o;
+  return SlamEvaluator(std::move(im));
+}
+
+Expected<SlamFrameError> SlamEvaluator::AddFrame(const StereoSlam& slam, const StereoSlamFrame& r, const io::Frame& gt) {
+  Impl& im = *impl_;
+  SlamFrameError fe;
+  fe.index = r.index;
+  const int W = im.K.width, H = im.K.height;
+  const bool have_canon = !gt.gt_canonical.empty();
+  if (have_canon && (gt.gt_canonical.type() != CV_32FC3 || gt.gt_canonical.cols != W || gt.gt_canonical.rows != H))
+    return InvalidArgument("SlamEvaluator: gt_canonical of frame " + std::to_string(r.index) + " is not " +
+                           std::to_string(W) + " x " + std::to_string(H) + " CV_32FC3");
+  if (have_canon && (gt.gt_depth.empty() || gt.gt_depth.type() != CV_32FC1 || gt.gt_depth.cols != W ||
+                     gt.gt_depth.rows != H))
+    return InvalidArgument("SlamEvaluator: frame " + std::to_string(r.index) +
+                           " has gt_canonical but no matching CV_32FC1 gt_depth");
+  if (have_canon || gt.gt_T_world_camera) ++im.frames_gt;
+  // Register the new template points.
+  const std::size_t n_tmpl = slam.template_points().size();
+  const double nan = std::numeric_limits<double>::quiet_NaN();
+  if (im.gt_canon.size() < n_tmpl) im.gt_canon.resize(n_tmpl, Eigen::Vector3d::Constant(nan));
+  if (have_canon)
+    for (const SlamNewPoint& p : r.new_points) {
+      if (p.index < 0 || static_cast<std::size_t>(p.index) >= n_tmpl) continue;
+      const cv::Vec3f c = gt.gt_canonical.at<cv::Vec3f>(p.v, p.u);
+      if (ValidCanon(c)) im.gt_canon[p.index] = Eigen::Vector3d(c[0], c[1], c[2]);
+    }
+  if (r.initialised_template) im.T_gtworld_world = gt.gt_T_world_camera ? *gt.gt_T_world_camera : SE3();
+  if (r.status == TrackingStatus::kLost || !slam.initialised()) return fe;
+
+  if (gt.gt_T_world_camera && im.T_gtworld_world) {
+    const Eigen::Vector3d est = (*im.T_gtworld_world * r.T_world_camera).translation();
+    const double e = (est - gt.gt_T_world_camera->translation()).norm();
+    fe.position_error_mm = e * 1e3;
+    im.ate_sum2 += e * e;
+    ++im.ate_n;
+  }
+  if (!have_canon) return fe;
+  auto deformed = slam.DeformedTemplatePoints();
+  if (!deformed.ok()) return deformed.status();
+  im.grid.Build(gt.gt_canonical, im.o.grid_cell);
+  const SE3 T_cw = r.T_world_camera.inverse();
+  const cv::Mat& C = gt.gt_canonical;
+  const cv::Mat& D = gt.gt_depth;
+  double sum = 0;
+  for (std::size_t p = 0; p < deformed->size() && p < im.gt_canon.size(); ++p) {
+    const Eigen::Vector3d& c = im.gt_canon[p];
+    if (!c.allFinite()) continue;
+    double dist = 0;
+    const int idx = im.grid.Nearest(C, c, &dist);
+    if (idx < 0 || dist > 2 * im.o.grid_cell) continue;
+    const int u = idx % W, v = idx / W;
+    if (u < 1 || v < 1 || u >= W - 1 || v >= H - 1) continue;
+    const cv::Vec3f c0 = C.at<cv::Vec3f>(v, u), cxp = C.at<cv::Vec3f>(v, u + 1), cxm = C.at<cv::Vec3f>(v, u - 1),
+                    cyp = C.at<cv::Vec3f>(v + 1, u), cym = C.at<cv::Vec3f>(v - 1, u);
+    if (!ValidCanon(cxp) || !ValidCanon(cxm) || !ValidCanon(cyp) || !ValidCanon(cym)) continue;
+    const float z0 = D.at<float>(v, u), zxp = D.at<float>(v, u + 1), zxm = D.at<float>(v, u - 1),
+                zyp = D.at<float>(v + 1, u), zym = D.at<float>(v - 1, u);
+    if (!(z0 > 0 && zxp > 0 && zxm > 0 && zyp > 0 && zym > 0)) continue;
+    auto V = [](const cv::Vec3f& a) { return Eigen::Vector3d(a[0], a[1], a[2]); };
+    Eigen::Matrix<double, 3, 2> J;
+    J.col(0) = 0.5 * (V(cxp) - V(cxm));
+    J.col(1) = 0.5 * (V(cyp) - V(cym));
+    const Eigen::Matrix2d JtJ = J.transpose() * J;
+    if (std::abs(JtJ.determinant()) < 1e-30) continue;
+    Eigen::Vector2d delta = JtJ.ldlt().solve(J.transpose() * (c - V(c0)));
+    delta = delta.cwiseMax(-1.0).cwiseMin(1.0);
+    if ((V(c0) + J * delta - c).norm() > im.o.match_tolerance) continue;  // not seen (occluded or at an edge)
+    auto P = [&](int uu, int vv, float z) { return im.K.Unproject(uu, vv, z); };
+    const Eigen::Vector3d P0 = P(u, v, z0);
+    const Eigen::Vector3d Pu = 0.5 * (P(u + 1, v, zxp) - P(u - 1, v, zxm));
+    const Eigen::Vector3d Pv = 0.5 * (P(u, v + 1, zyp) - P(u, v - 1, zym));
+    const Eigen::Vector3d truth = P0 + Pu * delta.x() + Pv * delta.y();
+    const Eigen::Vector3d est = T_cw * (*deformed)[p].cast<double>();
+    const double e = (est - truth).norm() * 1e3;
+    im.errors_mm.push_back(static_cast<float>(e));
+    sum += e;
+    ++fe.points_in_view;
+  }
+  if (fe.points_in_view) fe.mean_mm = sum / static_cast<double>(fe.points_in_view);
+  return fe;
+}
+
+SlamErrorStats SlamEvaluator::PointErrors() const {
+  SlamErrorStats s;
+  std::vector<float> e = impl_->errors_mm;
+  s.samples = e.size();
+  if (e.empty()) return s;
+  double sum = 0;
+  for (float x : e) sum += x;
+  s.mean_mm = sum / static_cast<double>(e.size());
+  std::sort(e.begin(), e.end());
+  auto q = [&](double f) { return static_cast<double>(e[std::min(e.size() - 1, static_cast<std::size_t>(f * (e.size() - 1) + 0.5))]); };
+  s.median_mm = q(0.5);
+  s.p95_mm = q(0.95);
+  return s;
+}
+
+std::optional<double> SlamEvaluator::AteMm() const {
+  if (impl_->ate_n == 0) return std::nullopt;
+  return std::sqrt(impl_->ate_sum2 / impl_->ate_n) * 1e3;
+}
+
+int SlamEvaluator::frames_with_gt() const { return impl_->frames_gt; }
+
+}  // namespace nrslam

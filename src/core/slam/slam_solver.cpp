@@ -1,0 +1,39 @@
+#include "slam/slam_solver.hpp"
+
+#include "slam/ceres_refine.hpp"
+
+namespace nrslam::slam {
+
+Expected<SlamSolver> SlamSolver::Create(const Context& ctx, const SlamSolverOptions& o) {
+  if (o.solver == RefineSolver::kGaussNewtonPcg)
+    return Unavailable("SlamRefineOptions.solver = gn-pcg: the Gauss-Newton / PCG solver is not built into this library");
+  return SlamSolver(ctx, o);
+}
+
+bool SlamSolver::runs_on_device() const { return false; }
+
+Expected<SlamSolveSummary> SlamSolver::Solve(const RefineProblem& p, RefineState* state) const {
+  CeresRefineOptions co;
+  co.max_iterations = o_.max_iterations;
+  co.max_time_s = o_.max_time_ms / 1000.0;
+  co.threads = o_.threads;
+  switch (o_.solver) {
+    case RefineSolver::kCeresCgnr: co.linear_solver = CeresLinearSolver::kCgnr; break;
+    case RefineSolver::kCeresEigenSparse: co.linear_solver = CeresLinearSolver::kEigenSparse; break;
+    case RefineSolver::kCeresSuiteSparse: co.linear_solver = CeresLinearSolver::kSuiteSparse; break;
+    default: return Unavailable("SlamSolver: solver not available");
+  }
+  auto r = SolveCeres(p, co, state);
+  if (!r.ok()) return r.status();
+  SlamSolveSummary s;
+  s.initial_cost = r->initial_cost;
+  s.final_cost = r->final_cost;
+  s.iterations = r->iterations;
+  s.usable = r->usable;
+  s.ms = r->ms;
+  s.solver = std::string(ToString(o_.solver));
+  s.backend = BackendKind::kCpu;
+  return s;
+}
+
+}  // namespace nrslam::slam

@@ -1,0 +1,716 @@
+#include "nrslam/slam/stereo_slam.hpp"
+
+#include <Eigen/Geometry>
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+#include <opencv2/imgproc.hpp>
+#include <optional>
+
+#include "slam/ceres_refine.hpp"
+#include "slam/refine_problem.hpp"
+#include "slam/rigid_fit.hpp"
+#include "slam/slam_solver.hpp"
+#include "validate.hpp"
+
+namespace nrslam {
+
+std::string_view ToString(TrackingStatus s) {
+  switch (s) {
+    case TrackingStatus::kOk: return "ok";
+    case TrackingStatus::kDegraded: return "degraded";
+    case TrackingStatus::kLost: return "lost";
+  }
+  return "unknown";
+}
+
+std::string_view ToString(SlamVariant v) {
+  switch (v) {
+    case SlamVariant::kFull: return "full";
+    case SlamVariant::kEmdqOnly: return "emdq-only";
+    case SlamVariant::kRefineOnly: return "refine-only";
+  }
+  return "unknown";
+}
+
+Expected<SlamVariant> ParseSlamVariant(std::string_view text) {
+  for (SlamVariant v : {SlamVariant::kFull, SlamVariant::kEmdqOnly, SlamVariant::kRefineOnly})
+    if (text == ToString(v)) return v;
+  return InvalidArgument("unknown SLAM variant '" + std::string(text) + "' (full, emdq-only, refine-only)");
+}
+
+std::string_view ToString(RefineSolver s) {
+  switch (s) {
+    case RefineSolver::kCeresCgnr: return "ceres-cgnr";
+    case RefineSolver::kCeresEigenSparse: return "ceres-eigen-sparse";
+    case RefineSolver::kCeresSuiteSparse: return "ceres-suitesparse";
+    case RefineSolver::kGaussNewtonPcg: return "gn-pcg";
+  }
+  return "unknown";
+}
+
+Expected<RefineSolver> ParseRefineSolver(std::string_view text) {
+  for (RefineSolver s : {RefineSolver::kCeresCgnr, RefineSolver::kCeresEigenSparse, RefineSolver::kCeresSuiteSparse,
+                         RefineSolver::kGaussNewtonPcg})
+    if (text == ToString(s)) return s;
+  return InvalidArgument("unknown refinement solver '" + std::string(text) +
+                         "' (ceres-cgnr, ceres-eigen-sparse, ceres-suitesparse, gn-pcg)");
+}
+
+StereoSlamOptions StereoSlamOptions::Default() {
+  StereoSlamOptions o;
+  o.graph.node_spacing = 0.005;
+  o.graph.nodes_per_point = 4;
+  return o;
+}
+
+StereoSlamOptions StereoSlamOptions::Paper() {
+  StereoSlamOptions o = Default();
+  o.features.type = FeatureType::kSift;
+  o.features.max_features = 1500;
+  o.features.max_matches = 500;
+  o.refine.max_iterations = 6;
+  return o;
+}
+
+StereoSlamOptions StereoSlamOptions::ForVariant(SlamVariant v, const StereoSlamOptions& base) {
+  StereoSlamOptions o = base;
+  o.emdq_tracking = v != SlamVariant::kRefineOnly;
+  o.refinement = v != SlamVariant::kEmdqOnly;
+  return o;
+}
+
+SlamVariant StereoSlamOptions::variant() const {
+  if (!emdq_tracking) return SlamVariant::kRefineOnly;
+  if (!refinement) return SlamVariant::kEmdqOnly;
+  return SlamVariant::kFull;
+}
+
+Status StereoSlamOptions::Validate() const {
+  NRSLAM_RETURN_IF_ERROR(stereo.Validate());
+  NRSLAM_RETURN_IF_ERROR(features.Validate());
+  NRSLAM_RETURN_IF_ERROR(emdq.Validate());
+  NRSLAM_RETURN_IF_ERROR(graph.Validate());
+  if (!emdq_tracking && !refinement)
+    return InvalidArgument("StereoSlamOptions: emdq_tracking and refinement are both off: nothing would track");
+  {
+    constexpr const char* kOwner = "SlamTrackingOptions";
+    const auto& t = tracking;
+    NRSLAM_CHECK_OPTION(kOwner, t.min_depth, t.min_depth >= 0 && std::isfinite(t.min_depth), ">= 0");
+    NRSLAM_CHECK_OPTION(kOwner, t.max_depth, t.max_depth > t.min_depth && std::isfinite(t.max_depth), "> min_depth");
+    NRSLAM_CHECK_OPTION(kOwner, t.min_depth_fraction, t.min_depth_fraction >= 0 && t.min_depth_fraction < 1, "in [0, 1)");
+    NRSLAM_CHECK_OPTION(kOwner, t.min_matches, t.min_matches >= emdq.min_inliers, ">= EmdqOptions.min_inliers");
+    NRSLAM_CHECK_OPTION(kOwner, t.min_inlier_ratio, t.min_inlier_ratio >= 0 && t.min_inlier_ratio <= 1, "in [0, 1]");
+    NRSLAM_CHECK_OPTION(kOwner, t.degraded_inlier_ratio,
+                        t.degraded_inlier_ratio >= t.min_inlier_ratio && t.degraded_inlier_ratio <= 1,
+                        "in [min_inlier_ratio, 1]");
+    NRSLAM_CHECK_OPTION(kOwner, t.uncertainty_gate, t.uncertainty_gate > 0 && std::isfinite(t.uncertainty_gate), "> 0");
+    NRSLAM_CHECK_OPTION(kOwner, t.min_tracked_nodes, t.min_tracked_nodes >= 3, ">= 3");
+    NRSLAM_CHECK_OPTION(kOwner, t.max_translation_step, t.max_translation_step > 0, "> 0");
+    NRSLAM_CHECK_OPTION(kOwner, t.max_rotation_step_deg, t.max_rotation_step_deg > 0, "> 0");
+  }
+  {
+    constexpr const char* kOwner = "SlamRefineOptions";
+    const auto& r = refine;
+    NRSLAM_CHECK_OPTION(kOwner, r.max_iterations, r.max_iterations >= 1, ">= 1");
+    NRSLAM_CHECK_OPTION(kOwner, r.max_time_ms, r.max_time_ms >= 0 && std::isfinite(r.max_time_ms), ">= 0");
+    NRSLAM_CHECK_OPTION(kOwner, r.arap_weight, r.arap_weight > 0 && std::isfinite(r.arap_weight), "> 0");
+    NRSLAM_CHECK_OPTION(kOwner, r.huber_delta, r.huber_delta >= 0 && std::isfinite(r.huber_delta), ">= 0");
+    NRSLAM_CHECK_OPTION(kOwner, r.prior_weight, r.prior_weight >= 0 && std::isfinite(r.prior_weight), ">= 0");
+    NRSLAM_CHECK_OPTION(kOwner, r.canonical_iterations, r.canonical_iterations >= 1, ">= 1");
+    NRSLAM_CHECK_OPTION(kOwner, r.max_pose_change, r.max_pose_change > 0, "> 0");
+    NRSLAM_CHECK_OPTION(kOwner, r.max_rotation_change_deg, r.max_rotation_change_deg > 0, "> 0");
+    NRSLAM_CHECK_OPTION(kOwner, r.threads, r.threads >= 0, ">= 0");
+  }
+  {
+    constexpr const char* kOwner = "SlamTemplateOptions";
+    NRSLAM_CHECK_OPTION(kOwner, templ.stride, templ.stride >= 1, ">= 1");
+    NRSLAM_CHECK_OPTION(kOwner, templ.cell_px, templ.cell_px >= templ.stride, ">= stride");
+  }
+  return Status::Ok();
+}
+
+namespace {
+
+using Clock = std::chrono::steady_clock;
+double MsSince(Clock::time_point t0) { return std::chrono::duration<double, std::milli>(Clock::now() - t0).count(); }
+
+struct Pose {  // world -> camera
+  Eigen::Matrix3d R = Eigen::Matrix3d::Identity();
+  Eigen::Vector3d t = Eigen::Vector3d::Zero();
+  Eigen::Vector3d Apply(const Eigen::Vector3d& x) const { return R * x + t; }
+  SE3 T_world_camera() const { return SE3(Eigen::Matrix3d(R.transpose()), Eigen::Vector3d(-R.transpose() * t)); }
+};
+
+// Host copy of a skinning.
+struct HostSkinning {
+  int k = 0;
+  std::size_t num_nodes = 0;
+  std::vector<std::int32_t> ids;
+  std::vector<float> w;
+};
+
+Expected<HostSkinning> SkinHost(const DeformationGraph& g, std::span<const Eigen::Vector3f> pts) {
+  HostSkinning h;
+  if (pts.empty()) {
+    h.k = g.options().nodes_per_point;
+    h.num_nodes = static_cast<std::size_t>(g.num_nodes());
+    return h;
+  }
+  auto s = g.ComputeSkinning(pts);
+  if (!s.ok()) return s.status();
+  h.k = s->k;
+  h.num_nodes = s->num_nodes;
+  auto ids = s->node_index.ToHost();
+  if (!ids.ok()) return ids.status();
+  auto w = s->weight.ToHost();
+  if (!w.ok()) return w.status();
+  h.ids = std::move(ids).value();
+  h.w = std::move(w).value();
+  return h;
+}
+
+Eigen::Vector3d Displacement(const HostSkinning& s, std::size_t p, const std::vector<Float3>& d) {
+  Eigen::Vector3d o = Eigen::Vector3d::Zero();
+  for (int k = 0; k < s.k; ++k) {
+    const std::int32_t id = s.ids[p * s.k + k];
+    if (id < 0) continue;
+    const float w = s.w[p * s.k + k];
+    o += w * Eigen::Vector3d(d[id].x, d[id].y, d[id].z);
+  }
+  return o;
+}
+
+double RotationAngleDeg(const Eigen::Matrix3d& R) {
+  const double c = std::clamp((R.trace() - 1.0) / 2.0, -1.0, 1.0);
+  return std::acos(c) * 180.0 / M_PI;
+}
+
+}  // namespace
+
+struct StereoSlam::Impl {
+  Context ctx;
+  StereoRig rig;
+  StereoSlamOptions opt;
+  std::optional<StereoMatcher> stereo;
+  FeatureMatcher features;
+  Emdq emdq;
+  slam::SlamSolver solver;
+
+  int frames = 0;
+  bool initialised = false;
+  std::optional<DeformationGraph> graph;
+  std::vector<Float3> disp;            // host copy of the displacements
+  Buffer<Float3> disp_dev;             // the same on the graph's backend
+  std::vector<Eigen::Vector3f> tmpl;   // template canonical positions
+  HostSkinning tmpl_skin;
+  Pose pose;                           // last good pose
+
+  // Reference frame: the last frame that was tracked.
+  cv::Mat ref_grey, ref_depth;
+  Pose ref_pose;
+  std::vector<Float3> ref_disp;
+
+  Impl(Context c, const StereoRig& r, const StereoSlamOptions& o, FeatureMatcher f, Emdq e, slam::SlamSolver s)
+      : ctx(std::move(c)), rig(r), opt(o), features(std::move(f)), emdq(std::move(e)), solver(std::move(s)) {}
+
+  Status UploadDisplacements() { return disp_dev.Upload(std::span<const Float3>(disp)); }
+
+  // Canonical position of a world point under the current field: x_0 = x_w - sum_i w_i(x_0) d_i.
+  Expected<std::vector<Eigen::Vector3f>> Canonicalise(const std::vector<Eigen::Vector3f>& world,
+                                                      const std::vector<Float3>& d, int iterations,
+                                                      HostSkinning* skin_out) {
+    std::vector<Eigen::Vector3f> x0 = world;
+    HostSkinning skin;
+    for (int it = 0; it < iterations; ++it) {
+      auto s = SkinHost(*graph, x0);
+      if (!s.ok()) return s.status();
+      skin = std::move(s).value();
+      for (std::size_t p = 0; p < world.size(); ++p)
+        x0[p] = world[p] - Displacement(skin, p, d).cast<float>();
+    }
+    if (skin_out) {
+      auto s = SkinHost(*graph, x0);
+      if (!s.ok()) return s.status();
+      *skin_out = std::move(s).value();
+    }
+    return x0;
+  }
+
+  // Valid template pixels of a depth map on the stride grid, as camera points.
+  void SamplePixels(const cv::Mat& depth, int stride, std::vector<Eigen::Vector3f>* pts,
+                    std::vector<SlamNewPoint>* pix, const cv::Mat* occupied, int cell) const {
+    const CameraIntrinsics& K = rig.left;
+    for (int v = stride / 2; v < depth.rows; v += stride)
+      for (int u = stride / 2; u < depth.cols; u += stride) {
+        if (occupied && occupied->at<std::uint8_t>(v / cell, u / cell)) continue;
+        const float z = depth.at<float>(v, u);
+        if (!(z > 0)) continue;
+        pts->push_back(K.Unproject(u, v, z).cast<float>());
+        pix->push_back({0, u, v});
+      }
+  }
+
+  Status Initialise(const cv::Mat& depth, StereoSlamFrame* out) {
+    std::vector<Eigen::Vector3f> pts;
+    std::vector<SlamNewPoint> pix;
+    SamplePixels(depth, opt.templ.stride, &pts, &pix, nullptr, 1);
+    auto g = DeformationGraph::Build(ctx, pts, opt.graph);
+    if (!g.ok()) return g.status();
+    graph.emplace(std::move(g).value());
+    disp.assign(graph->num_nodes(), Float3{});
+    auto b = Buffer<Float3>::Create(graph->context(), disp.size());
+    if (!b.ok()) return b.status();
+    disp_dev = std::move(b).value();
+    NRSLAM_RETURN_IF_ERROR(UploadDisplacements());
+    tmpl = pts;  // world = this camera
+    auto s = SkinHost(*graph, tmpl);
+    if (!s.ok()) return s.status();
+    tmpl_skin = std::move(s).value();
+    for (std::size_t i = 0; i < pix.size(); ++i) pix[i].index = static_cast<std::int32_t>(i);
+    out->new_points = std::move(pix);
+    out->initialised_template = true;
+    pose = Pose{};
+    initialised = true;
+    return Status::Ok();
+  }
+
+  // Adds template points where none lands, and nodes where the new points are not covered.
+  Status GrowTemplate(const cv::Mat& depth, StereoSlamFrame* out) {
+    const int cell = opt.templ.cell_px;
+    cv::Mat occupied = cv::Mat::zeros((depth.rows + cell - 1) / cell, (depth.cols + cell - 1) / cell, CV_8UC1);
+    const CameraIntrinsics& K = rig.left;
+    for (std::size_t p = 0; p < tmpl.size(); ++p) {
+      const Eigen::Vector3d xw = tmpl[p].cast<double>() + Displacement(tmpl_skin, p, disp);
+      const Eigen::Vector3d xc = pose.Apply(xw);
+      if (xc.z() <= 0) continue;
+      const Eigen::Vector2d uv = K.Project(xc);
+      if (!K.Contains(uv.x(), uv.y())) continue;
+      const int u = static_cast<int>(std::lround(uv.x())), v = static_cast<int>(std::lround(uv.y()));
+      if (u < 0 || v < 0 || u >= depth.cols || v >= depth.rows) continue;
+      occupied.at<std::uint8_t>(v / cell, u / cell) = 1;
+    }
+    std::vector<Eigen::Vector3f> cam;
+    std::vector<SlamNewPoint> pix;
+    SamplePixels(depth, opt.templ.stride, &cam, &pix, &occupied, cell);
+    if (cam.empty()) return Status::Ok();
+    const SE3 Twc = pose.T_world_camera();
+    std::vector<Eigen::Vector3f> world(cam.size());
+    for (std::size_t i = 0; i < cam.size(); ++i) world[i] = (Twc * cam[i].cast<double>()).cast<float>();
+    auto x0 = Canonicalise(world, disp, opt.refine.canonical_iterations, nullptr);
+    if (!x0.ok()) return x0.status();
+    const int before = graph->num_nodes();
+    auto added = graph->AddNodesForUncoveredPoints(*x0);
+    if (!added.ok()) return added.status();
+    if (*added > 0) {
+      // New nodes take the Gaussian-weighted displacement of the existing nodes near them.
+      const auto& nodes = graph->nodes();
+      const double sig = opt.graph.sigma(), reach = 3.0 * opt.graph.edge_reach();
+      disp.resize(nodes.size());
+      for (int i = before; i < static_cast<int>(nodes.size()); ++i) {
+        Eigen::Vector3d acc = Eigen::Vector3d::Zero();
+        double ws = 0;
+        for (int j = 0; j < before; ++j) {
+          const double d2 = (nodes[i] - nodes[j]).cast<double>().squaredNorm();
+          if (d2 > reach * reach) continue;
+          const double w = std::exp(-d2 / (2 * sig * sig)) + 1e-12;
+          acc += w * Eigen::Vector3d(disp[j].x, disp[j].y, disp[j].z);
+          ws += w;
+        }
+        if (ws > 0) acc /= ws;
+        disp[i] = {static_cast<float>(acc.x()), static_cast<float>(acc.y()), static_cast<float>(acc.z())};
+      }
+      NRSLAM_RETURN_IF_ERROR(UploadDisplacements());
+      out->nodes_added = *added;
+    }
+    const std::size_t first = tmpl.size();
+    tmpl.insert(tmpl.end(), x0->begin(), x0->end());
+    for (std::size_t i = 0; i < pix.size(); ++i) pix[i].index = static_cast<std::int32_t>(first + i);
+    out->new_points = std::move(pix);
+    // Skinning of the whole template when nodes changed, else of the new points only.
+    if (*added > 0 || tmpl_skin.num_nodes != static_cast<std::size_t>(graph->num_nodes())) {
+      auto s = SkinHost(*graph, tmpl);
+      if (!s.ok()) return s.status();
+      tmpl_skin = std::move(s).value();
+    } else {
+      auto s = SkinHost(*graph, std::span<const Eigen::Vector3f>(tmpl).subspan(first));
+      if (!s.ok()) return s.status();
+      tmpl_skin.ids.insert(tmpl_skin.ids.end(), s->ids.begin(), s->ids.end());
+      tmpl_skin.w.insert(tmpl_skin.w.end(), s->w.begin(), s->w.end());
+    }
+    return Status::Ok();
+  }
+
+  Expected<StereoSlamFrame> Track(const cv::Mat& grey, const cv::Mat& depth, double valid_fraction,
+                                  StereoSlamFrame out) {
+    auto lost = [&](std::string why) {
+      out.status = TrackingStatus::kLost;
+      out.reason = std::move(why);
+      out.T_world_camera = pose.T_world_camera();
+      return out;
+    };
+    if (valid_fraction < opt.tracking.min_depth_fraction)
+      return lost("depth missing: " + std::to_string(valid_fraction * 100) + " % of the pixels have depth");
+
+    auto t0 = Clock::now();
+    auto fm = features.Match(ref_grey, grey);
+    if (!fm.ok()) return fm.status();
+    out.timings.push_back({"features", MsSince(t0)});
+    t0 = Clock::now();
+    auto lifted = LiftMatchesTo3D(*fm, ref_depth, depth, rig.left, rig.left, 1.0, opt.tracking.min_depth,
+                                  opt.tracking.max_depth);
+    if (!lifted.ok()) return lifted.status();
+    out.timings.push_back({"lift", MsSince(t0)});
+    const std::size_t n = lifted->pa.size();
+    out.matches.resize(n);
+    for (std::size_t i = 0; i < n; ++i) {
+      SlamMatch& m = out.matches[i];
+      const int mi = lifted->match_index[i];
+      m.uv_ref = fm->xa[mi];
+      m.uv = fm->xb[mi];
+      m.p_ref = lifted->pa[i];
+      m.p = lifted->pb[i];
+      m.inlier = !opt.emdq_tracking;
+    }
+    if (static_cast<int>(n) < opt.tracking.min_matches)
+      return lost("too few matches: " + std::to_string(n) + " with depth (minimum " +
+                  std::to_string(opt.tracking.min_matches) + ")");
+
+    Pose next = ref_pose;
+    std::vector<Float3> d_next = ref_disp;
+    bool degraded = false;
+    std::string degraded_why;
+    const auto& nodes = graph->nodes();
+    const int num_nodes = static_cast<int>(nodes.size());
+
+    if (opt.emdq_tracking) {
+      t0 = Clock::now();
+      auto er = emdq.Compute3D(lifted->pb, lifted->pa);  // field maps frame-t points to frame t+1
+      out.timings.push_back({"emdq", MsSince(t0), er.ok() ? er->backend : BackendKind::kCpu});
+      if (!er.ok()) {
+        if (er.status().code() == StatusCode::kNotConverged || er.status().code() == StatusCode::kInvalidArgument)
+          return lost("EMDQ found no consistent motion: " + er.status().message());
+        return er.status();
+      }
+      for (std::size_t i = 0; i < n; ++i) {
+        out.matches[i].inlier = er->inlier[i] != 0;
+        out.matches[i].error = er->error2_normalised[i];
+      }
+      out.num_inliers = er->num_inliers;
+      const double ratio = static_cast<double>(er->num_inliers) / static_cast<double>(n);
+      if (ratio < opt.tracking.min_inlier_ratio)
+        return lost("low EMDQ inlier ratio " + std::to_string(ratio) + " (minimum " +
+                    std::to_string(opt.tracking.min_inlier_ratio) + ")");
+      if (ratio < opt.tracking.degraded_inlier_ratio) {
+        degraded = true;
+        degraded_why = "EMDQ inlier ratio " + std::to_string(ratio) + " below " +
+                       std::to_string(opt.tracking.degraded_inlier_ratio);
+      }
+
+      t0 = Clock::now();
+      std::vector<Eigen::Vector3d> xc(num_nodes);
+      for (int i = 0; i < num_nodes; ++i)
+        xc[i] = ref_pose.Apply(nodes[i].cast<double>() + Eigen::Vector3d(ref_disp[i].x, ref_disp[i].y, ref_disp[i].z));
+      auto field = emdq.EvaluateField(xc);
+      if (!field.ok()) return field.status();
+      const double gate = opt.tracking.uncertainty_gate * er->threshold * er->threshold;
+      std::vector<int> tracked;
+      std::vector<Eigen::Vector3d> a, b;
+      for (int i = 0; i < num_nodes; ++i) {
+        if (xc[i].z() <= 0) continue;
+        const Eigen::Vector2d uv = rig.left.Project(xc[i]);
+        if (!rig.left.Contains(uv.x(), uv.y())) continue;
+        if (!((*field)[i].uncertainty <= gate) || !(*field)[i].x_mapped.allFinite()) continue;
+        tracked.push_back(i);
+        a.push_back(xc[i]);
+        b.push_back((*field)[i].x_mapped);
+      }
+      if (static_cast<int>(tracked.size()) < opt.tracking.min_tracked_nodes)
+        return lost("no nodes in view: " + std::to_string(tracked.size()) + " nodes inside the EMDQ field (minimum " +
+                    std::to_string(opt.tracking.min_tracked_nodes) + ")");
+      auto fit = slam::FitRigid(a, b);
+      if (!fit.ok()) return lost("rigid fit failed: " + fit.status().message());
+      next.R = fit->R * ref_pose.R;
+      next.t = fit->R * ref_pose.t + fit->t;
+      // Orthonormalise against round-off accumulated over frames.
+      next.R = Eigen::Quaterniond(next.R).normalized().toRotationMatrix();
+      for (std::size_t j = 0; j < tracked.size(); ++j) {
+        const Eigen::Vector3d nonrigid = b[j] - (fit->R * a[j] + fit->t);
+        const Eigen::Vector3d dd = next.R.transpose() * nonrigid;
+        Float3& d = d_next[tracked[j]];
+        d = {d.x + static_cast<float>(dd.x()), d.y + static_cast<float>(dd.y()), d.z + static_cast<float>(dd.z())};
+      }
+      out.timings.push_back({"tracking", MsSince(t0)});
+    }
+
+    // Plausibility of the tracked step.
+    {
+      const Eigen::Matrix3d dR = next.R * ref_pose.R.transpose();
+      const Eigen::Vector3d dt = next.T_world_camera().translation() - ref_pose.T_world_camera().translation();
+      if (dt.norm() > opt.tracking.max_translation_step || RotationAngleDeg(dR) > opt.tracking.max_rotation_step_deg)
+        return lost("implausible motion: " + std::to_string(dt.norm() * 1000) + " mm, " +
+                    std::to_string(RotationAngleDeg(dR)) + " deg from the reference frame");
+    }
+
+    if (opt.refinement) {
+      t0 = Clock::now();
+      auto st = Refine(out.matches, next, &d_next, &out.refine);
+      if (!st.ok()) return st;
+      if (out.refine.ran && !out.refine.accepted) {
+        degraded = true;
+        if (!degraded_why.empty()) degraded_why += "; ";
+        degraded_why += "refinement rejected";
+      }
+      out.timings.push_back({"refine", MsSince(t0)});
+      if (!opt.emdq_tracking && !out.refine.accepted)
+        return lost("refinement diverged and no EMDQ tracking to fall back on");
+    }
+
+    // Commit.
+    pose = next;
+    disp = std::move(d_next);
+    NRSLAM_RETURN_IF_ERROR(UploadDisplacements());
+    ref_pose = pose;
+    ref_disp = disp;
+    ref_grey = grey;
+    ref_depth = depth;
+    t0 = Clock::now();
+    NRSLAM_RETURN_IF_ERROR(GrowTemplate(depth, &out));
+    ref_disp = disp;
+    out.timings.push_back({"template", MsSince(t0)});
+    out.status = degraded ? TrackingStatus::kDegraded : TrackingStatus::kOk;
+    out.reason = degraded_why;
+    out.T_world_camera = pose.T_world_camera();
+    return out;
+  }
+
+  Status Refine(std::vector<SlamMatch>& matches, Pose& next, std::vector<Float3>* d_next, SlamRefineSummary* rs) {
+    // Canonical positions of the matches from the reference frame (held fixed).
+    std::vector<Eigen::Vector3f> world;
+    std::vector<int> which;
+    const SE3 Twc_ref = ref_pose.T_world_camera();
+    for (std::size_t i = 0; i < matches.size(); ++i) {
+      if (!matches[i].inlier) continue;
+      world.push_back((Twc_ref * matches[i].p_ref).cast<float>());
+      which.push_back(static_cast<int>(i));
+    }
+    if (world.size() < 3) return Status::Ok();
+    HostSkinning skin;
+    auto c = Canonicalise(world, ref_disp, opt.refine.canonical_iterations, &skin);
+    if (!c.ok()) return c.status();
+    slam::RefineProblem p;
+    p.num_nodes = graph->num_nodes();
+    p.lambda = opt.refine.arap_weight;
+    p.prior = opt.refine.prior_weight * opt.refine.arap_weight;
+    p.huber_delta = opt.refine.huber_delta;
+    p.displacement_init = *d_next;
+    const int k = std::min(skin.k, slam::kMaxEdgeNodes);
+    for (std::size_t j = 0; j < which.size(); ++j) {
+      const SlamMatch& m = matches[which[j]];
+      slam::MatchEdge e;
+      bool any = false;
+      for (int s = 0; s < k; ++s) {
+        e.node[s] = skin.ids[j * skin.k + s];
+        e.w[s] = e.node[s] >= 0 ? skin.w[j * skin.k + s] : 0.f;
+        any = any || (e.node[s] >= 0 && e.w[s] > 0);
+        if (e.node[s] >= 0 && !(e.w[s] > 0)) e.node[s] = -1;
+      }
+      if (!any) continue;
+      for (int i = 0; i < 3; ++i) {
+        e.p[i] = static_cast<float>(m.p[i]);
+        e.c[i] = (*c)[j][i];
+      }
+      e.weight = static_cast<float>(1.0 / (m.error + 1.0));
+      p.matches.push_back(e);
+    }
+    for (const GraphEdge& g : graph->edges()) p.arap.push_back({g.a, g.b, g.weight});
+    if (p.matches.size() < 3) return Status::Ok();
+    slam::RefineState s;
+    for (int r = 0; r < 3; ++r) {
+      for (int cc = 0; cc < 3; ++cc) s.R[r * 3 + cc] = next.R(r, cc);
+      s.t[r] = next.t(r);
+    }
+    s.d = *d_next;
+    rs->ran = true;
+    rs->match_edges = static_cast<int>(p.matches.size());
+    rs->arap_edges = static_cast<int>(p.arap.size());
+    auto sum = solver.Solve(p, &s);
+    if (!sum.ok()) return sum.status();
+    rs->solver = sum->solver;
+    rs->initial_cost = sum->initial_cost;
+    rs->final_cost = sum->final_cost;
+    rs->iterations = sum->iterations;
+    Pose refined;
+    refined.R = Eigen::Map<const Eigen::Matrix<double, 3, 3, Eigen::RowMajor>>(s.R);
+    refined.t = Eigen::Vector3d(s.t[0], s.t[1], s.t[2]);
+    const double dpos = (refined.T_world_camera().translation() - next.T_world_camera().translation()).norm();
+    const double drot = RotationAngleDeg(refined.R * next.R.transpose());
+    bool finite = refined.R.allFinite() && refined.t.allFinite();
+    for (const Float3& d : s.d) finite = finite && std::isfinite(d.x) && std::isfinite(d.y) && std::isfinite(d.z);
+    rs->accepted = sum->usable && finite && sum->final_cost <= sum->initial_cost * (1 + 1e-6) &&
+                   dpos <= opt.refine.max_pose_change && drot <= opt.refine.max_rotation_change_deg;
+    if (rs->accepted) {
+      next = refined;
+      *d_next = std::move(s.d);
+    }
+    return Status::Ok();
+  }
+};
+
+StereoSlam::StereoSlam(std::unique_ptr<Impl> impl) : impl_(std::move(impl)) {}
+StereoSlam::StereoSlam(StereoSlam&&) noexcept = default;
+StereoSlam& StereoSlam::operator=(StereoSlam&&) noexcept = default;
+StereoSlam::~StereoSlam() = default;
+
+Expected<StereoSlam> StereoSlam::Create(const Context& ctx, const StereoRig& rig, const StereoSlamOptions& options) {
+  NRSLAM_RETURN_IF_ERROR(rig.Validate());
+  NRSLAM_RETURN_IF_ERROR(options.Validate());
+  auto fm = FeatureMatcher::Create(options.features);
+  if (!fm.ok()) return fm.status();
+  auto em = Emdq::Create(ctx, options.emdq);
+  if (!em.ok()) return em.status();
+  slam::SlamSolverOptions so;
+  so.solver = options.refine.solver;
+  so.max_iterations = options.refine.max_iterations;
+  so.max_time_ms = options.refine.max_time_ms;
+  so.threads = options.refine.threads > 0 ? options.refine.threads : ctx.num_threads();
+  auto solver = slam::SlamSolver::Create(ctx, so);
+  if (!solver.ok()) return solver.status();
+  auto impl = std::make_unique<Impl>(ctx, rig, options, std::move(fm).value(), std::move(em).value(),
+                                     std::move(solver).value());
+  return StereoSlam(std::move(impl));
+}
+
+Expected<StereoSlamFrame> StereoSlam::Process(const cv::Mat& left, const cv::Mat& right, double timestamp) {
+  Impl& im = *impl_;
+  const int W = im.rig.left.width, H = im.rig.left.height;
+  for (const auto& [img, name] : {std::pair{&left, "left"}, std::pair{&right, "right"}}) {
+    if (img->empty()) return InvalidArgument(std::string("StereoSlam::Process: the ") + name + " image is empty");
+    if (img->cols != W || img->rows != H)
+      return InvalidArgument(std::string("StereoSlam::Process: the ") + name + " image is " + std::to_string(img->cols) +
+                             " x " + std::to_string(img->rows) + ", the rig is " + std::to_string(W) + " x " +
+                             std::to_string(H));
+    if (img->type() != CV_8UC3 && img->type() != CV_8UC1)
+      return InvalidArgument(std::string("StereoSlam::Process: the ") + name + " image must be CV_8UC3 or CV_8UC1");
+  }
+  if (!std::isfinite(timestamp)) return InvalidArgument("StereoSlam::Process: non-finite timestamp");
+  const auto t0 = Clock::now();
+  if (!im.stereo) {
+    auto sm = StereoMatcher::Create(im.ctx, im.opt.stereo);
+    if (!sm.ok()) return sm.status();
+    im.stereo.emplace(std::move(sm).value());
+  }
+  auto sr = im.stereo->Compute(left, right);
+  if (!sr.ok()) return sr.status();
+  auto depth = DisparityToDepth(*sr, im.rig);
+  if (!depth.ok()) return depth.status();
+  const double stereo_ms = MsSince(t0);
+  auto out = ProcessDepth(left, *depth, timestamp);
+  if (!out.ok()) return out;
+  out->timings.insert(out->timings.begin(), SlamStageTime{"stereo", stereo_ms, sr->backend});
+  out->total_ms += stereo_ms;
+  if (sr->backend != BackendKind::kCuda) out->backend = BackendKind::kCpu;
+  return out;
+}
+
+Expected<StereoSlamFrame> StereoSlam::ProcessDepth(const cv::Mat& left, const cv::Mat& depth_in, double timestamp) {
+  Impl& im = *impl_;
+  const int W = im.rig.left.width, H = im.rig.left.height;
+  if (left.empty()) return InvalidArgument("StereoSlam::ProcessDepth: the left image is empty");
+  if (left.type() != CV_8UC3 && left.type() != CV_8UC1)
+    return InvalidArgument("StereoSlam::ProcessDepth: the left image must be CV_8UC3 or CV_8UC1");
+  if (depth_in.empty()) return InvalidArgument("StereoSlam::ProcessDepth: the depth map is empty");
+  if (depth_in.type() != CV_32FC1) return InvalidArgument("StereoSlam::ProcessDepth: the depth map must be CV_32FC1 metres");
+  if (left.cols != W || left.rows != H || depth_in.cols != W || depth_in.rows != H)
+    return InvalidArgument("StereoSlam::ProcessDepth: image " + std::to_string(left.cols) + " x " +
+                           std::to_string(left.rows) + " / depth " + std::to_string(depth_in.cols) + " x " +
+                           std::to_string(depth_in.rows) + " do not match the rig's " + std::to_string(W) + " x " +
+                           std::to_string(H));
+  if (!std::isfinite(timestamp)) return InvalidArgument("StereoSlam::ProcessDepth: non-finite timestamp");
+
+  StereoSlamFrame out;
+  out.index = im.frames++;
+  out.timestamp = timestamp;
+  out.backend = im.ctx.backend();
+  // Depth outside the range, NaN or inf is no depth.
+  cv::Mat depth(H, W, CV_32FC1);
+  int valid = 0;
+  for (int v = 0; v < H; ++v) {
+    const float* s = depth_in.ptr<float>(v);
+    float* d = depth.ptr<float>(v);
+    for (int u = 0; u < W; ++u) {
+      const float z = s[u];
+      const bool ok = std::isfinite(z) && z > im.opt.tracking.min_depth && z < im.opt.tracking.max_depth;
+      d[u] = ok ? z : 0.f;
+      valid += ok;
+    }
+  }
+  const double valid_fraction = static_cast<double>(valid) / (static_cast<double>(W) * H);
+  cv::Mat grey;
+  if (left.type() == CV_8UC3)
+    cv::cvtColor(left, grey, cv::COLOR_BGR2GRAY);
+  else
+    grey = left.clone();
+
+  Expected<StereoSlamFrame> result = Status::Ok();
+  if (!im.initialised) {
+    if (valid_fraction < im.opt.tracking.min_depth_fraction) {
+      out.status = TrackingStatus::kLost;
+      out.reason = "depth missing: " + std::to_string(valid_fraction * 100) + " % of the pixels have depth; template not initialised";
+      result = std::move(out);
+    } else {
+      const auto t0 = Clock::now();
+      Status s = im.Initialise(depth, &out);
+      if (!s.ok()) {
+        if (s.code() != StatusCode::kInvalidArgument) return s;
+        out.status = TrackingStatus::kLost;
+        out.reason = "template not initialised: " + s.message();
+      } else {
+        out.status = TrackingStatus::kOk;
+        im.ref_grey = grey;
+        im.ref_depth = depth;
+        im.ref_pose = im.pose;
+        im.ref_disp = im.disp;
+      }
+      out.timings.push_back({"template", MsSince(t0)});
+      out.T_world_camera = im.pose.T_world_camera();
+      result = std::move(out);
+    }
+  } else {
+    result = im.Track(grey, depth, valid_fraction, std::move(out));
+  }
+  if (!result.ok()) return result;
+  StereoSlamFrame& f = *result;
+  f.depth = depth;
+  f.num_nodes = im.graph ? im.graph->num_nodes() : 0;
+  f.node_displacements.resize(im.disp.size());
+  for (std::size_t i = 0; i < im.disp.size(); ++i)
+    f.node_displacements[i] = Eigen::Vector3f(im.disp[i].x, im.disp[i].y, im.disp[i].z);
+  f.total_ms = 0;
+  for (const auto& t : f.timings) f.total_ms += t.ms;
+  // Feature detection and matching run on the host (OpenCV), so a frame is a CPU frame even when
+  // the stereo, EMDQ or refinement stages ran on the device (SlamStageTime::backend says which).
+  f.backend = BackendKind::kCpu;
+  return result;
+}
+
+const StereoSlamOptions& StereoSlam::options() const { return impl_->opt; }
+const StereoRig& StereoSlam::rig() const { return impl_->rig; }
+const Context& StereoSlam::context() const { return impl_->ctx; }
+bool StereoSlam::initialised() const { return impl_->initialised; }
+const DeformationGraph& StereoSlam::graph() const {
+  if (!impl_->graph) throw Error(FailedPrecondition("StereoSlam::graph: not initialised"));
+  return *impl_->graph;
+}
+const Buffer<Float3>& StereoSlam::node_displacements() const { return impl_->disp_dev; }
+const std::vector<Eigen::Vector3f>& StereoSlam::template_points() const { return impl_->tmpl; }
+
+Expected<std::vector<Eigen::Vector3f>> StereoSlam::DeformedTemplatePoints() const {
+  const Impl& im = *impl_;
+  std::vector<Eigen::Vector3f> out(im.tmpl.size());
+  for (std::size_t p = 0; p < im.tmpl.size(); ++p)
+    out[p] = im.tmpl[p] + Displacement(im.tmpl_skin, p, im.disp).cast<float>();
+  return out;
+}
+
+}  // namespace nrslam
