@@ -6,6 +6,8 @@ file(GLOB_RECURSE NRSLAM_HOST_TESTS CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR
 list(FILTER NRSLAM_HOST_TESTS EXCLUDE REGEX "/(cuda|consumer)/")
 add_executable(nrslam_tests test_main.cpp ${NRSLAM_HOST_TESTS})
 target_link_libraries(nrslam_tests PRIVATE nrslam::nrslam nrslam_test_support Catch2::Catch2 nrslam_warnings)
+# White-box tests of internal modules (functions marked NRSLAM_EXPORT for this) include src/core paths.
+target_include_directories(nrslam_tests PRIVATE ${PROJECT_SOURCE_DIR}/src/core ${PROJECT_SOURCE_DIR}/src)
 
 add_library(nrslam_test_support STATIC support/test_support.cpp)
 target_include_directories(nrslam_test_support PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
@@ -21,6 +23,8 @@ if(NRSLAM_CUDA_ENABLED)
   file(GLOB_RECURSE NRSLAM_CUDA_TESTS CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/cuda/test_*.cpp)
   add_executable(nrslam_cuda_tests cuda/cuda_test_main.cpp ${NRSLAM_CUDA_TESTS})
   target_link_libraries(nrslam_cuda_tests PRIVATE nrslam::nrslam nrslam_test_support Catch2::Catch2 nrslam_warnings)
+  target_include_directories(nrslam_cuda_tests PRIVATE ${PROJECT_SOURCE_DIR}/src/core ${PROJECT_SOURCE_DIR}/src
+                                                       ${CMAKE_CURRENT_SOURCE_DIR})
   add_test(NAME nrslam_cuda_tests COMMAND nrslam_cuda_tests)
   set_tests_properties(nrslam_cuda_tests PROPERTIES SKIP_RETURN_CODE 77 TIMEOUT 900 ENVIRONMENT "${_nrslam_test_env}")
 endif()

@@ -5,6 +5,7 @@
 
 #include <Eigen/Core>
 #include <opencv2/core.hpp>
+#include <opencv2/core/types.hpp>
 #include <string_view>
 #include <vector>
 
@@ -25,6 +26,12 @@ struct NRSLAM_EXPORT FeatureMatcherOptions {
   // Lowe ratio test: best / second-best distance must be below this. In (0, 1]; 1 = off.
   double ratio = 0.8;
   bool mutual_check = true;     // keep a -> b only when b's best match is a
+  // Spread: the image is split into grid_cols x grid_rows cells and each keeps its strongest
+  // max_features / cells keypoints (detection asks for 4x max_features with a lower FAST threshold
+  // for ORB), so weakly textured parts of the image get features too. 0 x 0 = off (strongest
+  // keypoints of the whole image). Both 0 or both >= 1.
+  int grid_cols = 0;
+  int grid_rows = 0;
   Status Validate() const;
 };
 
@@ -38,6 +45,12 @@ struct FeatureMatches {
   int capped = 0;                       // by max_matches
 };
 
+// Keypoints and descriptors of one image (Detect), reusable across Match calls.
+struct FeatureSet {
+  std::vector<cv::KeyPoint> keypoints;
+  cv::Mat descriptors;
+};
+
 class NRSLAM_EXPORT FeatureMatcher {
  public:
   static Expected<FeatureMatcher> Create(const FeatureMatcherOptions& options = {});
@@ -45,6 +58,10 @@ class NRSLAM_EXPORT FeatureMatcher {
   // Detects, describes and matches two images (8-bit gray or BGR). Errors: empty image, wrong type
   // (which image is named). No features is not an error: the result is empty.
   Expected<FeatureMatches> Match(const cv::Mat& image_a, const cv::Mat& image_b) const;
+  // The two halves of Match: detection and description of one image (errors as Match), and
+  // matching of two feature sets (a sequence detects each frame once and matches it twice).
+  Expected<FeatureSet> Detect(const cv::Mat& image) const;
+  Expected<FeatureMatches> Match(const FeatureSet& a, const FeatureSet& b) const;
 
   const FeatureMatcherOptions& options() const { return options_; }
 

@@ -92,6 +92,19 @@ struct NRSLAM_EXPORT SlamTrackingOptions {
   // ("implausible motion"), metres and degrees. > 0.
   double max_translation_step = 0.03;
   double max_rotation_step_deg = 20.0;
+  // Rigid/non-rigid split: the rigid fit of the moved nodes is re-weighted (IRLS from the
+  // least-squares fit, Tukey biweight with this scale, metres; 5 passes) so that a local deformation
+  // is not taken for camera motion. 0 = the plain least-squares fit of the seed. >= 0
+  double rigid_fit_robust_scale = 1e-3;
+  // Which node positions the rigid fit maps onto the moved nodes x^c_{i,t+1}:
+  //   false (the seed): x^c_{i,t} = R_t (x_i0 + d_i,t) + t_t, the nodes as they were at t. Each frame's
+  //     split is then relative to the last, and any deformation increment the fit takes for camera
+  //     motion accumulates in the pose (a rising bump tilts the camera frame after frame);
+  //   true (anchored): R_t x_i0 + t_t, the canonical nodes under the current pose. The fitted motion
+  //     then equals the robust rigid alignment of the canonical nodes with the moved ones, so split
+  //     errors do not accumulate. The pose and displacement updates are eq. 3 and the corrected eq. 4
+  //     either way (they reproduce x^c_{i,t+1} exactly for any fitted motion).
+  bool anchored_split = true;
 };
 
 struct NRSLAM_EXPORT SlamRefineOptions {

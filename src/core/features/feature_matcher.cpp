@@ -36,6 +36,9 @@ Status FeatureMatcherOptions::Validate() const {
   NRSLAM_OPTION_GE(kOwner, max_matches, 1);
   NRSLAM_OPTION_GT(kOwner, ratio, 0);
   NRSLAM_OPTION_LE(kOwner, ratio, 1);
+  NRSLAM_CHECK_OPTION(kOwner, grid_cols, grid_cols >= 0 && (grid_cols == 0) == (grid_rows == 0),
+                      ">= 0, and 0 exactly when grid_rows is 0");
+  NRSLAM_CHECK_OPTION(kOwner, grid_rows, grid_rows >= 0 && grid_rows <= 64 && grid_cols <= 64, "in [0, 64]");
   return Status::Ok();
 }
 
@@ -56,14 +59,35 @@ Status CheckImage(const cv::Mat& im, const char* name) {
   return Status::Ok();
 }
 
-void Detect(const FeatureMatcherOptions& o, const cv::Mat& gray, std::vector<cv::KeyPoint>& kp, cv::Mat& desc) {
+void DetectImpl(const FeatureMatcherOptions& o, const cv::Mat& gray, std::vector<cv::KeyPoint>& kp, cv::Mat& desc) {
+  const bool grid = o.grid_cols > 0 && o.grid_rows > 0;
+  const int ask = grid ? 4 * o.max_features : o.max_features;
   cv::Ptr<cv::Feature2D> f;
   switch (o.type) {
-    case FeatureType::kOrb: f = cv::ORB::create(o.max_features); break;
-    case FeatureType::kSift: f = cv::SIFT::create(o.max_features); break;
+    case FeatureType::kOrb:
+      f = grid ? cv::ORB::create(ask, 1.2f, 8, 31, 0, 2, cv::ORB::HARRIS_SCORE, 31, 7) : cv::ORB::create(ask);
+      break;
+    case FeatureType::kSift: f = cv::SIFT::create(ask); break;
     case FeatureType::kAkaze: f = cv::AKAZE::create(); break;
   }
   f->detect(gray, kp);
+  if (grid && !kp.empty()) {
+    // Strongest keypoints per cell.
+    const int cells = o.grid_cols * o.grid_rows;
+    const int per_cell = std::max(1, o.max_features / cells);
+    std::vector<std::vector<cv::KeyPoint>> bins(cells);
+    for (const auto& k : kp) {
+      const int cx = std::clamp(static_cast<int>(k.pt.x * o.grid_cols / gray.cols), 0, o.grid_cols - 1);
+      const int cy = std::clamp(static_cast<int>(k.pt.y * o.grid_rows / gray.rows), 0, o.grid_rows - 1);
+      bins[cy * o.grid_cols + cx].push_back(k);
+    }
+    kp.clear();
+    for (auto& b : bins) {
+      if (static_cast<int>(b.size()) > per_cell) cv::KeyPointsFilter::retainBest(b, per_cell);
+      if (static_cast<int>(b.size()) > per_cell) b.resize(per_cell);
+      kp.insert(kp.end(), b.begin(), b.end());
+    }
+  }
   if (static_cast<int>(kp.size()) > o.max_features) cv::KeyPointsFilter::retainBest(kp, o.max_features);
   if (static_cast<int>(kp.size()) > o.max_features) kp.resize(o.max_features);
   f->compute(gray, kp, desc);
@@ -71,16 +95,35 @@ void Detect(const FeatureMatcherOptions& o, const cv::Mat& gray, std::vector<cv:
 
 }  // namespace
 
+Expected<FeatureSet> FeatureMatcher::Detect(const cv::Mat& image) const {
+  NRSLAM_RETURN_IF_ERROR(CheckImage(image, "A"));
+  cv::Mat g;
+  if (image.channels() == 3) cv::cvtColor(image, g, cv::COLOR_BGR2GRAY); else g = image;
+  FeatureSet fs;
+  DetectImpl(options_, g, fs.keypoints, fs.descriptors);
+  return fs;
+}
+
 Expected<FeatureMatches> FeatureMatcher::Match(const cv::Mat& image_a, const cv::Mat& image_b) const {
   NRSLAM_RETURN_IF_ERROR(CheckImage(image_a, "A"));
   NRSLAM_RETURN_IF_ERROR(CheckImage(image_b, "B"));
-  cv::Mat ga, gb;
-  if (image_a.channels() == 3) cv::cvtColor(image_a, ga, cv::COLOR_BGR2GRAY); else ga = image_a;
-  if (image_b.channels() == 3) cv::cvtColor(image_b, gb, cv::COLOR_BGR2GRAY); else gb = image_b;
-  std::vector<cv::KeyPoint> ka, kb;
-  cv::Mat da, db;
-  Detect(options_, ga, ka, da);
-  Detect(options_, gb, kb, db);
+  auto a = Detect(image_a);
+  if (!a.ok()) return a.status();
+  auto b = Detect(image_b);
+  if (!b.ok()) return b.status();
+  return Match(*a, *b);
+}
+
+Expected<FeatureMatches> FeatureMatcher::Match(const FeatureSet& a, const FeatureSet& b) const {
+  const auto& ka = a.keypoints;
+  const auto& kb = b.keypoints;
+  const cv::Mat& da = a.descriptors;
+  const cv::Mat& db = b.descriptors;
+  if (!da.empty() && !db.empty() && (da.type() != db.type() || da.cols != db.cols))
+    return InvalidArgument("FeatureMatcher::Match: the two feature sets have different descriptor types");
+  if ((!da.empty() && static_cast<std::size_t>(da.rows) != ka.size()) ||
+      (!db.empty() && static_cast<std::size_t>(db.rows) != kb.size()))
+    return InvalidArgument("FeatureMatcher::Match: descriptor rows do not match the keypoint count");
   FeatureMatches out;
   out.num_features_a = static_cast<int>(ka.size());
   out.num_features_b = static_cast<int>(kb.size());

@@ -4,6 +4,7 @@
 #include <string>
 
 #include "nrslam/core/status.hpp"
+#include "nrslam/export.hpp"
 #include "slam/refine_problem.hpp"
 
 namespace nrslam::slam {
@@ -27,7 +28,7 @@ struct CeresRefineSummary {
 
 // Checks the problem (node indices in range, finite data, positive weights; errors name the edge)
 // and minimises it from *state, which receives the result.
-Status ValidateRefineProblem(const RefineProblem& p, const RefineState& s);
-Expected<CeresRefineSummary> SolveCeres(const RefineProblem& p, const CeresRefineOptions& o, RefineState* state);
+NRSLAM_EXPORT Status ValidateRefineProblem(const RefineProblem& p, const RefineState& s);
+NRSLAM_EXPORT Expected<CeresRefineSummary> SolveCeres(const RefineProblem& p, const CeresRefineOptions& o, RefineState* state);
 
 }  // namespace nrslam::slam

@@ -6,6 +6,7 @@
 #include <span>
 
 #include "nrslam/core/status.hpp"
+#include "nrslam/export.hpp"
 
 namespace nrslam::slam {
 
@@ -17,7 +18,7 @@ struct RigidFit {
 
 // Errors: size mismatch, fewer than 3 points, non-finite input, non-positive total weight, all
 // points (nearly) collinear (the rotation is not determined). `w` empty = all weights 1.
-Expected<RigidFit> FitRigid(std::span<const Eigen::Vector3d> a, std::span<const Eigen::Vector3d> b,
+NRSLAM_EXPORT Expected<RigidFit> FitRigid(std::span<const Eigen::Vector3d> a, std::span<const Eigen::Vector3d> b,
                             std::span<const double> w = {});
 
 }  // namespace nrslam::slam

@@ -4,6 +4,8 @@
 #include <algorithm>
 #include <chrono>
 #include <cmath>
+#include <cstdio>
+#include <cstdlib>
 #include <opencv2/imgproc.hpp>
 #include <optional>
 
@@ -11,6 +13,7 @@
 #include "slam/refine_problem.hpp"
 #include "slam/rigid_fit.hpp"
 #include "slam/slam_solver.hpp"
+#include "slam/tracking_update.hpp"
 #include "validate.hpp"
 
 namespace nrslam {
@@ -61,6 +64,8 @@ StereoSlamOptions StereoSlamOptions::Default() {
   StereoSlamOptions o;
   o.graph.node_spacing = 0.005;
   o.graph.nodes_per_point = 4;
+  o.features.grid_cols = 8;  // features spread over the image: every node needs matches near it
+  o.features.grid_rows = 6;
   return o;
 }
 
@@ -69,7 +74,10 @@ StereoSlamOptions StereoSlamOptions::Paper() {
   o.features.type = FeatureType::kSift;
   o.features.max_features = 1500;
   o.features.max_matches = 500;
+  o.features.grid_cols = o.features.grid_rows = 0;
   o.refine.max_iterations = 6;
+  o.tracking.rigid_fit_robust_scale = 0;  // the seed's plain least-squares split, frame to frame
+  o.tracking.anchored_split = false;
   return o;
 }
 
@@ -108,6 +116,7 @@ Status StereoSlamOptions::Validate() const {
     NRSLAM_CHECK_OPTION(kOwner, t.min_tracked_nodes, t.min_tracked_nodes >= 3, ">= 3");
     NRSLAM_CHECK_OPTION(kOwner, t.max_translation_step, t.max_translation_step > 0, "> 0");
     NRSLAM_CHECK_OPTION(kOwner, t.max_rotation_step_deg, t.max_rotation_step_deg > 0, "> 0");
+    NRSLAM_CHECK_OPTION(kOwner, t.rigid_fit_robust_scale, t.rigid_fit_robust_scale >= 0 && std::isfinite(t.rigid_fit_robust_scale), ">= 0");
   }
   {
     constexpr const char* kOwner = "SlamRefineOptions";
@@ -208,6 +217,7 @@ struct StereoSlam::Impl {
 
   // Reference frame: the last frame that was tracked.
   cv::Mat ref_grey, ref_depth;
+  FeatureSet ref_features;
   Pose ref_pose;
   std::vector<Float3> ref_disp;
 
@@ -353,7 +363,9 @@ struct StereoSlam::Impl {
       return lost("depth missing: " + std::to_string(valid_fraction * 100) + " % of the pixels have depth");
 
     auto t0 = Clock::now();
-    auto fm = features.Match(ref_grey, grey);
+    auto cur_features = features.Detect(grey);
+    if (!cur_features.ok()) return cur_features.status();
+    auto fm = features.Match(ref_features, *cur_features);
     if (!fm.ok()) return fm.status();
     out.timings.push_back({"features", MsSince(t0)});
     t0 = Clock::now();
@@ -415,7 +427,7 @@ struct StereoSlam::Impl {
       if (!field.ok()) return field.status();
       const double gate = opt.tracking.uncertainty_gate * er->threshold * er->threshold;
       std::vector<int> tracked;
-      std::vector<Eigen::Vector3d> a, b;
+      std::vector<Eigen::Vector3d> a, b, fit_src;
       for (int i = 0; i < num_nodes; ++i) {
         if (xc[i].z() <= 0) continue;
         const Eigen::Vector2d uv = rig.left.Project(xc[i]);
@@ -424,21 +436,39 @@ struct StereoSlam::Impl {
         tracked.push_back(i);
         a.push_back(xc[i]);
         b.push_back((*field)[i].x_mapped);
+        fit_src.push_back(opt.tracking.anchored_split ? ref_pose.Apply(nodes[i].cast<double>()) : xc[i]);
       }
       if (static_cast<int>(tracked.size()) < opt.tracking.min_tracked_nodes)
         return lost("no nodes in view: " + std::to_string(tracked.size()) + " nodes inside the EMDQ field (minimum " +
                     std::to_string(opt.tracking.min_tracked_nodes) + ")");
-      auto fit = slam::FitRigid(a, b);
+      auto fit = slam::FitRigid(fit_src, b);
       if (!fit.ok()) return lost("rigid fit failed: " + fit.status().message());
-      next.R = fit->R * ref_pose.R;
-      next.t = fit->R * ref_pose.t + fit->t;
+      if (opt.tracking.rigid_fit_robust_scale > 0) {
+        std::vector<double> w(a.size());
+        const double c = opt.tracking.rigid_fit_robust_scale;
+        for (int pass = 0; pass < 5 && fit.ok(); ++pass) {
+          int kept = 0;
+          for (std::size_t j = 0; j < a.size(); ++j) {
+            const double e = (fit->R * fit_src[j] + fit->t - b[j]).norm() / c;
+            w[j] = e < 1 ? (1 - e * e) * (1 - e * e) : 0.0;
+            kept += w[j] > 0;
+          }
+          if (kept < opt.tracking.min_tracked_nodes) break;  // keep the last fit
+          auto refit = slam::FitRigid(fit_src, b, w);
+          if (!refit.ok()) break;
+          fit = std::move(refit);
+        }
+      }
+      const slam::WorldToCamera up = slam::UpdatePose({ref_pose.R, ref_pose.t}, fit->R, fit->t);
+      next.R = up.R;
+      next.t = up.t;
       // Orthonormalise against round-off accumulated over frames.
       next.R = Eigen::Quaterniond(next.R).normalized().toRotationMatrix();
       for (std::size_t j = 0; j < tracked.size(); ++j) {
-        const Eigen::Vector3d nonrigid = b[j] - (fit->R * a[j] + fit->t);
-        const Eigen::Vector3d dd = next.R.transpose() * nonrigid;
         Float3& d = d_next[tracked[j]];
-        d = {d.x + static_cast<float>(dd.x()), d.y + static_cast<float>(dd.y()), d.z + static_cast<float>(dd.z())};
+        const Eigen::Vector3d dn =
+            slam::UpdateDisplacement(Eigen::Vector3d(d.x, d.y, d.z), a[j], b[j], fit->R, fit->t, {next.R, next.t});
+        d = {static_cast<float>(dn.x()), static_cast<float>(dn.y()), static_cast<float>(dn.z())};
       }
       out.timings.push_back({"tracking", MsSince(t0)});
     }
@@ -474,6 +504,7 @@ struct StereoSlam::Impl {
     ref_disp = disp;
     ref_grey = grey;
     ref_depth = depth;
+    ref_features = std::move(cur_features).value();
     t0 = Clock::now();
     NRSLAM_RETURN_IF_ERROR(GrowTemplate(depth, &out));
     ref_disp = disp;
@@ -667,6 +698,9 @@ Expected<StereoSlamFrame> StereoSlam::ProcessDepth(const cv::Mat& left, const cv
         out.reason = "template not initialised: " + s.message();
       } else {
         out.status = TrackingStatus::kOk;
+        auto fs = im.features.Detect(grey);
+        if (!fs.ok()) return fs.status();
+        im.ref_features = std::move(fs).value();
         im.ref_grey = grey;
         im.ref_depth = depth;
         im.ref_pose = im.pose;
