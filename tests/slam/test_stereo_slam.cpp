@@ -225,7 +225,7 @@ TEST_CASE("StereoSlam: bad input is an error or a lost frame with a reason, neve
 TEST_CASE("StereoSlamOptions validation names the field; variants differ by one switch", "[slam]") {
   StereoSlamOptions o = StereoSlamOptions::Default();
   o.refine.max_iterations = 0;
-  CHECK(o.Validate().message().find("max_iterations") != std::string::npos);
+  CHECK(o.Validate().message().find("StereoSlamOptions.refine.max_iterations") != std::string::npos);
   o = StereoSlamOptions::Default();
   o.tracking.min_matches = 3;
   CHECK(o.Validate().message().find("min_matches") != std::string::npos);

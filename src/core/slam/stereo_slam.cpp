@@ -102,37 +102,35 @@ Status StereoSlamOptions::Validate() const {
   if (!emdq_tracking && !refinement)
     return InvalidArgument("StereoSlamOptions: emdq_tracking and refinement are both off: nothing would track");
   {
-    constexpr const char* kOwner = "SlamTrackingOptions";
-    const auto& t = tracking;
-    NRSLAM_CHECK_OPTION(kOwner, t.min_depth, t.min_depth >= 0 && std::isfinite(t.min_depth), ">= 0");
-    NRSLAM_CHECK_OPTION(kOwner, t.max_depth, t.max_depth > t.min_depth && std::isfinite(t.max_depth), "> min_depth");
-    NRSLAM_CHECK_OPTION(kOwner, t.min_depth_fraction, t.min_depth_fraction >= 0 && t.min_depth_fraction < 1, "in [0, 1)");
-    NRSLAM_CHECK_OPTION(kOwner, t.min_matches, t.min_matches >= emdq.min_inliers, ">= EmdqOptions.min_inliers");
-    NRSLAM_CHECK_OPTION(kOwner, t.min_inlier_ratio, t.min_inlier_ratio >= 0 && t.min_inlier_ratio <= 1, "in [0, 1]");
-    NRSLAM_CHECK_OPTION(kOwner, t.degraded_inlier_ratio,
-                        t.degraded_inlier_ratio >= t.min_inlier_ratio && t.degraded_inlier_ratio <= 1,
+    constexpr const char* kOwner = "StereoSlamOptions";
+    NRSLAM_CHECK_OPTION(kOwner, tracking.min_depth, tracking.min_depth >= 0 && std::isfinite(tracking.min_depth), ">= 0");
+    NRSLAM_CHECK_OPTION(kOwner, tracking.max_depth, tracking.max_depth > tracking.min_depth && std::isfinite(tracking.max_depth), "> min_depth");
+    NRSLAM_CHECK_OPTION(kOwner, tracking.min_depth_fraction, tracking.min_depth_fraction >= 0 && tracking.min_depth_fraction < 1, "in [0, 1)");
+    NRSLAM_CHECK_OPTION(kOwner, tracking.min_matches, tracking.min_matches >= emdq.min_inliers, ">= EmdqOptions.min_inliers");
+    NRSLAM_CHECK_OPTION(kOwner, tracking.min_inlier_ratio, tracking.min_inlier_ratio >= 0 && tracking.min_inlier_ratio <= 1, "in [0, 1]");
+    NRSLAM_CHECK_OPTION(kOwner, tracking.degraded_inlier_ratio,
+                        tracking.degraded_inlier_ratio >= tracking.min_inlier_ratio && tracking.degraded_inlier_ratio <= 1,
                         "in [min_inlier_ratio, 1]");
-    NRSLAM_CHECK_OPTION(kOwner, t.uncertainty_gate, t.uncertainty_gate > 0 && std::isfinite(t.uncertainty_gate), "> 0");
-    NRSLAM_CHECK_OPTION(kOwner, t.min_tracked_nodes, t.min_tracked_nodes >= 3, ">= 3");
-    NRSLAM_CHECK_OPTION(kOwner, t.max_translation_step, t.max_translation_step > 0, "> 0");
-    NRSLAM_CHECK_OPTION(kOwner, t.max_rotation_step_deg, t.max_rotation_step_deg > 0, "> 0");
-    NRSLAM_CHECK_OPTION(kOwner, t.rigid_fit_robust_scale, t.rigid_fit_robust_scale >= 0 && std::isfinite(t.rigid_fit_robust_scale), ">= 0");
+    NRSLAM_CHECK_OPTION(kOwner, tracking.uncertainty_gate, tracking.uncertainty_gate > 0 && std::isfinite(tracking.uncertainty_gate), "> 0");
+    NRSLAM_CHECK_OPTION(kOwner, tracking.min_tracked_nodes, tracking.min_tracked_nodes >= 3, ">= 3");
+    NRSLAM_CHECK_OPTION(kOwner, tracking.max_translation_step, tracking.max_translation_step > 0, "> 0");
+    NRSLAM_CHECK_OPTION(kOwner, tracking.max_rotation_step_deg, tracking.max_rotation_step_deg > 0, "> 0");
+    NRSLAM_CHECK_OPTION(kOwner, tracking.rigid_fit_robust_scale, tracking.rigid_fit_robust_scale >= 0 && std::isfinite(tracking.rigid_fit_robust_scale), ">= 0");
   }
   {
-    constexpr const char* kOwner = "SlamRefineOptions";
-    const auto& r = refine;
-    NRSLAM_CHECK_OPTION(kOwner, r.max_iterations, r.max_iterations >= 1, ">= 1");
-    NRSLAM_CHECK_OPTION(kOwner, r.max_time_ms, r.max_time_ms >= 0 && std::isfinite(r.max_time_ms), ">= 0");
-    NRSLAM_CHECK_OPTION(kOwner, r.arap_weight, r.arap_weight > 0 && std::isfinite(r.arap_weight), "> 0");
-    NRSLAM_CHECK_OPTION(kOwner, r.huber_delta, r.huber_delta >= 0 && std::isfinite(r.huber_delta), ">= 0");
-    NRSLAM_CHECK_OPTION(kOwner, r.prior_weight, r.prior_weight >= 0 && std::isfinite(r.prior_weight), ">= 0");
-    NRSLAM_CHECK_OPTION(kOwner, r.canonical_iterations, r.canonical_iterations >= 1, ">= 1");
-    NRSLAM_CHECK_OPTION(kOwner, r.max_pose_change, r.max_pose_change > 0, "> 0");
-    NRSLAM_CHECK_OPTION(kOwner, r.max_rotation_change_deg, r.max_rotation_change_deg > 0, "> 0");
-    NRSLAM_CHECK_OPTION(kOwner, r.threads, r.threads >= 0, ">= 0");
+    constexpr const char* kOwner = "StereoSlamOptions";
+    NRSLAM_CHECK_OPTION(kOwner, refine.max_iterations, refine.max_iterations >= 1, ">= 1");
+    NRSLAM_CHECK_OPTION(kOwner, refine.max_time_ms, refine.max_time_ms >= 0 && std::isfinite(refine.max_time_ms), ">= 0");
+    NRSLAM_CHECK_OPTION(kOwner, refine.arap_weight, refine.arap_weight > 0 && std::isfinite(refine.arap_weight), "> 0");
+    NRSLAM_CHECK_OPTION(kOwner, refine.huber_delta, refine.huber_delta >= 0 && std::isfinite(refine.huber_delta), ">= 0");
+    NRSLAM_CHECK_OPTION(kOwner, refine.prior_weight, refine.prior_weight >= 0 && std::isfinite(refine.prior_weight), ">= 0");
+    NRSLAM_CHECK_OPTION(kOwner, refine.canonical_iterations, refine.canonical_iterations >= 1, ">= 1");
+    NRSLAM_CHECK_OPTION(kOwner, refine.max_pose_change, refine.max_pose_change > 0, "> 0");
+    NRSLAM_CHECK_OPTION(kOwner, refine.max_rotation_change_deg, refine.max_rotation_change_deg > 0, "> 0");
+    NRSLAM_CHECK_OPTION(kOwner, refine.threads, refine.threads >= 0, ">= 0");
   }
   {
-    constexpr const char* kOwner = "SlamTemplateOptions";
+    constexpr const char* kOwner = "StereoSlamOptions";
     NRSLAM_CHECK_OPTION(kOwner, templ.stride, templ.stride >= 1, ">= 1");
     NRSLAM_CHECK_OPTION(kOwner, templ.cell_px, templ.cell_px >= templ.stride, ">= stride");
   }
