@@ -108,7 +108,9 @@ struct NRSLAM_EXPORT SlamTrackingOptions {
 };
 
 struct NRSLAM_EXPORT SlamRefineOptions {
-  RefineSolver solver = RefineSolver::kCeresCgnr;
+  // Default by measurement (nrslam_bench --suite tracking, docs/stereo_slam.md): sparse Cholesky
+  // converges in 1-2 LM iterations where CGNR takes 5-6.
+  RefineSolver solver = RefineSolver::kCeresSuiteSparse;
   int max_iterations = 6;        // >= 1
   double max_time_ms = 0;        // Ceres time budget per frame, ms; 0 = none. >= 0
   double arap_weight = 1.0;      // lambda, > 0
@@ -144,7 +146,8 @@ struct NRSLAM_EXPORT StereoSlamOptions {
   bool emdq_tracking = true;  // false: refine-only
   bool refinement = true;     // false: EMDQ-only
 
-  // The defaults: ORB features, 4-path SGM, 5 mm nodes, CGNR refinement.
+  // The defaults: ORB features spread on an 8 x 6 grid, 4-path SGM, 5 mm nodes, 4 nodes per point,
+  // anchored robust rigid split, SuiteSparse refinement.
   static StereoSlamOptions Default();
   // As close to seed 000 as nrslam allows: SIFT (SURF is not in Debian's OpenCV) with at most 1500
   // features and 500 matches, 5 mm nodes, Huber match edges with 1/(e_m+1) weights, ARAP edges, no
