@@ -1,0 +1,41 @@
+// CPU vs CUDA StereoSlam on identical inputs (GT depth, so the stereo stage is not involved): the
+// CUDA context runs the graph, EMDQ (R1P scoring, EM, field) on the device; the poses must agree
+// within 0.05 mm and 0.02 degrees, node displacements within 0.05 mm, frame after frame.
+#include <catch2/catch.hpp>
+
+#include "nrslam/sim/tissue_scene.hpp"
+#include "nrslam/slam/stereo_slam.hpp"
+#include "support/test_support.hpp"
+
+using namespace nrslam;
+
+TEST_CASE("stereo slam cuda matches cpu on a rendered sequence", "[cuda][slam]") {
+  auto cpu = test::CpuContext();
+  auto gpu = test::CudaContext();
+  sim::TissueSceneOptions so;
+  so.width = 320;
+  so.height = 240;
+  so.focal_px = 250;
+  sim::TissueScene scene = sim::TissueScene::Create(cpu, so).value();
+  StereoSlamOptions o = StereoSlamOptions::Default();
+  o.stereo.max_disparity = 64;
+  StereoSlam a = StereoSlam::Create(cpu, scene.rig(), o).value();
+  StereoSlam b = StereoSlam::Create(gpu, scene.rig(), o).value();
+  for (int i = 0; i < 8; ++i) {
+    auto f = scene.Render(i).value();
+    auto ra = a.ProcessDepth(f.left, f.gt_depth, f.timestamp).value();
+    auto rb = b.ProcessDepth(f.left, f.gt_depth, f.timestamp).value();
+    INFO("frame " << i);
+    CHECK(ra.status == rb.status);
+    CHECK(ra.T_world_camera.DistanceTo(rb.T_world_camera) < 5e-5);
+    CHECK(ra.T_world_camera.AngleTo(rb.T_world_camera) < 0.02 * M_PI / 180);
+    REQUIRE(ra.node_displacements.size() == rb.node_displacements.size());
+    double worst = 0;
+    for (std::size_t k = 0; k < ra.node_displacements.size(); ++k)
+      worst = std::max(worst, static_cast<double>((ra.node_displacements[k] - rb.node_displacements[k]).norm()));
+    CHECK(worst < 5e-5);
+    bool emdq_on_device = false;
+    for (const auto& s : rb.timings) emdq_on_device = emdq_on_device || (s.stage == "emdq" && s.backend == BackendKind::kCuda);
+    if (i > 0) CHECK(emdq_on_device);
+  }
+}
