@@ -28,3 +28,4 @@
 #include "nrslam/volumetric/space_warp.hpp"
 #include "nrslam/slam/stereo_slam.hpp"
 #include "nrslam/slam/evaluation.hpp"
+#include "nrslam/mosaic/template_map.hpp"
