@@ -165,6 +165,7 @@ NRSLAM_HD void PrepPixel(const PrepArgs& a, int i) {
 struct BlurKernel {
   int radius = 0;
   float w[kMaxBlurRadius + 1] = {};
+  float inv_mass = 1;  // 1 / (w[0] + 2 sum_{j>0} w[j])
 };
 template <typename T>
 NRSLAM_HD T BlurZero();
@@ -183,17 +184,28 @@ NRSLAM_HD Float3 BlurMadd(const Float3& acc, const Float3& v, float w) {
 NRSLAM_HD float BlurScale(float v, float s) { return v * s; }
 NRSLAM_HD Float3 BlurScale(const Float3& v, float s) { return Scale(v, s); }
 
-// horizontal = true: along x.
+// horizontal = true: along x. Interior pixels take the unchecked loop; near the border the taps
+// outside the image are skipped and the rest renormalised.
 template <typename T>
 NRSLAM_HD T BlurAt(const BlurKernel& k, const T* in, int w, int h, int i, bool horizontal) {
   const int x = i % w, y = i / w;
+  const int c = horizontal ? x : y, n = horizontal ? w : h;
+  const int step = horizontal ? 1 : w;
   T acc = BlurZero<T>();
+  if (c - k.radius >= 0 && c + k.radius < n) {
+    acc = BlurScale(in[i], k.w[0]);
+    for (int j = 1; j <= k.radius; ++j) {
+      acc = BlurMadd(acc, in[i - j * step], k.w[j]);
+      acc = BlurMadd(acc, in[i + j * step], k.w[j]);
+    }
+    return BlurScale(acc, k.inv_mass);
+  }
   float mass = 0;
   for (int j = -k.radius; j <= k.radius; ++j) {
-    const int xx = horizontal ? x + j : x, yy = horizontal ? y : y + j;
-    if (xx < 0 || yy < 0 || xx >= w || yy >= h) continue;
+    const int cc = c + j;
+    if (cc < 0 || cc >= n) continue;
     const float wt = k.w[j < 0 ? -j : j];
-    acc = BlurMadd(acc, in[yy * w + xx], wt);
+    acc = BlurMadd(acc, in[i + j * step], wt);
     mass += wt;
   }
   return BlurScale(acc, 1.f / mass);

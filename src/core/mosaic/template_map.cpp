@@ -92,7 +92,12 @@ kernels::Pinhole ToPinhole(const CameraIntrinsics& K) {
 kernels::BlurKernel MakeBlur(double sigma) {
   kernels::BlurKernel k;
   k.radius = std::min(kernels::kMaxBlurRadius, static_cast<int>(std::ceil(3.0 * sigma)));
-  for (int j = 0; j <= k.radius; ++j) k.w[j] = static_cast<float>(std::exp(-0.5 * j * j / (sigma * sigma)));
+  double mass = 0;
+  for (int j = 0; j <= k.radius; ++j) {
+    k.w[j] = static_cast<float>(std::exp(-0.5 * j * j / (sigma * sigma)));
+    mass += (j == 0 ? 1.0 : 2.0) * k.w[j];
+  }
+  k.inv_mass = static_cast<float>(1.0 / mass);
   return k;
 }
 
