@@ -158,7 +158,8 @@ TEST_CASE("mosaic: the same frame twice adds no points and keeps positions and c
     cv::Mat diff;
     cv::absdiff(r.color_bgr8, f.color, diff);
     const cv::Mat m = f.depth > 0;
-    CHECK(cv::countNonZero(r.depth_m > 0) == cv::countNonZero(m));
+    CHECK(cv::countNonZero(m & (r.depth_m <= 0)) == 0);  // no holes
+    CHECK(cv::countNonZero(r.depth_m > 0) < 1.02 * cv::countNonZero(m));  // discs reach past the edge by < 1 px
     std::vector<cv::Mat> ch;
     cv::split(diff, ch);
     cv::Mat maxdiff = cv::max(cv::max(ch[0], ch[1]), ch[2]);

@@ -81,8 +81,11 @@ struct NRSLAM_EXPORT TemplateMapOptions {
   double min_depth_m = 0.005;
   double max_depth_m = 2.0;
   // Render(): a point splats a disc of radius splat_scale * its footprint (its pixel size where it
-  // was seen nearest), at least the nearest pixel, at most max_splat_px pixels. > 0.
-  double splat_scale = 0.75;
+  // was seen nearest), at least the nearest pixel, at most max_splat_px pixels; among the points
+  // within the truncation band of the nearest depth, the one nearest the pixel centre wins, so
+  // larger discs fill holes without blurring. Keep it >= coverage_radius_px (the spacing the map
+  // allows between points is up to about 1.4 coverage radii). > 0.
+  double splat_scale = 1.1;
   double max_splat_px = 8.0;
 
   Status Validate() const;

@@ -220,14 +220,14 @@ Status MosaicClassify(const Context& ctx, const kernels::IntegrateArgs& a, Mosai
   std::int32_t* flags = nullptr;
   void* temp = nullptr;
   std::size_t temp_bytes = 0;
-  NRSLAM_CUDA_RETURN_IF_ERROR(cub::DeviceScan::ExclusiveSum(nullptr, temp_bytes, a.new_offset, a.new_offset,
+  NRSLAM_CUDA_RETURN_IF_ERROR(CUB_NS_QUALIFIER::DeviceScan::ExclusiveSum(nullptr, temp_bytes, a.new_offset, a.new_offset,
                                                             static_cast<int>(npix), s));
   NRSLAM_CUDA_RETURN_IF_ERROR(cudaMallocAsync(reinterpret_cast<void**>(&flags), npix * sizeof(std::int32_t), s));
   cudaError_t e = cudaMallocAsync(&temp, temp_bytes, s);
   if (e == cudaSuccess)
     e = cudaMemcpyAsync(flags, a.new_offset, npix * sizeof(std::int32_t), cudaMemcpyDeviceToDevice, s);
   if (e == cudaSuccess)
-    e = cub::DeviceScan::ExclusiveSum(temp, temp_bytes, flags, a.new_offset, static_cast<int>(npix), s);
+    e = CUB_NS_QUALIFIER::DeviceScan::ExclusiveSum(temp, temp_bytes, flags, a.new_offset, static_cast<int>(npix), s);
   cudaFreeAsync(flags, s);
   if (temp) cudaFreeAsync(temp, s);
   NRSLAM_CUDA_RETURN_IF_ERROR(e);
