@@ -3,6 +3,7 @@
 // an overview camera 50 mm farther back; both blendings. Metrics: map size, stage counts and the
 // sharpness (gradient energy) of the mosaic against the camera image of the same view.
 #include <cstdlib>
+#include <random>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 
@@ -18,7 +19,9 @@ struct Frame {
 
 double Energy(const cv::Mat& img, const cv::Mat& mask) { return Check(GradientEnergy(img, mask), "energy"); }
 
-void RunScene(const SuiteEnv& env, Reporter& rep, const std::string& scene_tag, bool matte) {
+// jitter_px > 0: the poses given to Integrate carry a random error of about that many pixels
+// (rotation and translation, seeded), as tracking leaves them; the evaluation view is exact.
+void RunScene(const SuiteEnv& env, Reporter& rep, const std::string& scene_tag, bool matte, double jitter_px) {
   const int num_frames = env.quick ? 12 : 40;
   sim::TissueSceneOptions so;  // 640 x 480, fx 500
   so.breathing = false;
@@ -27,6 +30,11 @@ void RunScene(const SuiteEnv& env, Reporter& rep, const std::string& scene_tag, 
     so.vignetting = 0;
   }
   auto scene = Check(sim::TissueScene::Create(Context::Cpu(), so), "scene");
+  // The same scene without sensor noise: a clean reference image of the evaluation view.
+  sim::TissueSceneOptions clean_o = so;
+  clean_o.noise_sigma = 0;
+  auto clean_scene = Check(sim::TissueScene::Create(Context::Cpu(), clean_o), "scene");
+  const cv::Mat clean_view = Check(clean_scene.Render(2 * (num_frames / 2)), "render").left;
   std::vector<Frame> frames;
   for (int i = 0; i < num_frames; ++i) {
     auto f = Check(scene.Render(2 * i), "render");
@@ -40,9 +48,18 @@ void RunScene(const SuiteEnv& env, Reporter& rep, const std::string& scene_tag, 
       auto map = Check(TemplateMap::Create(ctx, o), "create");
       std::vector<double> integrate_ms;
       std::size_t merged = 0, added = 0;
+      std::mt19937 rng(3);
+      std::normal_distribution<double> nd(0, 1);
       for (const Frame& f : frames) {
+        SE3 T = f.T_wc;
+        if (jitter_px > 0) {
+          const double r = jitter_px / K.fx, t = jitter_px * so.camera_distance_m / K.fx;
+          SE3::Tangent xi;
+          xi << t * nd(rng), t * nd(rng), t * nd(rng), r * nd(rng), r * nd(rng), r * nd(rng);
+          T = T * SE3::Exp(xi);
+        }
         const auto t0 = std::chrono::steady_clock::now();
-        Check(map.Integrate(f.color, f.depth, K, f.T_wc), "integrate");
+        Check(map.Integrate(f.color, f.depth, K, T), "integrate");
         Check(ctx.Synchronize(), "sync");
         integrate_ms.push_back(std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count());
         merged = map.last_stats().merged;
@@ -89,6 +106,20 @@ void RunScene(const SuiteEnv& env, Reporter& rep, const std::string& scene_tag, 
       cv::cvtColor(view.color, g2, cv::COLOR_BGR2GRAY);
       cv::absdiff(g1, g2, d);
       rr.Metric("mean_abs_grey_error", cv::mean(d, mask)[0]);
+      // Detail error against the noise-free image of the same view, on high-passed grey images
+      // (minus a sigma-2 px blur): discounts the view-dependent shading (the light moves with the
+      // camera) that no mosaic can match, and the reference's own sensor noise.
+      cv::Mat f1, f2, b1, b2;
+      g1.convertTo(f1, CV_32F);
+      cv::Mat gc;
+      cv::cvtColor(clean_view, gc, cv::COLOR_BGR2GRAY);
+      gc.convertTo(f2, CV_32F);
+      cv::GaussianBlur(f1, b1, cv::Size(0, 0), 2.0);
+      cv::GaussianBlur(f2, b2, cv::Size(0, 0), 2.0);
+      cv::Mat hp = cv::abs((f1 - b1) - (f2 - b2));
+      cv::Mat inner;
+      cv::erode(mask, inner, cv::Mat::ones(13, 13, CV_8U));
+      rr.Metric("highpass_abs_err_vs_clean", cv::mean(hp, inner)[0]);
 
       const SE3 overview = view.T_wc * SE3(Eigen::Quaterniond::Identity(), Eigen::Vector3d(0, 0, -0.05));
       Record ro;
@@ -109,8 +140,9 @@ void RunScene(const SuiteEnv& env, Reporter& rep, const std::string& scene_tag, 
 }
 
 void RunMosaic(const SuiteEnv& env, Reporter& rep) {
-  RunScene(env, rep, "tissue", false);
-  RunScene(env, rep, "matte", true);
+  RunScene(env, rep, "tissue", false, 0.0);
+  RunScene(env, rep, "tissue_jitter0.7px", false, 0.7);
+  RunScene(env, rep, "matte", true, 0.0);
 }
 
 }  // namespace
