@@ -189,6 +189,8 @@ TEST_CASE("mosaic: a static scene seen by a moving camera gives one surface, poi
     const Consistency c = CheckSurface(pc, scene, *f, K, 0.5e-3);
     INFO("landed " << c.landed << " median " << c.median_err << " p99 " << c.p99_err << " off " << c.frac_off
                    << " per pixel " << c.points_per_pixel);
+    std::printf("mosaic static scan: %zu points, landed %zu, median %.1f um, p99 %.1f um, off %.4f, %.2f per pixel\n",
+                pc.size(), c.landed, c.median_err * 1e6, c.p99_err * 1e6, c.frac_off, c.points_per_pixel);
     CHECK(c.landed > 50000);
     CHECK(c.median_err < 5e-5);
     CHECK(c.p99_err < 3e-4);
@@ -254,6 +256,9 @@ TEST_CASE("mosaic: deformation through a graph keeps canonical positions on the 
   const Consistency co = CheckSurface(po, scene, frames.back(), K, 0.5e-3);
   INFO("with graph: median " << cw.median_err << " p99 " << cw.p99_err << " off " << cw.frac_off << " n " << pw.size());
   INFO("rigid: median " << co.median_err << " p99 " << co.p99_err << " off " << co.frac_off << " n " << po.size());
+  std::printf("mosaic deformation: with graph %zu points, median %.1f um, p99 %.1f um, off %.4f; rigid %zu points, "
+              "median %.1f um, off %.4f\n",
+              pw.size(), cw.median_err * 1e6, cw.p99_err * 1e6, cw.frac_off, po.size(), co.median_err * 1e6, co.frac_off);
   CHECK(cw.median_err < 1e-4);
   CHECK(cw.frac_off < 0.01);
   CHECK(co.frac_off > 0.2);  // ignoring the deformation leaves points off the surface
@@ -355,4 +360,32 @@ TEST_CASE("mosaic: max_points caps the map and counts the dropped points", "[mos
   CHECK(map.last_stats().points_dropped == static_cast<std::size_t>(cv::countNonZero(f.depth > 0)) - 1000);
   map.Clear();
   CHECK(map.size() == 0);
+}
+
+TEST_CASE("mosaic: the planar TSDF averages depth noise over the views", "[mosaic]") {
+  auto scene = MakeScene(false);
+  std::vector<int> idx;
+  for (int i = 0; i < 16; ++i) idx.push_back(i);
+  const auto frames = RenderFrames(scene, idx);
+  const CameraIntrinsics K = scene.rig().left;
+  const double sigma = 2e-4;  // 0.2 mm depth noise per frame
+  std::mt19937 rng(11);
+  std::normal_distribution<float> noise(0.f, static_cast<float>(sigma));
+  auto map = MakeMap();
+  auto single = MakeMap();
+  for (std::size_t k = 0; k < frames.size(); ++k) {
+    cv::Mat d = frames[k].depth.clone();
+    for (int y = 0; y < d.rows; ++y)
+      for (int x = 0; x < d.cols; ++x)
+        if (d.at<float>(y, x) > 0) d.at<float>(y, x) += noise(rng);
+    REQUIRE(map.Integrate(frames[k].color, d, K, frames[k].T_wc).ok());
+    if (k == 0) REQUIRE(single.Integrate(frames[k].color, d, K, frames[k].T_wc).ok());
+  }
+  const Consistency fused = CheckSurface(map.ToPointCloud().value(), scene, frames.back(), K, 3 * sigma);
+  const Consistency one = CheckSurface(single.ToPointCloud().value(), scene, frames.back(), K, 3 * sigma);
+  std::printf("mosaic depth noise 0.2 mm: single frame median %.1f um, fused over %zu frames median %.1f um\n",
+              one.median_err * 1e6, frames.size(), fused.median_err * 1e6);
+  CHECK(one.median_err > 0.5 * 0.674 * sigma);  // one noisy frame: about 0.674 sigma
+  CHECK(fused.median_err < 0.5 * one.median_err);
+  CHECK(fused.points_per_pixel < 1.6);
 }
