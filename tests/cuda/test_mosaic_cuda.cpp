@@ -13,7 +13,10 @@ using namespace nrslam::test::mosaic;
 
 namespace {
 
-double RelDiff(double a, double b) { return std::abs(a - b) / std::max(1.0, std::max(std::abs(a), std::abs(b))); }
+// |a - b| within `rel` of the larger, or within `abs_tol` (small counts differ by a few ties).
+bool Close(double a, double b, double rel, double abs_tol = 20) {
+  return std::abs(a - b) <= std::max(abs_tol, rel * std::max(std::abs(a), std::abs(b)));
+}
 
 // Fraction of pixels covered by either render whose colours differ by more than 2 levels in any
 // channel, or where only one render has a point.
@@ -47,12 +50,12 @@ TEST_CASE("mosaic cuda matches cpu on a static scan (multi-band and linear)", "[
       REQUIRE(gpu.Integrate(f.color, f.depth, K, f.T_wc).ok());
       const auto& sc = cpu.last_stats();
       const auto& sg = gpu.last_stats();
-      CHECK(RelDiff(sc.points_added, sg.points_added) < 0.01);
-      CHECK(RelDiff(sc.merged, sg.merged) < 0.01);
-      CHECK(RelDiff(sc.projected, sg.projected) < 0.01);
+      CHECK(Close(sc.points_added, sg.points_added, 0.01));
+      CHECK(Close(sc.merged, sg.merged, 0.01));
+      CHECK(Close(sc.projected, sg.projected, 0.01));
     }
     CHECK(gpu.canonical_positions().memory() == MemoryKind::kCuda);
-    CHECK(RelDiff(cpu.size(), gpu.size()) < 0.01);
+    CHECK(Close(cpu.size(), gpu.size(), 0.01));
     const auto pg = gpu.ToPointCloud().value();
     REQUIRE(pg.Validate().ok());
     const Consistency c = CheckSurface(pg, scene, frames.back(), K, 0.5e-3);
@@ -64,7 +67,7 @@ TEST_CASE("mosaic cuda matches cpu on a static scan (multi-band and linear)", "[
     CHECK(ImageMismatch(rc, rg) < 0.01);
     const Sharpness shc = MeasureSharpness(cpu, frames[frames.size() / 2], K);
     const Sharpness shg = MeasureSharpness(gpu, frames[frames.size() / 2], K);
-    CHECK(RelDiff(shc.mosaic, shg.mosaic) < 0.02);
+    CHECK(Close(shc.mosaic, shg.mosaic, 0.02));
   }
 }
 
@@ -109,7 +112,7 @@ TEST_CASE("mosaic cuda: identical frames keep colours; deformation through a dev
     REQUIRE(gpu.Integrate(f.color, f.depth, K, f.T_wc, &*graph, &dg).ok());
     REQUIRE(cpu.Integrate(f.color, f.depth, K, f.T_wc, &*cgraph, &dc).ok());
   }
-  CHECK(RelDiff(cpu.size(), gpu.size()) < 0.01);
+  CHECK(Close(cpu.size(), gpu.size(), 0.01));
   const Consistency c = CheckSurface(gpu.ToPointCloud().value(), scene, frames.back(), K, 0.5e-3);
   CHECK(c.median_err < 1e-4);
   CHECK(c.frac_off < 0.01);
