@@ -22,8 +22,8 @@
 //     solves for increments on a lattice of spacing s * 2^l that reach the fine nodes by trilinear
 //     prolongation (coarse to fine, gn_iterations per level). Runs on the field's backend (CUDA
 //     kernels or the CPU oracle: same algorithm, TBB loops).
-//   kCeres: Ceres Levenberg-Marquardt (sparse normal Cholesky, SuiteSparse) on the fine level
-//     only (the direct solver needs no hierarchy); CPU backend only.
+//   kCeres: Ceres Levenberg-Marquardt on the fine level only (CGNR + Jacobi by default, or sparse
+//     normal Cholesky with SuiteSparse, which needs no hierarchy); CPU backend only.
 //   kAuto: kCeres on the CPU backend, kGaussNewtonPcg on CUDA.
 #pragma once
 
@@ -61,6 +61,11 @@ struct NRSLAM_EXPORT NonRigidSolverOptions {
   int pcg_iterations = 10;      // >= 1
   double initial_damping = 1e-3;  // lambda, relative to the diagonal of J^T J; > 0
   int ceres_threads = 0;        // 0 = the context's thread count
+  // Ceres' linear solver: false = CGNR with a Jacobi preconditioner, at most ceres_cg_iterations per
+  // step (default: at 640x480 scale the direct solver is ~30x slower); true = SPARSE_NORMAL_CHOLESKY
+  // (SuiteSparse).
+  bool ceres_sparse_cholesky = false;
+  int ceres_cg_iterations = 30;  // >= 1
   Status Validate() const;
   double SparseWeight(int frame) const;
   std::vector<int> iterations_per_level() const;

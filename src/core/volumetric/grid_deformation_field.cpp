@@ -230,7 +230,7 @@ Expected<GridInsertStats> Insert(GridDeformationField::Impl& m, std::span<const 
   const Eigen::Vector3d o = m.options.bounds_min;
   const double k2 = m.options.insertion_distance * m.options.insertion_distance;
   bool have_last = false;
-  Eigen::Vector3f last;
+  Eigen::Vector3f last = Eigen::Vector3f::Zero();
   for (const Eigen::Vector3f& p : points) {
     const Eigen::Vector3d f = (p.cast<double>() - o) / s;
     if (!(f.minCoeff() >= 0)) {

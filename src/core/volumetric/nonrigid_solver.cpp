@@ -51,6 +51,7 @@ Status NonRigidSolverOptions::Validate() const {
   NRSLAM_OPTION_FINITE(kOwner, initial_damping);
   NRSLAM_OPTION_GT(kOwner, initial_damping, 0);
   NRSLAM_OPTION_GE(kOwner, ceres_threads, 0);
+  NRSLAM_OPTION_GE(kOwner, ceres_cg_iterations, 1);
   return Status::Ok();
 }
 
@@ -461,7 +462,13 @@ Status SolveCeres(const NonRigidSolverOptions& o, const GridDeformationField::Im
     }
   }
   ceres::Solver::Options so;
-  so.linear_solver_type = ceres::SPARSE_NORMAL_CHOLESKY;
+  if (o.ceres_sparse_cholesky) {
+    so.linear_solver_type = ceres::SPARSE_NORMAL_CHOLESKY;
+  } else {
+    so.linear_solver_type = ceres::CGNR;
+    so.preconditioner_type = ceres::JACOBI;
+    so.max_linear_solver_iterations = o.ceres_cg_iterations;
+  }
   so.minimizer_type = ceres::TRUST_REGION;
   so.trust_region_strategy_type = ceres::LEVENBERG_MARQUARDT;
   int total = 0;
