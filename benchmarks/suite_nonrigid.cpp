@@ -162,6 +162,11 @@ void Run(const SuiteEnv& env, Reporter& rep) {
       rs.Metric("mean_error_before_mm", err0 / pc.size() * 1e3);
       rs.Metric("mean_error_after_mm", err / pc.size() * 1e3);
       rs.Metric("mean_normal_error_after_mm", nerr / pc.size() * 1e3);  // along the target normal
+      if (method == NonRigidMethod::kCeres) {
+        rs.Metric("ceres_preprocess_s", r.ceres_preprocess_s);
+        rs.Metric("ceres_evaluate_s", r.ceres_evaluate_s);
+        rs.Metric("ceres_linear_s", r.ceres_linear_s);
+      }
       rep.Add(std::move(rs));
     }
   }

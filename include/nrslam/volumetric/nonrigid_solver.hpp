@@ -91,6 +91,8 @@ struct NonRigidReport {
   std::vector<int> nodes_per_level;  // coarsest first (GN/PCG); {num_nodes} for Ceres
   std::string method;           // "gauss_newton_pcg" or "ceres"
   BackendKind backend = BackendKind::kCpu;
+  // Ceres only: its time split, seconds (preprocessing, residual + Jacobian evaluation, linear solves).
+  double ceres_preprocess_s = 0, ceres_evaluate_s = 0, ceres_linear_s = 0;
 };
 
 class NRSLAM_EXPORT NonRigidSolver {

@@ -486,6 +486,9 @@ Status SolveCeres(const NonRigidSolverOptions& o, const GridDeformationField::Im
     return InternalError("NonRigidSolver (Ceres): " + sum.message);
   rep->iterations = static_cast<int>(sum.iterations.size()) - 1;
   rep->accepted = sum.num_successful_steps;
+  rep->ceres_preprocess_s = sum.preprocessor_time_in_seconds;
+  rep->ceres_evaluate_s = sum.residual_evaluation_time_in_seconds + sum.jacobian_evaluation_time_in_seconds;
+  rep->ceres_linear_s = sum.linear_solver_time_in_seconds;
   rep->nodes_per_level = {n};
   Float3* pp = pr.pos.data();
   Quat4* rr = pr.rot.data();
