@@ -12,10 +12,6 @@
 
 namespace nrslam::backends {
 
-struct NonrigidVecArgs {
-  std::int64_t n = 0;  // floats
-};
-
 #define NRSLAM_NONRIGID_OPS                                                                                      \
   /* counts[0] = partial cells, counts[1] = uncovered; first_bad = first non-finite point or -1 */             \
   Status FieldApply(const Context& ctx, const kernels::GridView& g, const Float3* points, const Float3* normals, \

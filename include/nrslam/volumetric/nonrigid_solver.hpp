@@ -65,7 +65,7 @@ struct NRSLAM_EXPORT NonRigidSolverOptions {
   // step (default: at 640x480 scale the direct solver is ~30x slower); true = SPARSE_NORMAL_CHOLESKY
   // (SuiteSparse).
   bool ceres_sparse_cholesky = false;
-  int ceres_cg_iterations = 30;  // >= 1
+  int ceres_cg_iterations = 10;  // >= 1 (the seed: 10 PCG iterations)
   Status Validate() const;
   double SparseWeight(int frame) const;
   std::vector<int> iterations_per_level() const;
