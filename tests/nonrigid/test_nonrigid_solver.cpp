@@ -5,6 +5,7 @@
 #include <random>
 
 #include "nonrigid/nonrigid_synth.hpp"
+#include "nrslam/volumetric/dense_association.hpp"
 #include "nrslam/volumetric/nonrigid_solver.hpp"
 #include "support/test_support.hpp"
 
@@ -219,4 +220,62 @@ TEST_CASE("non-rigid solver rejects bad input with typed errors", "[nonrigid][so
   auto e = solver.Solve(f, q);
   CHECK(e.status().code() == StatusCode::kInvalidArgument);
   CHECK(e.status().message().find("anchor 0") != std::string::npos);
+}
+
+TEST_CASE("association + solver track a rendered deformation of a surface", "[nonrigid][solver]") {
+  // Canonical: the bumpy surface; observed: the same surface pushed along z by 3 mm bumps, rendered
+  // into a 320x240 depth map. Two rounds of warp -> associate -> solve (projective ICP style).
+  const Context ctx = test::CpuContext();
+  const CameraIntrinsics K = test::SmallCamera(320, 240);
+  test::BumpySurface canon;
+  canon.a = 0.004;
+  canon.curv = 0.5;
+  struct Pushed {
+    test::BumpySurface s;
+    double h(double x, double y) const { return s.h(x, y) + 0.003 * std::sin(x / 0.03) * std::cos(y / 0.04); }
+  } pushed{canon};
+  std::vector<float> depth(static_cast<std::size_t>(K.width) * K.height, 0.f);
+  for (int v = 0; v < K.height; ++v)
+    for (int u = 0; u < K.width; ++u) {
+      const double dx = (u - K.cx) / K.fx, dy = (v - K.cy) / K.fy;
+      double z = canon.z0;
+      for (int it = 0; it < 40; ++it) z = pushed.h(z * dx, z * dy);
+      depth[static_cast<std::size_t>(v) * K.width + u] = static_cast<float>(z);
+    }
+  std::vector<Eigen::Vector3f> x, n;
+  canon.Sample(100, 0.05, &x, &n);
+  auto f = GridDeformationField::Create(ctx, Box()).value();
+  REQUIRE(f.InsertNodes(x).ok());
+  auto X = Buffer<Float3>::FromHost(ctx, test::AsF3(x)).value();
+  auto N = Buffer<Float3>::FromHost(ctx, test::AsF3(n)).value();
+  auto D = Buffer<float>::FromHost(ctx, depth).value();
+  auto assoc = DenseAssociation::Create(ctx).value();
+  NonRigidSolverOptions o;
+  o.method = NonRigidMethod::kGaussNewtonPcg;
+  auto solver = NonRigidSolver::Create(o).value();
+  auto z_error = [&] {
+    auto w = f.ApplyHost(x).value();
+    double s = 0;
+    for (const auto& p : w) s += std::abs(p.z() - pushed.h(p.x(), p.y()));
+    return s / static_cast<double>(w.size());
+  };
+  const double before = z_error();
+  Buffer<Float3> W, WN;
+  Buffer<DenseMatch> M;
+  for (int round = 0; round < 2; ++round) {
+    REQUIRE(f.Apply(X, W, &N, &WN).ok());
+    auto st = assoc.Associate(W, WN, D, K, SE3(), M);
+    REQUIRE(st.ok());
+    CHECK(st->kept > x.size() / 2);
+    NonRigidProblem p;
+    p.canonical_points = &X;
+    p.dense = &M;
+    auto r = solver.Solve(f, p);
+    REQUIRE(r.ok());
+    CHECK(r->final_cost <= r->initial_cost);
+  }
+  const double after = z_error();
+  INFO("mean surface distance along z " << before * 1e3 << " mm -> " << after * 1e3 << " mm");
+  CHECK(before > 1e-3);
+  CHECK(after < 0.1e-3);  // measured 0.02 mm
 }
