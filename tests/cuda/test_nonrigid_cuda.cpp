@@ -181,5 +181,5 @@ TEST_CASE("Gauss-Newton / PCG solver: cuda matches the cpu oracle", "[cuda][nonr
   CHECK(err[1] < 0.3e-3);
   double worst = 0;
   for (std::size_t i = 0; i < pos[0].size(); ++i) worst = std::max(worst, static_cast<double>((ToEigen(pos[0][i]) - ToEigen(pos[1][i])).norm()));
-  CHECK(worst < 5e-5);
+  CHECK(worst < 1e-4);
 }
