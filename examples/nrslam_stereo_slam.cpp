@@ -5,7 +5,7 @@
 //                      [--calibration FILE] [--out DIR] [--backend auto|cpu|cuda] [--max-frames N]
 //                      [--variant full|emdq-only|refine-only] [--preset default|paper]
 //                      [--solver ceres-cgnr|ceres-eigen-sparse|ceres-suitesparse|gn-pcg]
-//                      [--threads N] [--quiet]
+//                      [--threads N] [--quiet] [--render-every K]
 //                      [--sim-frames N] [--sim-deformation breathing,heartbeat,tool|none]
 //                      [--sim-trajectory scan|hover|orbit] [--sim-seed S]
 //
@@ -18,6 +18,11 @@
 //                   counts, backend, the options that ran, and with ground truth
 //                   tracking_error_mm {mean, median, p95} and ate_mm.
 //   frames.csv      per frame: index, status, ms, matches, inliers, nodes, error, reason.
+//   mosaic.ply      the mosaic's canonical points x_p0 (world frame of trajectory.txt, metres),
+//                   normals and colours; mosaic_mesh.ply a mesh of it seen from the overview camera.
+//   renders/        final_camera.png (the mosaic from the last camera, deformed), overview.png
+//                   (undeformed, from 40 mm behind the first camera), and with --render-every K
+//                   frame_NNNNNN.png every K-th frame (left image | mosaic rendered from that camera).
 #include <algorithm>
 #include <chrono>
 #include <cstdio>
@@ -29,6 +34,8 @@
 #include <sstream>
 #include <string>
 #include <vector>
+
+#include <opencv2/imgcodecs.hpp>
 
 #include "nrslam/io/sequence.hpp"
 #include "nrslam/io/trajectory.hpp"
@@ -45,7 +52,7 @@ void Usage() {
                "                          [--backend auto|cpu|cuda] [--max-frames N]\n"
                "                          [--variant full|emdq-only|refine-only] [--preset default|paper]\n"
                "                          [--solver ceres-cgnr|ceres-eigen-sparse|ceres-suitesparse|gn-pcg]\n"
-               "                          [--threads N] [--quiet]\n"
+               "                          [--threads N] [--quiet] [--render-every K]\n"
                "                          [--sim-frames N] [--sim-deformation breathing,heartbeat,tool|none]\n"
                "                          [--sim-trajectory scan|hover|orbit] [--sim-seed S]\n"
                "  without --input: renders a tissue sequence in memory (60 frames) and runs on it\n";
@@ -156,7 +163,7 @@ std::string OptionsJson(const StereoSlamOptions& o, const std::string& preset) {
 int main(int argc, char** argv) {
   std::string input, format_s = "auto", calibration, out = "out/stereo_slam", backend_s = "auto", variant_s = "full",
               preset = "default", solver_s, sim_def = "breathing", sim_traj = "scan";
-  long long max_frames = -1, threads = 0, sim_frames = 60, sim_seed = 1;
+  long long max_frames = -1, threads = 0, sim_frames = 60, sim_seed = 1, render_every = 0;
   bool quiet = false;
   for (int i = 1; i < argc; ++i) {
     const std::string a = argv[i];
@@ -189,6 +196,7 @@ int main(int argc, char** argv) {
     else if (a == "--threads") num = &threads;
     else if (a == "--sim-frames") num = &sim_frames;
     else if (a == "--sim-seed") num = &sim_seed;
+    else if (a == "--render-every") num = &render_every;
     else {
       std::cerr << "nrslam_stereo_slam: unknown option " << a << "\n";
       Usage();
@@ -199,8 +207,8 @@ int main(int argc, char** argv) {
       return 2;
     }
   }
-  if (sim_frames < 1 || sim_seed < 0 || threads < 0) {
-    std::cerr << "nrslam_stereo_slam: --sim-frames must be >= 1, --sim-seed and --threads >= 0\n";
+  if (sim_frames < 1 || sim_seed < 0 || threads < 0 || render_every < 0) {
+    std::cerr << "nrslam_stereo_slam: --sim-frames must be >= 1, --sim-seed, --threads and --render-every >= 0\n";
     return 2;
   }
   auto variant = ParseSlamVariant(variant_s);
@@ -267,6 +275,10 @@ int main(int argc, char** argv) {
   std::error_code ec;
   std::filesystem::create_directories(out, ec);
   if (ec) return Fail(out + ": cannot create: " + ec.message());
+  {
+    std::filesystem::create_directories(out + "/renders", ec);
+    if (ec) return Fail(out + "/renders: cannot create: " + ec.message());
+  }
   std::ofstream csv(out + "/frames.csv");
   if (!csv) return Fail(out + "/frames.csv: cannot write");
   csv << "index,timestamp,status,ms,matches,inliers,nodes,refine_initial_cost,refine_final_cost,error_mm,points_in_view,"
@@ -303,6 +315,15 @@ int main(int argc, char** argv) {
       fe = *e;
       any_gt = true;
     }
+    if (render_every > 0 && i % render_every == 0 && slam->mosaic() && slam->initialised()) {
+      auto img = slam->mosaic()->Render(source->rig().left, r->T_world_camera, &slam->graph(), &slam->node_displacements());
+      if (!img.ok()) return Fail("render of frame " + std::to_string(i) + ": " + img.status().ToString());
+      cv::Mat side;
+      cv::hconcat(frame->left, img->color_bgr8, side);
+      char name[64];
+      std::snprintf(name, sizeof name, "/renders/frame_%06d.png", i);
+      if (!cv::imwrite(out + name, side)) return Fail(out + name + ": cannot write");
+    }
     csv << i << "," << Num(frame->timestamp) << "," << ToString(r->status) << "," << Num(process_ms) << ","
         << r->matches.size() << "," << r->num_inliers << "," << r->num_nodes << "," << Num(r->refine.initial_cost) << ","
         << Num(r->refine.final_cost) << "," << Num(fe.mean_mm) << "," << fe.points_in_view << ","
@@ -318,6 +339,22 @@ int main(int argc, char** argv) {
 
   Status s = io::WriteTumTrajectory(out + "/trajectory.txt", trajectory);
   if (!s.ok()) return Fail(s.ToString());
+  std::size_t mosaic_points = 0;
+  if (const TemplateMap* m = slam->mosaic()) {
+    mosaic_points = m->size();
+    s = m->ExportPly(out + "/mosaic.ply");
+    if (!s.ok()) return Fail(s.ToString());
+    auto fin = m->Render(source->rig().left, trajectory.back().T_world_camera, &slam->graph(), &slam->node_displacements());
+    if (!fin.ok()) return Fail(fin.status().ToString());
+    if (!cv::imwrite(out + "/renders/final_camera.png", fin->color_bgr8)) return Fail(out + "/renders/final_camera.png: cannot write");
+    // Overview: 40 mm behind the first camera, same intrinsics, undeformed template.
+    const SE3 T_world_view = trajectory.front().T_world_camera * SE3(Eigen::Quaterniond::Identity(), Eigen::Vector3d(0, 0, -0.04));
+    auto ov = m->Render(source->rig().left, T_world_view);
+    if (!ov.ok()) return Fail(ov.status().ToString());
+    if (!cv::imwrite(out + "/renders/overview.png", ov->color_bgr8)) return Fail(out + "/renders/overview.png: cannot write");
+    s = m->ExportMeshPly(out + "/mosaic_mesh.ply", source->rig().left, T_world_view);
+    if (!s.ok()) return Fail(s.ToString());
+  }
 
   const double mean_ms = std::accumulate(ms.begin(), ms.end(), 0.0) / static_cast<double>(ms.size());
   std::ostringstream j;
@@ -338,6 +375,7 @@ int main(int argc, char** argv) {
     << "  \"device\": \"" << JsonEscape(ctx->device_name()) << "\",\n"
     << "  \"stages_on_device\": " << (any_cuda_stage ? "true" : "false") << ",\n"
     << "  \"template_points\": " << slam->template_points().size() << ",\n"
+    << "  \"mosaic_points\": " << mosaic_points << ",\n"
     << "  \"nodes\": " << (slam->initialised() ? slam->graph().num_nodes() : 0) << ",\n"
     << "  \"options\": " << OptionsJson(opt, preset);
   if (any_gt) {
@@ -356,6 +394,7 @@ int main(int argc, char** argv) {
   if (!js) return Fail(out + "/summary.json: write failed");
   std::printf("frames %d: ok %d, degraded %d, lost %d; process() %.1f ms/frame mean, %.1f median\n", frames,
               status_counts["ok"], status_counts["degraded"], status_counts["lost"], mean_ms, Median(ms));
-  std::printf("wrote %s/trajectory.txt, %s/summary.json, %s/frames.csv\n", out.c_str(), out.c_str(), out.c_str());
+  std::printf("wrote %s/trajectory.txt, summary.json, frames.csv, mosaic.ply (%zu points), renders/\n", out.c_str(),
+              mosaic_points);
   return 0;
 }

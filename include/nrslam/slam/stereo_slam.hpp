@@ -45,6 +45,7 @@
 #include "nrslam/emdq/emdq.hpp"
 #include "nrslam/export.hpp"
 #include "nrslam/features/feature_matcher.hpp"
+#include "nrslam/mosaic/template_map.hpp"
 #include "nrslam/stereo/stereo_matcher.hpp"
 
 namespace nrslam {
@@ -143,6 +144,10 @@ struct NRSLAM_EXPORT StereoSlamOptions {
   SlamTrackingOptions tracking;
   SlamRefineOptions refine;
   SlamTemplateOptions templ;
+  // The mosaic (planar-TSDF template map with multi-band blending, docs/mosaic.md): every tracked
+  // frame is merged into it through the current pose and deformation (stage "mosaic").
+  TemplateMapOptions mosaic;
+  bool mosaic_enabled = true;
   bool emdq_tracking = true;  // false: refine-only
   bool refinement = true;     // false: EMDQ-only
 
@@ -170,7 +175,7 @@ struct SlamMatch {
 };
 
 struct SlamStageTime {
-  std::string stage;  // "stereo", "features", "lift", "emdq", "tracking", "refine", "template"
+  std::string stage;  // "stereo", "features", "lift", "emdq", "tracking", "refine", "template", "mosaic"
   double ms = 0;
   BackendKind backend = BackendKind::kCpu;  // where the stage ran
 };
@@ -242,6 +247,8 @@ class NRSLAM_EXPORT StereoSlam {
   const std::vector<Eigen::Vector3f>& template_points() const;
   // Current (deformed) world positions x_0 + sum_i w_i d_i of all template points.
   Expected<std::vector<Eigen::Vector3f>> DeformedTemplatePoints() const;
+  // The mosaic, nullptr when mosaic_enabled is false or before the first tracked frame.
+  const TemplateMap* mosaic() const;
 
  private:
   struct Impl;

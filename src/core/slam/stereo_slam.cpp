@@ -99,6 +99,7 @@ Status StereoSlamOptions::Validate() const {
   NRSLAM_RETURN_IF_ERROR(features.Validate());
   NRSLAM_RETURN_IF_ERROR(emdq.Validate());
   NRSLAM_RETURN_IF_ERROR(graph.Validate());
+  if (mosaic_enabled) NRSLAM_RETURN_IF_ERROR(mosaic.Validate());
   if (!emdq_tracking && !refinement)
     return InvalidArgument("StereoSlamOptions: emdq_tracking and refinement are both off: nothing would track");
   {
@@ -200,6 +201,7 @@ struct StereoSlam::Impl {
   StereoRig rig;
   StereoSlamOptions opt;
   std::optional<StereoMatcher> stereo;
+  std::optional<TemplateMap> mosaic;
   FeatureMatcher features;
   Emdq emdq;
   slam::SlamSolver solver;
@@ -349,8 +351,24 @@ struct StereoSlam::Impl {
     return Status::Ok();
   }
 
-  Expected<StereoSlamFrame> Track(const cv::Mat& grey, const cv::Mat& depth, double valid_fraction,
-                                  StereoSlamFrame out) {
+  // Merges the frame into the mosaic through the current pose and deformation.
+  Status IntegrateMosaic(const cv::Mat& colour_in, const cv::Mat& depth, StereoSlamFrame* out) {
+    if (!opt.mosaic_enabled || colour_in.empty()) return Status::Ok();
+    const auto t0 = Clock::now();
+    if (!mosaic) {
+      auto m = TemplateMap::Create(ctx, opt.mosaic);
+      if (!m.ok()) return m.status();
+      mosaic.emplace(std::move(m).value());
+    }
+    cv::Mat colour = colour_in;
+    if (colour.type() == CV_8UC1) cv::cvtColor(colour_in, colour, cv::COLOR_GRAY2BGR);
+    NRSLAM_RETURN_IF_ERROR(mosaic->Integrate(colour, depth, rig.left, pose.T_world_camera(), &*graph, &disp_dev));
+    out->timings.push_back({"mosaic", MsSince(t0), ctx.backend()});
+    return Status::Ok();
+  }
+
+  Expected<StereoSlamFrame> Track(const cv::Mat& grey, const cv::Mat& colour, const cv::Mat& depth,
+                                  double valid_fraction, StereoSlamFrame out) {
     auto lost = [&](std::string why) {
       out.status = TrackingStatus::kLost;
       out.reason = std::move(why);
@@ -507,6 +525,7 @@ struct StereoSlam::Impl {
     NRSLAM_RETURN_IF_ERROR(GrowTemplate(depth, &out));
     ref_disp = disp;
     out.timings.push_back({"template", MsSince(t0)});
+    NRSLAM_RETURN_IF_ERROR(IntegrateMosaic(colour, depth, &out));
     out.status = degraded ? TrackingStatus::kDegraded : TrackingStatus::kOk;
     out.reason = degraded_why;
     out.T_world_camera = pose.T_world_camera();
@@ -705,11 +724,12 @@ Expected<StereoSlamFrame> StereoSlam::ProcessDepth(const cv::Mat& left, const cv
         im.ref_disp = im.disp;
       }
       out.timings.push_back({"template", MsSince(t0)});
+      if (im.initialised) NRSLAM_RETURN_IF_ERROR(im.IntegrateMosaic(left, depth, &out));
       out.T_world_camera = im.pose.T_world_camera();
       result = std::move(out);
     }
   } else {
-    result = im.Track(grey, depth, valid_fraction, std::move(out));
+    result = im.Track(grey, left, depth, valid_fraction, std::move(out));
   }
   if (!result.ok()) return result;
   StereoSlamFrame& f = *result;
@@ -736,6 +756,7 @@ const DeformationGraph& StereoSlam::graph() const {
 }
 const Buffer<Float3>& StereoSlam::node_displacements() const { return impl_->disp_dev; }
 const std::vector<Eigen::Vector3f>& StereoSlam::template_points() const { return impl_->tmpl; }
+const TemplateMap* StereoSlam::mosaic() const { return impl_->mosaic ? &*impl_->mosaic : nullptr; }
 
 Expected<std::vector<Eigen::Vector3f>> StereoSlam::DeformedTemplatePoints() const {
   const Impl& im = *impl_;
