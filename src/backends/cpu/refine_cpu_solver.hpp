@@ -1,0 +1,472 @@
+// Internal: the CPU Levenberg-Marquardt / PCG solver of the refinement energy (the oracle of the
+// CUDA backend), templated on how a pass's chunks are run: refine_cpu.cpp runs them with TBB in
+// the context's arena; a serial runner gives the same numbers (chunk partial sums are added in
+// chunk order, so results do not depend on the scheduling). Double precision throughout; node
+// displacements are rounded to float (RefineState's type) before every cost evaluation, so the
+// accepted costs are those of the returned state. No TBB or CUDA in this header.
+#pragma once
+
+#include <algorithm>
+#include <cmath>
+#include <cstring>
+#include <string>
+#include <vector>
+
+#include "backends/refine_layout.hpp"
+#include "kernels/refine_kernels.hpp"
+#include "slam/gn_solver.hpp"
+
+namespace nrslam::backends::cpu {
+namespace refine_detail {
+
+namespace kr = kernels::refine;
+using slam::MatchEdge;
+
+constexpr double kMinDiag = 1e-6, kMaxDiag = 1e32;  // Ceres' LM diagonal clamp
+double ClampDiag(double v) { return std::min(std::max(v, kMinDiag), kMaxDiag); }
+
+// Per-chunk partial sums of the match passes: pose gradient (6), H_pp (21), cost (1).
+struct Partial {
+  double v[28];
+};
+
+template <typename Runner>
+class Solver {
+ public:
+  Solver(const Runner& run, int threads, const slam::RefineProblem& p, const RefineLayout& l, const slam::GnOptions& o)
+      : run_(run), p_(p), l_(l), o_(o), M_(static_cast<int>(p.matches.size())), N_(p.num_nodes) {
+    threads = std::max(1, threads);
+    // Small passes run inline: a TBB dispatch costs more than a few hundred edges of work.
+    match_chunks_ = M_ >= 256 ? std::min(4 * threads, (M_ + 127) / 128) : 1;
+    node_chunks_ = N_ >= 256 ? std::min(4 * threads, (N_ + 127) / 128) : 1;
+    x_.resize(3 * M_);
+    wr_.resize(3 * M_);
+    W_.resize(M_);
+    u_.resize(3 * M_);
+    const std::size_t n3 = 3 * static_cast<std::size_t>(N_);
+    g_.resize(n3);
+    c_.resize(N_);
+    s_.resize(n3);
+    q_.resize(N_);
+    minv_.resize(6 * static_cast<std::size_t>(N_));
+    const std::size_t v = n3 + 6;  // PCG vectors: node part [0, 3N), pose part [3N, 3N + 6) (joint)
+    px_.resize(v);
+    pr_.resize(v);
+    pz_.resize(v);
+    pp_.resize(v);
+    pq_.resize(v);
+    b_.resize(v);
+    mpart_.resize(match_chunks_);
+    npart_.resize(node_chunks_);
+  }
+
+  Status Run(slam::RefineState* state, slam::SolveSummary* sum) {
+    std::memcpy(R_, state->R, sizeof(R_));
+    std::memcpy(t_, state->t, sizeof(t_));
+    d_ = state->d;
+    dtry_ = d_;
+    double cost = Cost(R_, t_, d_);
+    sum->initial_cost = cost;
+    double lambda = o_.initial_lambda, nu = 2;
+    bool linearised = false;
+    std::string termination = "max_iterations";
+    int it = 0;
+    for (; it < o_.max_iterations; ++it) {
+      if (!linearised) {
+        Linearise();
+        linearised = true;
+        double gmax = 0;
+        for (double v : g_) gmax = std::max(gmax, std::abs(v));
+        for (double v : gp_) gmax = std::max(gmax, std::abs(v));
+        if (gmax <= o_.gradient_tolerance) {
+          termination = "gradient_tolerance";
+          break;
+        }
+      }
+      double step_pose[6];
+      double pred = 0;
+      const bool solved = SolveStep(lambda, step_pose, &pred, sum);
+      bool accepted = false;
+      double new_cost = cost;
+      if (solved) {
+        double Rn[9], tn[3];
+        kr::ApplyPoseStep(R_, t_, step_pose, Rn, tn);
+        for (int i = 0; i < N_; ++i) {
+          dtry_[i].x = static_cast<float>(d_[i].x + px_[3 * i + 0]);
+          dtry_[i].y = static_cast<float>(d_[i].y + px_[3 * i + 1]);
+          dtry_[i].z = static_cast<float>(d_[i].z + px_[3 * i + 2]);
+        }
+        new_cost = Cost(Rn, tn, dtry_);
+        if (std::isfinite(new_cost) && new_cost < cost) {
+          accepted = true;
+          std::memcpy(R_, Rn, sizeof(R_));
+          std::memcpy(t_, tn, sizeof(t_));
+          std::swap(d_, dtry_);
+        }
+      }
+      if (accepted) {
+        ++sum->accepted_steps;
+        const double rho = pred > 0 ? (cost - new_cost) / pred : 0.0;
+        const double f = std::max(1.0 / 3.0, 1.0 - std::pow(2.0 * rho - 1.0, 3));
+        lambda = std::max(o_.min_lambda, lambda * f);
+        nu = 2;
+        const double rel = (cost - new_cost) / std::max(cost, 1e-300);
+        cost = new_cost;
+        linearised = false;
+        if (rel <= o_.function_tolerance) {
+          ++it;
+          termination = "function_tolerance";
+          break;
+        }
+      } else {
+        if (lambda >= o_.max_lambda) {
+          ++it;
+          termination = "max_lambda";
+          break;
+        }
+        lambda = std::min(o_.max_lambda, lambda * nu);
+        nu *= 2;
+      }
+    }
+    sum->iterations = it;
+    sum->final_cost = cost;
+    sum->final_lambda = lambda;
+    sum->termination = termination;
+    std::memcpy(state->R, R_, sizeof(R_));
+    std::memcpy(state->t, t_, sizeof(t_));
+    state->d = d_;
+    return Status::Ok();
+  }
+
+ private:
+  template <typename F>
+  void Chunks(int n, int chunks, F&& f) const {
+    if (chunks <= 1) {
+      f(0, 0, n);
+      return;
+    }
+    run_(chunks, [&](int c) {
+      f(c, static_cast<int>(static_cast<long>(n) * c / chunks), static_cast<int>(static_cast<long>(n) * (c + 1) / chunks));
+    });
+  }
+
+  // Cost = 1/2 E (as slam::EvaluateCost), summed per chunk in a fixed order.
+  double Cost(const double R[9], const double t[3], const std::vector<Float3>& d) {
+    Chunks(M_, match_chunks_, [&](int c, int b, int e) {
+      double acc = 0;
+      for (int m = b; m < e; ++m) {
+        const MatchEdge& me = p_.matches[m];
+        double x[3], r[3];
+        kr::MatchPointResidual(me, R, t, d.data(), x, r);
+        acc += kr::HuberCost(me.weight * (r[0] * r[0] + r[1] * r[1] + r[2] * r[2]), p_.huber_delta);
+      }
+      mpart_[c].v[27] = acc;
+    });
+    Chunks(N_, node_chunks_, [&](int c, int b, int e) {
+      double acc = 0;
+      for (int i = b; i < e; ++i) {
+        const Float3 di = d[i];
+        // ARAP: each edge appears at both ends; count it at the end with the smaller index.
+        double arap = 0;
+        for (int k = l_.arap_start[i]; k < l_.arap_start[i + 1]; ++k) {
+          const int j = l_.arap_other[k];
+          if (j < i) continue;
+          const Float3 dj = d[j];
+          const double x = di.x - dj.x, y = di.y - dj.y, z = di.z - dj.z;
+          arap += l_.arap_w[k] * (x * x + y * y + z * z);
+        }
+        const Float3 a = p_.displacement_init[i];
+        const double x = di.x - a.x, y = di.y - a.y, z = di.z - a.z;
+        acc += p_.lambda * arap + p_.prior * (x * x + y * y + z * z);
+      }
+      npart_[c] = acc;
+    });
+    double e = 0;
+    for (int c = 0; c < match_chunks_; ++c) e += mpart_[c].v[27];
+    for (int c = 0; c < node_chunks_; ++c) e += npart_[c];
+    return 0.5 * e;
+  }
+
+  // Residuals, IRLS weights, gradient, H_pp and the node blocks at the current state.
+  void Linearise() {
+    const double delta = p_.huber_delta;
+    Chunks(M_, match_chunks_, [&](int c, int b, int e) {
+      Partial& part = mpart_[c];
+      std::fill(std::begin(part.v), std::end(part.v), 0.0);
+      for (int m = b; m < e; ++m) {
+        const MatchEdge& me = p_.matches[m];
+        double* x = &x_[3 * m];
+        double r[3];
+        kr::MatchPointResidual(me, R_, t_, d_.data(), x, r);
+        const double s = me.weight * (r[0] * r[0] + r[1] * r[1] + r[2] * r[2]);
+        const double W = me.weight * kr::HuberWeight(s, delta);
+        W_[m] = W;
+        for (int k = 0; k < 3; ++k) wr_[3 * m + k] = W * r[k];
+        kr::AccumulatePose(x, r, W, part.v, part.v + 6);
+      }
+    });
+    std::fill(std::begin(gp_), std::end(gp_), 0.0);
+    std::fill(std::begin(hpp_), std::end(hpp_), 0.0);
+    for (int c = 0; c < match_chunks_; ++c) {
+      for (int k = 0; k < 6; ++k) gp_[k] += mpart_[c].v[k];
+      for (int k = 0; k < 21; ++k) hpp_[k] += mpart_[c].v[6 + k];
+    }
+    const double lam = p_.lambda, mu = p_.prior;
+    Chunks(N_, node_chunks_, [&](int, int b, int e) {
+      for (int i = b; i < e; ++i) {
+        double g[3] = {0, 0, 0}, s[3] = {0, 0, 0}, q = 0, cc = 0;
+        for (int k = l_.match_start[i]; k < l_.match_start[i + 1]; ++k) {
+          const int m = l_.match_index[k];
+          const double w = l_.match_w[k];
+          const double ww = w * W_[m];
+          for (int a = 0; a < 3; ++a) {
+            g[a] -= w * wr_[3 * m + a];
+            s[a] += ww * x_[3 * m + a];
+          }
+          q += ww;
+          cc += w * ww;
+        }
+        const Float3 di = d_[i];
+        for (int k = l_.arap_start[i]; k < l_.arap_start[i + 1]; ++k) {
+          const Float3 dj = d_[l_.arap_other[k]];
+          const double we = lam * l_.arap_w[k];
+          g[0] += we * (static_cast<double>(di.x) - dj.x);
+          g[1] += we * (static_cast<double>(di.y) - dj.y);
+          g[2] += we * (static_cast<double>(di.z) - dj.z);
+          cc += we;
+        }
+        const Float3 a = p_.displacement_init[i];
+        g[0] += mu * (static_cast<double>(di.x) - a.x);
+        g[1] += mu * (static_cast<double>(di.y) - a.y);
+        g[2] += mu * (static_cast<double>(di.z) - a.z);
+        cc += mu;
+        for (int k = 0; k < 3; ++k) {
+          g_[3 * i + k] = g[k];
+          s_[3 * i + k] = s[k];
+        }
+        q_[i] = q;
+        c_[i] = cc;
+      }
+    });
+  }
+
+  // Node part of H v (+ damping) from the per-match vectors u_m = W_m J_m v (already in u_) with
+  // the pose correction -W_m J_p y folded in (Schur; y = 0 for the joint form), into out; returns
+  // v . out over the node part.
+  double NodeProduct(const double* v, const double* y, double lambda, double* out) {
+    const double lam = p_.lambda, mu = p_.prior;
+    Chunks(N_, node_chunks_, [&](int c, int b, int e) {
+      double dot = 0;
+      for (int i = b; i < e; ++i) {
+        double o[3] = {0, 0, 0};
+        for (int k = l_.match_start[i]; k < l_.match_start[i + 1]; ++k) {
+          const int m = l_.match_index[k];
+          const double w = l_.match_w[k];
+          if (y != nullptr) {
+            double jy[3];
+            kr::PoseApply(&x_[3 * m], y, jy);
+            for (int a = 0; a < 3; ++a) o[a] -= w * (u_[3 * m + a] - W_[m] * jy[a]);
+          } else {
+            for (int a = 0; a < 3; ++a) o[a] -= w * u_[3 * m + a];
+          }
+        }
+        const double* vi = v + 3 * i;
+        for (int k = l_.arap_start[i]; k < l_.arap_start[i + 1]; ++k) {
+          const double* vj = v + 3 * l_.arap_other[k];
+          const double we = lam * l_.arap_w[k];
+          for (int a = 0; a < 3; ++a) o[a] += we * (vi[a] - vj[a]);
+        }
+        const double diag = mu + lambda * ClampDiag(c_[i]);
+        for (int a = 0; a < 3; ++a) {
+          o[a] += diag * vi[a];
+          out[3 * i + a] = o[a];
+          dot += vi[a] * o[a];
+        }
+      }
+      npart_[c] = dot;
+    });
+    double dot = 0;
+    for (int c = 0; c < node_chunks_; ++c) dot += npart_[c];
+    return dot;
+  }
+
+  // u_m = W_m (J_p xi - sum_k w_k v_k) (xi may be null: node part only); returns sum_m J_p^T u_m.
+  void MatchProduct(const double* v, const double* xi, double t[6]) {
+    Chunks(M_, match_chunks_, [&](int c, int b, int e) {
+      double acc[6] = {0, 0, 0, 0, 0, 0};
+      for (int m = b; m < e; ++m) {
+        const MatchEdge& me = p_.matches[m];
+        double a[3] = {0, 0, 0};
+        if (xi != nullptr) kr::PoseApply(&x_[3 * m], xi, a);
+        for (int k = 0; k < slam::kMaxEdgeNodes; ++k) {
+          const int n = me.node[k];
+          if (n < 0) continue;
+          const double w = me.w[k];
+          a[0] -= w * v[3 * n + 0];
+          a[1] -= w * v[3 * n + 1];
+          a[2] -= w * v[3 * n + 2];
+        }
+        const double W = W_[m];
+        double* u = &u_[3 * m];
+        for (int k = 0; k < 3; ++k) u[k] = W * a[k];
+        double xu[3];
+        kr::Cross(&x_[3 * m], u, xu);
+        for (int k = 0; k < 3; ++k) {
+          acc[k] += xu[k];
+          acc[3 + k] += u[k];
+        }
+      }
+      std::copy(acc, acc + 6, mpart_[c].v);
+    });
+    std::fill(t, t + 6, 0.0);
+    for (int c = 0; c < match_chunks_; ++c)
+      for (int k = 0; k < 6; ++k) t[k] += mpart_[c].v[k];
+  }
+
+  // PCG on the damped system; leaves the node step in px_[0, 3N) and the pose step in step_pose.
+  bool SolveStep(double lambda, double step_pose[6], double* pred, slam::SolveSummary* sum) {
+    // A = H_pp + lambda D_p.
+    double A[21];
+    std::copy(hpp_, hpp_ + 21, A);
+    for (int k = 0; k < 6; ++k) A[kr::Sym6(k, k)] += lambda * ClampDiag(hpp_[kr::Sym6(k, k)]);
+    double L[36];
+    if (!kr::Cholesky6(A, L)) return false;
+    double Ainv[21];
+    kr::Inverse6(L, Ainv);
+    const bool schur = o_.pose_handling == slam::PoseHandling::kSchur;
+    const int n3 = 3 * N_;
+    const int nv = schur ? n3 : n3 + 6;
+    // Right-hand side and node preconditioner.
+    double y[6];
+    kr::SymMul6(Ainv, gp_, y);
+    bool ok = true;
+    for (int i = 0; i < N_ && ok; ++i) {
+      const double ci = c_[i] + lambda * ClampDiag(c_[i]);
+      if (schur) {
+        double bt[3];
+        kr::SchurCoupleT(&s_[3 * i], q_[i], y, bt);
+        for (int a = 0; a < 3; ++a) b_[3 * i + a] = -g_[3 * i + a] + bt[a];
+        ok = kr::SchurNodeBlockInverse(ci, &s_[3 * i], q_[i], Ainv, &minv_[6 * i]);
+      } else {
+        for (int a = 0; a < 3; ++a) b_[3 * i + a] = -g_[3 * i + a];
+        minv_[6 * i] = 1.0 / ci;
+      }
+    }
+    if (!ok) return false;
+    if (!schur)
+      for (int k = 0; k < 6; ++k) b_[n3 + k] = -gp_[k];
+    auto precond = [&](const double* r, double* z) {
+      for (int i = 0; i < N_; ++i) {
+        if (schur) {
+          kr::SymMul3(&minv_[6 * i], r + 3 * i, z + 3 * i);
+        } else {
+          for (int a = 0; a < 3; ++a) z[3 * i + a] = minv_[6 * i] * r[3 * i + a];
+        }
+      }
+      if (!schur) kr::SymMul6(Ainv, r + n3, z + n3);
+    };
+    // q = Op p; returns p . q.
+    auto op = [&](const double* v, double* out) {
+      double t[6];
+      if (schur) {
+        MatchProduct(v, nullptr, t);
+        double yy[6];
+        kr::SymMul6(Ainv, t, yy);
+        return NodeProduct(v, yy, lambda, out);
+      }
+      MatchProduct(v, v + n3, t);
+      double dot = NodeProduct(v, nullptr, lambda, out);
+      for (int k = 0; k < 6; ++k) {
+        out[n3 + k] = t[k] + lambda * ClampDiag(hpp_[kr::Sym6(k, k)]) * v[n3 + k];
+        dot += v[n3 + k] * out[n3 + k];
+      }
+      return dot;
+    };
+    double* x = px_.data();
+    double* r = pr_.data();
+    double* z = pz_.data();
+    double* pv = pp_.data();
+    double* qv = pq_.data();
+    std::fill(x, x + nv, 0.0);
+    std::copy(b_.begin(), b_.begin() + nv, r);
+    precond(r, z);
+    double rz = 0;
+    for (int k = 0; k < nv; ++k) rz += r[k] * z[k];
+    const double rz0 = rz;
+    std::copy(z, z + nv, pv);
+    int iters = 0;
+    if (rz0 > 0) {
+      for (iters = 0; iters < o_.pcg_iterations;) {
+        const double pq = op(pv, qv);
+        ++iters;
+        if (!(pq > 0)) break;
+        const double alpha = rz / pq;
+        for (int k = 0; k < nv; ++k) {
+          x[k] += alpha * pv[k];
+          r[k] -= alpha * qv[k];
+        }
+        precond(r, z);
+        double rzn = 0;
+        for (int k = 0; k < nv; ++k) rzn += r[k] * z[k];
+        if (rzn <= o_.pcg_tolerance * o_.pcg_tolerance * rz0) break;
+        const double beta = rzn / rz;
+        rz = rzn;
+        for (int k = 0; k < nv; ++k) pv[k] = z[k] + beta * pv[k];
+      }
+    }
+    sum->pcg_iterations_total += iters;
+    // Pose step: Schur back-substitution delta_p = A^-1 (-g_p - B delta_d); joint: from the vector.
+    if (schur) {
+      double bd[6];
+      MatchProduct(x, nullptr, bd);
+      double rhs[6];
+      for (int k = 0; k < 6; ++k) rhs[k] = -gp_[k] - bd[k];
+      kr::SymMul6(Ainv, rhs, step_pose);
+    } else {
+      std::copy(x + n3, x + n3 + 6, step_pose);
+    }
+    // Predicted decrease of the quadratic model (undamped H):
+    //   -(g.d + 1/2 d.H.d) = -1/2 g.d + 1/2 d.r + 1/2 lambda d.D.d, with r the PCG residual
+    // (zero in the pose rows for the Schur form).
+    double gd = 0, dr = 0, dDd = 0;
+    for (int i = 0; i < n3; ++i) {
+      gd += g_[i] * x[i];
+      dr += x[i] * r[i];
+      dDd += ClampDiag(c_[i / 3]) * x[i] * x[i];
+    }
+    for (int k = 0; k < 6; ++k) {
+      gd += gp_[k] * step_pose[k];
+      dDd += ClampDiag(hpp_[kr::Sym6(k, k)]) * step_pose[k] * step_pose[k];
+      if (!schur) dr += x[n3 + k] * r[n3 + k];
+    }
+    *pred = -0.5 * gd + 0.5 * dr + 0.5 * lambda * dDd;
+    return true;
+  }
+
+  const Runner& run_;
+  const slam::RefineProblem& p_;
+  const RefineLayout& l_;
+  const slam::GnOptions& o_;
+  const int M_, N_;
+  int match_chunks_ = 1, node_chunks_ = 1;
+  double R_[9], t_[3];
+  std::vector<Float3> d_, dtry_;
+  std::vector<double> x_, wr_, W_, u_;
+  std::vector<double> g_, c_, s_, q_, minv_;
+  std::vector<double> px_, pr_, pz_, pp_, pq_, b_;
+  double gp_[6], hpp_[21];
+  std::vector<Partial> mpart_;
+  std::vector<double> npart_;
+};
+
+}  // namespace refine_detail
+
+// Runs the whole solve; `run(chunks, f)` must call f(c) once for every c in [0, chunks).
+template <typename Runner>
+Status SolveRefineWith(const Runner& run, int threads, const slam::RefineProblem& p, const RefineLayout& layout,
+                       const slam::GnOptions& o, slam::RefineState* state, slam::SolveSummary* summary) {
+  refine_detail::Solver<Runner> solver(run, threads, p, layout, o);
+  return solver.Run(state, summary);
+}
+
+}  // namespace nrslam::backends::cpu
