@@ -250,9 +250,8 @@ class Solver {
     });
   }
 
-  // Node part of H v (+ damping) from the per-match vectors u_m = W_m J_m v (already in u_) with
-  // the pose correction -W_m J_p y folded in (Schur; y = 0 for the joint form), into out; returns
-  // v . out over the node part.
+  // Node part of H v (+ damping) from the per-match vectors u_m = W_m J_m v (already in u_), minus
+  // the Schur pose correction B^T y (y null for the joint form), into out; returns v . out.
   double NodeProduct(const double* v, const double* y, double lambda, double* out) {
     const double lam = p_.lambda, mu = p_.prior;
     Chunks(N_, node_chunks_, [&](int c, int b, int e) {
@@ -262,13 +261,13 @@ class Solver {
         for (int k = l_.match_start[i]; k < l_.match_start[i + 1]; ++k) {
           const int m = l_.match_index[k];
           const double w = l_.match_w[k];
-          if (y != nullptr) {
-            double jy[3];
-            kr::PoseApply(&x_[3 * m], y, jy);
-            for (int a = 0; a < 3; ++a) o[a] -= w * (u_[3 * m + a] - W_[m] * jy[a]);
-          } else {
-            for (int a = 0; a < 3; ++a) o[a] -= w * u_[3 * m + a];
-          }
+          for (int a = 0; a < 3; ++a) o[a] -= w * u_[3 * m + a];
+        }
+        if (y != nullptr) {
+          // - (B^T y)_i = sum_m w_mi W_m J_p,m y = y_phi x s_i + q_i y_rho (s_i, q_i from Linearise).
+          double c[3];
+          kr::SchurCoupleT(&s_[3 * i], q_[i], y, c);
+          for (int a = 0; a < 3; ++a) o[a] -= c[a];
         }
         const double* vi = v + 3 * i;
         for (int k = l_.arap_start[i]; k < l_.arap_start[i + 1]; ++k) {

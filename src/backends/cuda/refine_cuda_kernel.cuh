@@ -237,14 +237,12 @@ __device__ double NodeProductLocal(const Args& a, const double* v, const double*
     for (int k = a.ms[i]; k < a.ms[i + 1]; ++k) {
       const int m = a.mi[k];
       const double w = a.mw[k];
-      if (y != nullptr) {
-        double jy[3];
-        kr::PoseApply(a.x + 3 * m, y, jy);
-        const double W = a.W[m];
-        for (int c = 0; c < 3; ++c) o[c] -= w * (a.u[3 * m + c] - W * jy[c]);
-      } else {
-        for (int c = 0; c < 3; ++c) o[c] -= w * a.u[3 * m + c];
-      }
+      for (int c = 0; c < 3; ++c) o[c] -= w * a.u[3 * m + c];
+    }
+    if (y != nullptr) {  // minus the Schur pose correction (B^T y)_i = s_i x y_phi - q_i y_rho
+      double cc[3];
+      kr::SchurCoupleT(a.s + 3 * i, a.q[i], y, cc);
+      for (int c = 0; c < 3; ++c) o[c] -= cc[c];
     }
     const double* vi = v + 3 * i;
     for (int k = a.as[i]; k < a.as[i + 1]; ++k) {
