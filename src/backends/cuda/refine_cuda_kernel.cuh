@@ -26,7 +26,10 @@ namespace nrslam::backends::cuda::refine_detail {
 namespace kr = kernels::refine;
 using slam::MatchEdge;
 
-constexpr int kThreads = 512;
+#ifndef NRSLAM_REFINE_CUDA_THREADS
+#define NRSLAM_REFINE_CUDA_THREADS 512  // threads of the one block (a multiple of 32, <= 1024)
+#endif
+constexpr int kThreads = NRSLAM_REFINE_CUDA_THREADS;
 constexpr int kWarps = kThreads / 32;
 constexpr int kMaxReduce = 28;
 
