@@ -61,6 +61,7 @@ struct Args {
   double pcg_tol, lam0, lam_min, lam_max, ftol, gtol;
   double R0[9], t0[3];
   Output* out;
+  int smem_vectors;  // 1: the PCG vectors and u_m live in dynamic shared memory
 };
 
 struct Shared {
@@ -263,8 +264,27 @@ __device__ double NodeProductLocal(const Args& a, const double* v, const double*
   return dot;
 }
 
-__global__ void __launch_bounds__(kThreads) GnSolveKernel(Args a) {
+__global__ void __launch_bounds__(kThreads) GnSolveKernel(Args args) {
   __shared__ Shared sh;
+  // The hot vectors (written and read every PCG iteration) are staged in shared memory when they
+  // fit: global stores go to L2, so re-reading them from global memory costs an L2 round trip.
+  extern __shared__ double smem_vectors[];
+  __shared__ Args sa;
+  if (threadIdx.x == 0) {
+    sa = args;
+    if (args.smem_vectors) {
+      const int nvec = 3 * args.N + 6;
+      double* p = smem_vectors;
+      sa.px = p;
+      sa.pr = p + nvec;
+      sa.pz = p + 2 * nvec;
+      sa.pp = p + 3 * nvec;
+      sa.pq = p + 4 * nvec;
+      sa.u = p + 5 * nvec;
+    }
+  }
+  __syncthreads();
+  const Args& a = sa;
   const int tid = threadIdx.x;
   const int N = a.N, n3 = 3 * N;
   const bool schur = a.schur != 0;
@@ -518,7 +538,7 @@ inline std::size_t Align(std::size_t v) { return (v + 255) & ~std::size_t(255); 
 // the kernel's own time from CUDA events.
 inline cudaError_t RunRefineSolve(cudaStream_t stream, const slam::RefineProblem& p, const RefineLayout& l,
                                   const slam::GnOptions& o, slam::RefineState* state, slam::SolveSummary* summary,
-                                  float* kernel_ms = nullptr) {
+                                  float* kernel_ms = nullptr, bool allow_smem = true) {
   const std::size_t M = p.matches.size(), N = static_cast<std::size_t>(p.num_nodes);
   const std::size_t nnz = l.match_index.size(), nnza = l.arap_other.size();
   // Packed layout: [inputs copied up | work | outputs copied down].
@@ -613,6 +633,15 @@ inline cudaError_t RunRefineSolve(cudaStream_t stream, const slam::RefineProblem
   std::memcpy(a.R0, state->R, sizeof(a.R0));
   std::memcpy(a.t0, state->t, sizeof(a.t0));
   a.out = reinterpret_cast<Output*>(dev + o_out);
+  const std::size_t smem_bytes = (5 * (3 * N + 6) + 3 * M) * sizeof(double);
+  a.smem_vectors = allow_smem && smem_bytes <= 200 * 1024 ? 1 : 0;
+  if (a.smem_vectors) {
+    e = cudaFuncSetAttribute(GnSolveKernel, cudaFuncAttributeMaxDynamicSharedMemorySize, static_cast<int>(smem_bytes));
+    if (e != cudaSuccess) {
+      cudaFreeAsync(dev, stream);
+      return e;
+    }
+  }
 
   std::vector<unsigned char> down(download_bytes);
   cudaEvent_t ev[2] = {nullptr, nullptr};
@@ -623,7 +652,7 @@ inline cudaError_t RunRefineSolve(cudaStream_t stream, const slam::RefineProblem
   e = cudaMemcpyAsync(dev, up.data(), upload_bytes, cudaMemcpyHostToDevice, stream);
   if (e == cudaSuccess) {
     if (ev[0]) cudaEventRecord(ev[0], stream);
-    GnSolveKernel<<<1, kThreads, 0, stream>>>(a);
+    GnSolveKernel<<<1, kThreads, a.smem_vectors ? smem_bytes : 0, stream>>>(a);
     e = cudaGetLastError();
     if (ev[1]) cudaEventRecord(ev[1], stream);
   }

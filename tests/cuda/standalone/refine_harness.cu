@@ -77,6 +77,7 @@ int main() {
       backends::cpu::SolveRefineWith(Serial{}, 1, s.problem, layout, o, &cpu, &scpu);
       cpu_ms.push_back(std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count());
     }
+    for (bool smem : {true, false}) {
     RefineState gpu = s.initial;
     SolveSummary sgpu;
     std::vector<double> e2e, kern;
@@ -86,7 +87,7 @@ int main() {
       sgpu = SolveSummary{};
       float kms = 0;
       const auto t0 = std::chrono::steady_clock::now();
-      err = backends::cuda::refine_detail::RunRefineSolve(stream, s.problem, layout, o, &gpu, &sgpu, &kms);
+      err = backends::cuda::refine_detail::RunRefineSolve(stream, s.problem, layout, o, &gpu, &sgpu, &kms, smem);
       const double ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
       if (r >= 5) {
         e2e.push_back(ms);
@@ -111,16 +112,17 @@ int main() {
     failures += ok ? 0 : 1;
     const int it = std::max(1, sgpu.iterations);
     std::printf(
-        "%s %s: nodes %d matches %d | cpu cost %.9g -> %.9g (%d it, %d pcg, %s) | cuda cost %.9g -> %.9g (%d it, %d pcg, %s)"
+        "%s %s%s: nodes %d matches %d | cpu cost %.9g -> %.9g (%d it, %d pcg, %s) | cuda cost %.9g -> %.9g (%d it, %d pcg, %s)"
         " | rel cost diff %.2e, pose diff %.2e deg %.2e mm, max |d diff| %.2e mm | gt err %.3f deg %.3f mm d %.3f mm"
         " | cpu(1 thread, serial) %.3f ms | cuda end-to-end median %.3f ms (min %.3f), kernel %.3f ms, %.1f us/iteration,"
         " %.2f us/pcg iteration\n",
-        ok ? "PASS" : "FAIL", c.name, s.problem.num_nodes, c.matches, scpu.initial_cost, scpu.final_cost, scpu.iterations,
+        ok ? "PASS" : "FAIL", c.name, smem ? "" : " (global vectors)", s.problem.num_nodes, c.matches, scpu.initial_cost, scpu.final_cost, scpu.iterations,
         scpu.pcg_iterations_total, scpu.termination.c_str(), sgpu.initial_cost, sgpu.final_cost, sgpu.iterations,
         sgpu.pcg_iterations_total, sgpu.termination.c_str(), rel, pose.rotation_deg, pose.translation * 1e3, dmax * 1e3,
         gt.rotation_deg, gt.translation * 1e3, gt.displacement_rms * 1e3, Median(cpu_ms), Median(e2e),
         *std::min_element(e2e.begin(), e2e.end()), Median(kern), 1e3 * Median(kern) / it,
         1e3 * Median(kern) / std::max(1, sgpu.pcg_iterations_total));
+    }
   }
   // Iteration-count sweep for the per-iteration cost (fixed work: no early stop).
   {
