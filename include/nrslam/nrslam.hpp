@@ -26,3 +26,6 @@
 #include "nrslam/sim/tissue_scene.hpp"
 #include "nrslam/stereo/stereo_matcher.hpp"
 #include "nrslam/volumetric/space_warp.hpp"
+#include "nrslam/core/triangle_mesh.hpp"
+#include "nrslam/volumetric/temperature.hpp"
+#include "nrslam/volumetric/tsdf_volume.hpp"

@@ -9,6 +9,7 @@
 
 #include "nrslam/core/point_cloud.hpp"
 #include "nrslam/core/status.hpp"
+#include "nrslam/core/triangle_mesh.hpp"
 #include "nrslam/export.hpp"
 
 namespace nrslam::io {
@@ -27,5 +28,11 @@ NRSLAM_EXPORT Status WritePly(const std::string& path, const PointCloud& cloud, 
 // Reads what WritePly writes, and PLY files from other tools with float/double coordinates,
 // uchar colours, float/double scalars and triangle (or polygon, fan-split) faces.
 NRSLAM_EXPORT Expected<PointCloud> ReadPly(const std::string& path, std::vector<Triangle>* faces = nullptr);
+
+// Writes a triangle mesh: its vertices with normals, colours and every named scalar attribute as a
+// float vertex property (marching-cubes meshes of a TsdfVolume carry `temperature`), then its faces.
+// The mesh is validated before anything is written.
+NRSLAM_EXPORT Status WriteMeshPly(const std::string& path, const TriangleMesh& mesh,
+                                  const PlyWriteOptions& options = {});
 
 }  // namespace nrslam::io

@@ -1,0 +1,81 @@
+// Generation of the marching-cubes case table (see kernels/mc_table.hpp).
+#include "kernels/mc_table.hpp"
+
+#include <array>
+#include <cstdlib>
+#include <vector>
+
+namespace nrslam::kernels {
+namespace {
+
+int EdgeOf(int c0, int c1) {
+  const int diff = c0 ^ c1;
+  const int axis = diff == 1 ? 0 : (diff == 2 ? 1 : 2);
+  const int lo = c0 & c1;  // the corner with the axis bit clear
+  const int b = (axis + 1) % 3, c = (axis + 2) % 3;
+  return 4 * axis + ((lo >> b) & 1) + 2 * ((lo >> c) & 1);
+}
+
+McTable Build() {
+  McTable t{};
+  for (int cube = 0; cube < 256; ++cube) {
+    std::array<int, 12> next;
+    next.fill(-1);
+    for (int axis = 0; axis < 3; ++axis) {
+      for (int side = 0; side < 2; ++side) {
+        const int b = (axis + 1) % 3, c = (axis + 2) % 3;
+        // Face corners in the (b, c) plane, counter-clockwise seen from +axis (b x c = axis).
+        const int base = side << axis;
+        std::array<int, 4> fc = {base, base | (1 << b), base | (1 << b) | (1 << c), base | (1 << c)};
+        if (side == 0) std::swap(fc[1], fc[3]);  // seen from -axis: reverse the order
+        std::array<bool, 4> in;
+        for (int k = 0; k < 4; ++k) in[k] = (cube >> fc[k]) & 1;
+        // Each maximal cyclic run of inside corners gives a segment from the edge entering the run
+        // to the edge leaving it.
+        for (int k = 0; k < 4; ++k) {
+          const int prev = (k + 3) % 4;
+          if (!in[k] || in[prev]) continue;  // k starts a run
+          int end = k;
+          while (in[(end + 1) % 4]) end = (end + 1) % 4;
+          const int e_in = EdgeOf(fc[prev], fc[k]);
+          const int e_out = EdgeOf(fc[end], fc[(end + 1) % 4]);
+          if (next[e_in] != -1) std::abort();  // the construction guarantees one segment per edge
+          next[e_in] = e_out;
+        }
+      }
+    }
+    // Chain the segments into loops and fan-triangulate them.
+    std::array<bool, 12> used{};
+    int n = 0;
+    for (int e = 0; e < 12; ++e) {
+      if (next[e] == -1 || used[e]) continue;
+      std::vector<int> loop;
+      int cur = e;
+      while (!used[cur]) {
+        used[cur] = true;
+        loop.push_back(cur);
+        cur = next[cur];
+        if (cur == -1) std::abort();
+      }
+      for (std::size_t k = 1; k + 1 < loop.size(); ++k) {
+        if (n >= kMcMaxTriangles) std::abort();
+        // The loops wind counter-clockwise seen from the outside (+D) side.
+        t.edges[cube][3 * n + 0] = static_cast<std::int8_t>(loop[0]);
+        t.edges[cube][3 * n + 1] = static_cast<std::int8_t>(loop[k]);
+        t.edges[cube][3 * n + 2] = static_cast<std::int8_t>(loop[k + 1]);
+        ++n;
+      }
+    }
+    t.count[cube] = static_cast<std::int8_t>(n);
+  }
+  return t;
+}
+
+}  // namespace
+
+const McTable& MarchingCubesTable() {
+  static const McTable table = Build();
+  return table;
+}
+
+}  // namespace nrslam::kernels
