@@ -6,6 +6,7 @@
 #include <cstdio>
 #include <filesystem>
 #include <map>
+#include <random>
 
 #include "support/test_support.hpp"
 #include "volumetric/volume_test_util.hpp"
@@ -407,4 +408,39 @@ TEST_CASE("volume: bad options and frames give typed errors naming the problem",
   expect(vol.FillChannel("heat", 1), StatusCode::kNotFound, "heat");
   expect(vol.FillChannel("temperature", std::nanf("")), StatusCode::kInvalidArgument, "finite");
   expect(vol.SetChannelFromModel("heat", [](const Eigen::Vector3f&, float v, float) { return v; }), StatusCode::kNotFound, "heat");
+}
+
+TEST_CASE("volume: a rough random surface gives an oriented edge-manifold mesh (all case types)", "[volumetric][cpu]") {
+  auto o = TsdfVolumeOptions::FromBounds(Eigen::Vector3d(-0.02, -0.015, 0.09), Eigen::Vector3d(0.02, 0.015, 0.11), kVoxel);
+  o.truncation_voxels = 1.5;  // a thin band: many cells with mixed and ambiguous corner signs
+  auto vol = TsdfVolume::Create(test::CpuContext(), o).value();
+  const auto k = test::SmallCamera(320, 240, 300);
+  std::mt19937 rng(11);
+  std::uniform_real_distribution<float> u(-0.003f, 0.003f);
+  for (int frame = 0; frame < 3; ++frame) {
+    RgbdObservation f;
+    f.intrinsics = k;
+    f.depth = cv::Mat(k.height, k.width, CV_32FC1);
+    for (int v = 0; v < k.height; v += 2)
+      for (int x = 0; x < k.width; x += 2) {
+        const float d = 0.1f + u(rng);
+        for (int dv = 0; dv < 2; ++dv)
+          for (int du = 0; du < 2; ++du) f.depth.at<float>(v + dv, x + du) = d;
+      }
+    REQUIRE(vol.Integrate(f).ok());
+  }
+  auto mesh = vol.ExtractMesh().value();
+  REQUIRE(mesh.Validate().ok());
+  REQUIRE(mesh.num_triangles() > 5000);
+  std::map<std::pair<int, int>, int> e;
+  std::size_t degenerate = 0;
+  for (const auto& t : mesh.triangles) {
+    if (t[0] == t[1] || t[1] == t[2] || t[0] == t[2]) ++degenerate;
+    for (int j = 0; j < 3; ++j) e[{t[j], t[(j + 1) % 3]}] += 1;
+  }
+  std::size_t repeated = 0;
+  for (const auto& [key, n] : e) repeated += n > 1 ? 1 : 0;
+  INFO("triangles " << mesh.num_triangles() << ", directed edges used twice " << repeated);
+  CHECK(degenerate == 0);
+  CHECK(repeated == 0);
 }

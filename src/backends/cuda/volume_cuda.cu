@@ -136,7 +136,7 @@ Status Integrate(const Context& ctx, const kernels::IntegrateArgs& a, IntegrateR
 
 Status McTempBytes(std::size_t num_voxels, std::size_t* bytes) {
   std::size_t b = 0;
-  NRSLAM_CUDA_RETURN_IF_ERROR(cub::DeviceScan::ExclusiveSum(nullptr, b, static_cast<std::uint32_t*>(nullptr),
+  NRSLAM_CUDA_RETURN_IF_ERROR(CUB_NS_QUALIFIER::DeviceScan::ExclusiveSum(nullptr, b, static_cast<std::uint32_t*>(nullptr),
                                                             static_cast<std::uint32_t*>(nullptr),
                                                             static_cast<int>(3 * num_voxels + 1)));
   *bytes = b;
@@ -155,10 +155,10 @@ Status McCount(const Context& ctx, const kernels::McArgs& a, const McScratch& sc
   NRSLAM_CUDA_CHECK_LAUNCH();
   std::size_t temp = sc.temp_bytes;
   NRSLAM_CUDA_RETURN_IF_ERROR(
-      cub::DeviceScan::ExclusiveSum(sc.temp, temp, sc.edge_ids, sc.edge_ids, static_cast<int>(3 * n + 1), s));
+      CUB_NS_QUALIFIER::DeviceScan::ExclusiveSum(sc.temp, temp, sc.edge_ids, sc.edge_ids, static_cast<int>(3 * n + 1), s));
   temp = sc.temp_bytes;
   NRSLAM_CUDA_RETURN_IF_ERROR(
-      cub::DeviceScan::ExclusiveSum(sc.temp, temp, sc.cell_offsets, sc.cell_offsets, static_cast<int>(n + 1), s));
+      CUB_NS_QUALIFIER::DeviceScan::ExclusiveSum(sc.temp, temp, sc.cell_offsets, sc.cell_offsets, static_cast<int>(n + 1), s));
   std::uint32_t totals[2] = {0, 0};
   NRSLAM_CUDA_RETURN_IF_ERROR(
       cudaMemcpyAsync(&totals[0], sc.edge_ids + 3 * n, sizeof(std::uint32_t), cudaMemcpyDeviceToHost, s));

@@ -12,7 +12,7 @@
 namespace nrslam::kernels {
 
 inline constexpr int kMaxChannels = 8;       // = kMaxVolumeChannels
-inline constexpr int kMcMaxTriangles = 12;   // per cell, in the generated case table
+inline constexpr int kMcMaxTriangles = 5;    // per cell, in the generated case table (as classic MC)
 
 struct VolumeGrid {
   int nx = 0, ny = 0, nz = 0;

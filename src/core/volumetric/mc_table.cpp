@@ -16,6 +16,20 @@ int EdgeOf(int c0, int c1) {
   return 4 * axis + ((lo >> b) & 1) + 2 * ((lo >> c) & 1);
 }
 
+// The two faces (axis, side) of a cube edge, as 2 * axis + side.
+void EdgeFaces(int e, int f[2]) {
+  const int a = e >> 2;
+  const int b = (a + 1) % 3, c = (a + 2) % 3;
+  f[0] = 2 * b + (e & 1);
+  f[1] = 2 * c + ((e >> 1) & 1);
+}
+bool ShareFace(int e0, int e1) {
+  int f0[2], f1[2];
+  EdgeFaces(e0, f0);
+  EdgeFaces(e1, f1);
+  return f0[0] == f1[0] || f0[0] == f1[1] || f0[1] == f1[0] || f0[1] == f1[1];
+}
+
 McTable Build() {
   McTable t{};
   for (int cube = 0; cube < 256; ++cube) {
@@ -57,12 +71,24 @@ McTable Build() {
         cur = next[cur];
         if (cur == -1) std::abort();
       }
-      for (std::size_t k = 1; k + 1 < loop.size(); ++k) {
+      // Fan apex: one whose diagonals never join two vertices on the same cube face (such a
+      // diagonal could coincide with a diagonal of the neighbouring cell: a non-manifold edge).
+      const std::size_t L = loop.size();
+      std::size_t apex = 0;
+      for (std::size_t s = 0; s < L; ++s) {
+        bool ok = true;
+        for (std::size_t k = 2; k + 1 < L && ok; ++k) ok = !ShareFace(loop[s], loop[(s + k) % L]);
+        if (ok) {
+          apex = s;
+          break;
+        }
+      }
+      for (std::size_t k = 1; k + 1 < L; ++k) {
         if (n >= kMcMaxTriangles) std::abort();
         // The loops wind counter-clockwise seen from the outside (+D) side.
-        t.edges[cube][3 * n + 0] = static_cast<std::int8_t>(loop[0]);
-        t.edges[cube][3 * n + 1] = static_cast<std::int8_t>(loop[k]);
-        t.edges[cube][3 * n + 2] = static_cast<std::int8_t>(loop[k + 1]);
+        t.edges[cube][3 * n + 0] = static_cast<std::int8_t>(loop[apex]);
+        t.edges[cube][3 * n + 1] = static_cast<std::int8_t>(loop[(apex + k) % L]);
+        t.edges[cube][3 * n + 2] = static_cast<std::int8_t>(loop[(apex + k + 1) % L]);
         ++n;
       }
     }
