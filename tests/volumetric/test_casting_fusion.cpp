@@ -111,7 +111,7 @@ TEST_CASE("volume: rigid fusion of the casting scene with GT poses matches the G
   const double rms = std::sqrt(s2 / matched);
   const double med_t = terr[terr.size() / 2];
   const double p90_t = terr[terr.size() * 9 / 10];
-  INFO("vertices " << mesh.num_vertices() << " (" << matched << " within 3 mm of the GT surface); surface RMS "
+  INFO("vertices " << mesh.num_vertices() << ", triangles " << mesh.num_triangles() << " (" << matched << " within 3 mm of the GT surface); surface RMS "
                    << rms * 1e3 << " mm = " << rms / voxel << " voxels, 90th percentile " << derr[derr.size() * 9 / 10] * 1e3
                    << " mm; temperature |error| mean " << t_abs / matched << " C, median " << med_t << " C, 90th pct "
                    << p90_t << " C");

@@ -127,6 +127,9 @@ class TsdfVolume::Impl {
   // Frame staging (CUDA).
   Buffer<float> depth, thermal;
   Buffer<std::uint8_t> bgr;
+  // Marching-cubes scratch, kept between extractions (fresh pages cost more than the pass itself).
+  mutable Buffer<std::uint32_t> mc_edge_ids, mc_cell_offsets;
+  mutable Buffer<std::uint8_t> mc_temp;
 
   kernels::VolumeData Data() {
     kernels::VolumeData v;
@@ -304,22 +307,27 @@ Expected<TriangleMesh> TsdfVolume::ExtractMesh(const MeshExtractionOptions& opti
   NRSLAM_RETURN_IF_ERROR(options.Validate());
   const std::string where = "TsdfVolume::ExtractMesh";
   const kernels::McArgs a = im.Mc(options.min_weight);
-  auto edge_ids = Buffer<std::uint32_t>::Create(im.ctx, 3 * im.n + 1);
-  if (!edge_ids.ok()) return edge_ids.status().Prepend(where);
-  auto cell_offsets = Buffer<std::uint32_t>::Create(im.ctx, im.n + 1);
-  if (!cell_offsets.ok()) return cell_offsets.status().Prepend(where);
+  if (!im.mc_edge_ids.has_context()) {
+    auto e = Buffer<std::uint32_t>::Create(im.ctx, 3 * im.n + 1);
+    if (!e.ok()) return e.status().Prepend(where);
+    auto c = Buffer<std::uint32_t>::Create(im.ctx, im.n + 1);
+    if (!c.ok()) return c.status().Prepend(where);
+    im.mc_edge_ids = std::move(e).value();
+    im.mc_cell_offsets = std::move(c).value();
+  }
   backends::McScratch s;
-  s.edge_ids = edge_ids->data();
-  s.cell_offsets = cell_offsets->data();
-  Buffer<std::uint8_t> temp;
+  s.edge_ids = im.mc_edge_ids.data();
+  s.cell_offsets = im.mc_cell_offsets.data();
 #if NRSLAM_WITH_CUDA
   if (im.ctx.is_cuda()) {
     std::size_t bytes = 0;
     NRSLAM_RETURN_IF_ERROR(backends::cuda::McTempBytes(im.n, &bytes));
-    auto t = Buffer<std::uint8_t>::Create(im.ctx, std::max<std::size_t>(bytes, 1));
-    if (!t.ok()) return t.status().Prepend(where);
-    temp = std::move(t).value();
-    s.temp = temp.data();
+    if (!im.mc_temp.has_context()) {
+      auto t = Buffer<std::uint8_t>::Create(im.ctx, std::max<std::size_t>(bytes, 1));
+      if (!t.ok()) return t.status().Prepend(where);
+      im.mc_temp = std::move(t).value();
+    }
+    s.temp = im.mc_temp.data();
     s.temp_bytes = bytes;
   }
 #endif
@@ -517,7 +525,7 @@ std::size_t TsdfVolume::memory_bytes() const {
   const Impl& im = *impl_;
   return im.tsdf.capacity() * 4 + im.weight.capacity() * 4 + im.color.capacity() * 12 + im.channels.capacity() * 4 +
          (im.centres.capacity() + im.warped.capacity()) * 12 + im.depth.capacity() * 4 + im.thermal.capacity() * 4 +
-         im.bgr.capacity();
+         im.bgr.capacity() + (im.mc_edge_ids.capacity() + im.mc_cell_offsets.capacity()) * 4 + im.mc_temp.capacity();
 }
 const Buffer<float>& TsdfVolume::tsdf() const { return impl_->tsdf; }
 const Buffer<float>& TsdfVolume::weight() const { return impl_->weight; }
