@@ -27,12 +27,18 @@ NRSLAM_HD Float3 VoxelCentre(const VolumeGrid& g, int x, int y, int z) {
 NRSLAM_HD std::size_t VoxelIndex(const VolumeGrid& g, int x, int y, int z) {
   return static_cast<std::size_t>(x) + static_cast<std::size_t>(g.nx) * (static_cast<std::size_t>(y) + static_cast<std::size_t>(g.ny) * static_cast<std::size_t>(z));
 }
+// 32-bit divisions: volumes are limited to < 2^32 / 3 voxels (TsdfVolumeOptions::Validate), and a
+// 64-bit division costs several times more on the CPU.
 NRSLAM_HD void VoxelCoords(const VolumeGrid& g, std::size_t i, int* x, int* y, int* z) {
-  const std::size_t nxy = static_cast<std::size_t>(g.nx) * static_cast<std::size_t>(g.ny);
-  *z = static_cast<int>(i / nxy);
-  const std::size_t r = i - static_cast<std::size_t>(*z) * nxy;
-  *y = static_cast<int>(r / static_cast<std::size_t>(g.nx));
-  *x = static_cast<int>(r - static_cast<std::size_t>(*y) * static_cast<std::size_t>(g.nx));
+  const std::uint32_t ii = static_cast<std::uint32_t>(i);
+  const std::uint32_t nx = static_cast<std::uint32_t>(g.nx);
+  const std::uint32_t nxy = nx * static_cast<std::uint32_t>(g.ny);
+  const std::uint32_t zz = ii / nxy;
+  const std::uint32_t r = ii - zz * nxy;
+  const std::uint32_t yy = r / nx;
+  *z = static_cast<int>(zz);
+  *y = static_cast<int>(yy);
+  *x = static_cast<int>(r - yy * nx);
 }
 
 struct VolumeData {
