@@ -355,6 +355,8 @@ TEST_CASE("volume: bad options and frames give typed errors naming the problem",
     expect(o.Validate(), StatusCode::kInvalidArgument, "origin[0]");
     o = TsdfVolumeOptions();
     o.dims = {1000, 1000, 1000};
+    expect(o.Validate(), StatusCode::kInvalidArgument, "715 million");
+    o.dims = {600, 600, 600};
     expect(o.Validate(), StatusCode::kInvalidArgument, "max_memory_bytes");
     expect(TsdfVolume::Create(ctx, o).status(), StatusCode::kInvalidArgument, "max_memory_bytes");
     expect(TsdfVolume::Create(Context(), TsdfVolumeOptions()).status(), StatusCode::kInvalidArgument, "Context");

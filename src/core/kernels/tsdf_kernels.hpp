@@ -27,7 +27,7 @@ NRSLAM_HD Float3 VoxelCentre(const VolumeGrid& g, int x, int y, int z) {
 NRSLAM_HD std::size_t VoxelIndex(const VolumeGrid& g, int x, int y, int z) {
   return static_cast<std::size_t>(x) + static_cast<std::size_t>(g.nx) * (static_cast<std::size_t>(y) + static_cast<std::size_t>(g.ny) * static_cast<std::size_t>(z));
 }
-// 32-bit divisions: volumes are limited to < 2^32 / 3 voxels (TsdfVolumeOptions::Validate), and a
+// 32-bit divisions: volumes are limited to < 2^31 / 3 voxels (TsdfVolumeOptions::Validate), and a
 // 64-bit division costs several times more on the CPU.
 NRSLAM_HD void VoxelCoords(const VolumeGrid& g, std::size_t i, int* x, int* y, int* z) {
   const std::uint32_t ii = static_cast<std::uint32_t>(i);

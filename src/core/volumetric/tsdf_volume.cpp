@@ -91,10 +91,11 @@ Status TsdfVolumeOptions::Validate() const {
   if (!thermal_channel.empty() && !seen.count(thermal_channel))
     return InvalidArgument(std::string(kOwner) + ".thermal_channel = '" + thermal_channel +
                            "': must name one of the channels (or be empty)");
-  // Index math is 32-bit in the marching-cubes edge ids.
+  // Marching cubes numbers 3 edges per voxel with 32-bit ids, and CUB scans take an int count.
   const double nvox = static_cast<double>(dims[0]) * dims[1] * dims[2];
-  if (3.0 * nvox + 1 >= 4294967295.0)
-    return InvalidArgument(std::string(kOwner) + ".dims: " + std::to_string(nvox) + " voxels: must be < 1.4e9");
+  if (3.0 * nvox + 1 >= 2147483647.0)
+    return InvalidArgument(std::string(kOwner) + ".dims: " + std::to_string(static_cast<long long>(nvox)) +
+                           " voxels: must be < 715 million");
   const double bytes = nvox * (20.0 + 4.0 * channels.size() + kExtraBytesPerVoxel);
   if (bytes > static_cast<double>(max_memory_bytes))
     return InvalidArgument(std::string(kOwner) + ": " + std::to_string(dims[0]) + " x " + std::to_string(dims[1]) +
