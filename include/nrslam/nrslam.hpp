@@ -35,3 +35,6 @@
 #include "nrslam/volumetric/dense_association.hpp"
 #include "nrslam/volumetric/keyframe_anchors.hpp"
 #include "nrslam/volumetric/nonrigid_solver.hpp"
+#include "nrslam/core/triangle_mesh.hpp"
+#include "nrslam/volumetric/temperature.hpp"
+#include "nrslam/volumetric/tsdf_volume.hpp"
