@@ -108,7 +108,7 @@ struct RgbdObservation {
   SE3 T_world_camera;           // camera -> world (the deformed space the warp maps into)
 };
 
-struct IntegrationStats {
+struct VolumeIntegrationStats {
   std::size_t voxels_updated = 0;  // voxels inside the truncation band of this frame
   std::size_t voxels_new = 0;      // of which observed for the first time
   BackendKind backend = BackendKind::kCpu;
@@ -145,7 +145,7 @@ class NRSLAM_EXPORT TsdfVolume {
   // backend; nullptr = identity (rigid fusion). Errors (nothing is changed): empty or wrongly typed
   // images, sizes that disagree with each other or with the intrinsics, bad intrinsics, a non-finite
   // pose, a warp on another backend or one that fails / returns the wrong number of points.
-  Expected<IntegrationStats> Integrate(const RgbdObservation& frame, const SpaceWarp* warp = nullptr);
+  Expected<VolumeIntegrationStats> Integrate(const RgbdObservation& frame, const SpaceWarp* warp = nullptr);
 
   // Marching cubes in the canonical frame; with `warp`, vertices and normals are then moved by it
   // (the deformed surface). Colours and every channel are vertex attributes ("temperature" ...).

@@ -198,7 +198,7 @@ Status TsdfVolume::Reset() {
   return im.ctx.Synchronize();
 }
 
-Expected<IntegrationStats> TsdfVolume::Integrate(const RgbdObservation& f, const SpaceWarp* warp) {
+Expected<VolumeIntegrationStats> TsdfVolume::Integrate(const RgbdObservation& f, const SpaceWarp* warp) {
   Impl& im = *impl_;
   const std::string where = "TsdfVolume::Integrate";
   {
@@ -296,7 +296,7 @@ Expected<IntegrationStats> TsdfVolume::Integrate(const RgbdObservation& f, const
 
   backends::IntegrateResult r;
   NRSLAM_RETURN_IF_ERROR(NRSLAM_VOLUME_DISPATCH(im.ctx, Integrate, im.ctx, a, &r));
-  IntegrationStats st;
+  VolumeIntegrationStats st;
   st.voxels_updated = r.updated;
   st.voxels_new = r.fresh;
   st.backend = im.ctx.backend();
