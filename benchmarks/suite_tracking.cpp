@@ -25,11 +25,13 @@ void Run(const SuiteEnv& env, Reporter& reporter) {
     const RefineSolver def = StereoSlamOptions::Default().refine.solver;
     std::vector<RefineSolver> solvers{def};
     if (!env.quick)
-      for (RefineSolver s : {RefineSolver::kCeresCgnr, RefineSolver::kCeresEigenSparse, RefineSolver::kCeresSuiteSparse})
+      for (RefineSolver s : {RefineSolver::kCeresCgnr, RefineSolver::kCeresEigenSparse, RefineSolver::kCeresSuiteSparse,
+                             RefineSolver::kGaussNewtonPcg})
         if (s != def) solvers.push_back(s);
     for (RefineSolver solver : solvers) {
       StereoSlamOptions o = StereoSlamOptions::Default();
       o.refine.solver = solver;
+      o.mosaic_enabled = false;  // the mosaic suite measures it
       std::map<std::string, std::vector<double>> stage;
       std::map<std::string, BackendKind> stage_backend;
       std::vector<double> total;
@@ -42,7 +44,7 @@ void Run(const SuiteEnv& env, Reporter& reporter) {
         if (rep == 0) continue;  // warm-up
         double t = 0;
         for (const auto& s : last.timings) {
-          if (s.stage == "template") continue;  // growth, not tracking
+          if (s.stage == "template" || s.stage == "mosaic") continue;  // growth and mapping, not tracking
           stage[s.stage].push_back(s.ms);
           stage_backend[s.stage] = s.backend;
           if (s.stage != "features") t += s.ms;  // the target's "tracking + refinement"

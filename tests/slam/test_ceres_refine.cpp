@@ -127,3 +127,26 @@ TEST_CASE("Bad refinement problems are typed errors naming the edge", "[slam][re
     CHECK(slam::SolveCeres(s.problem, o, &st).status().code() == StatusCode::kInvalidArgument);
   }
 }
+
+#include "slam/gn_solver.hpp"
+#include "support/test_support.hpp"
+
+TEST_CASE("Gauss-Newton/PCG and Ceres reach the same cost on the same problems (within 1 %)", "[slam][refine]") {
+  auto ctx = test::CpuContext();
+  for (std::uint64_t seed : {3u, 4u, 5u}) {
+    auto s = test::MakeSyntheticRefine(20, 15, 0.005, 500, 5e-5, 0.1, seed);
+    slam::RefineState a = s.init, b = s.init;
+    slam::CeresRefineOptions co;
+    co.linear_solver = slam::CeresLinearSolver::kSuiteSparse;
+    co.max_iterations = 20;
+    auto rc = slam::SolveCeres(s.problem, co, &a);
+    REQUIRE(rc.ok());
+    slam::GnOptions go;
+    go.max_iterations = 20;
+    auto rg = slam::SolveGaussNewton(ctx, s.problem, go, &b);
+    REQUIRE(rg.ok());
+    INFO("seed " << seed << ": ceres " << rc->final_cost << ", gn " << rg->final_cost);
+    CHECK(rg->final_cost <= rc->final_cost * 1.01);
+    CHECK(rc->final_cost <= rg->final_cost * 1.01);
+  }
+}

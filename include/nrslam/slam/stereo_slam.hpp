@@ -109,9 +109,11 @@ struct NRSLAM_EXPORT SlamTrackingOptions {
 };
 
 struct NRSLAM_EXPORT SlamRefineOptions {
-  // Default by measurement (nrslam_bench --suite tracking, docs/stereo_slam.md): sparse Cholesky
-  // converges in 1-2 LM iterations where CGNR takes 5-6.
-  RefineSolver solver = RefineSolver::kCeresSuiteSparse;
+  // Default by measurement (nrslam_bench --suite tracking, docs/stereo_slam.md): of Ceres' linear
+  // solvers, Eigen's sparse Cholesky is the fastest here (exact steps: 1-2 LM iterations where CGNR
+  // takes 5-6). kGaussNewtonPcg (nrslam's solver, the one the CUDA backend runs) reaches the same
+  // cost (within 1 %) several times faster.
+  RefineSolver solver = RefineSolver::kCeresEigenSparse;
   int max_iterations = 6;        // >= 1
   double max_time_ms = 0;        // Ceres time budget per frame, ms; 0 = none. >= 0
   double arap_weight = 1.0;      // lambda, > 0
@@ -152,7 +154,7 @@ struct NRSLAM_EXPORT StereoSlamOptions {
   bool refinement = true;     // false: EMDQ-only
 
   // The defaults: ORB features spread on an 8 x 6 grid, 4-path SGM, 5 mm nodes, 4 nodes per point,
-  // anchored robust rigid split, SuiteSparse refinement.
+  // anchored robust rigid split, Ceres refinement with Eigen's sparse Cholesky.
   static StereoSlamOptions Default();
   // As close to seed 000 as nrslam allows: SIFT (SURF is not in Debian's OpenCV) with at most 1500
   // features and 500 matches, 5 mm nodes, Huber match edges with 1/(e_m+1) weights, ARAP edges, no

@@ -1,18 +1,32 @@
 #include "slam/slam_solver.hpp"
 
 #include "slam/ceres_refine.hpp"
+#include "slam/gn_solver.hpp"
 
 namespace nrslam::slam {
 
 Expected<SlamSolver> SlamSolver::Create(const Context& ctx, const SlamSolverOptions& o) {
-  if (o.solver == RefineSolver::kGaussNewtonPcg)
-    return Unavailable("SlamRefineOptions.solver = gn-pcg: the Gauss-Newton / PCG solver is not built into this library");
   return SlamSolver(ctx, o);
 }
 
-bool SlamSolver::runs_on_device() const { return false; }
+bool SlamSolver::runs_on_device() const { return o_.solver == RefineSolver::kGaussNewtonPcg && ctx_.is_cuda(); }
 
 Expected<SlamSolveSummary> SlamSolver::Solve(const RefineProblem& p, RefineState* state) const {
+  if (o_.solver == RefineSolver::kGaussNewtonPcg) {
+    GnOptions go;
+    go.max_iterations = o_.max_iterations;
+    auto r = SolveGaussNewton(ctx_, p, go, state);
+    if (!r.ok()) return r.status();
+    SlamSolveSummary s;
+    s.initial_cost = r->initial_cost;
+    s.final_cost = r->final_cost;
+    s.iterations = r->iterations;
+    s.usable = true;
+    s.ms = r->ms;
+    s.solver = std::string(ToString(o_.solver));
+    s.backend = r->backend;
+    return s;
+  }
   CeresRefineOptions co;
   co.max_iterations = o_.max_iterations;
   co.max_time_s = o_.max_time_ms / 1000.0;

@@ -214,6 +214,7 @@ struct StereoSlam::Impl {
   std::vector<Eigen::Vector3f> tmpl;   // template canonical positions
   HostSkinning tmpl_skin;
   Pose pose;                           // last good pose
+  BackendKind im_refine_backend = BackendKind::kCpu;  // where the last refinement ran
 
   // Reference frame: the last frame that was tracked.
   cv::Mat ref_grey, ref_depth;
@@ -507,7 +508,7 @@ struct StereoSlam::Impl {
         if (!degraded_why.empty()) degraded_why += "; ";
         degraded_why += "refinement rejected";
       }
-      out.timings.push_back({"refine", MsSince(t0)});
+      out.timings.push_back({"refine", MsSince(t0), im_refine_backend});
       if (!opt.emdq_tracking && !out.refine.accepted)
         return lost("refinement diverged and no EMDQ tracking to fall back on");
     }
@@ -585,6 +586,7 @@ struct StereoSlam::Impl {
     auto sum = solver.Solve(p, &s);
     if (!sum.ok()) return sum.status();
     rs->solver = sum->solver;
+    im_refine_backend = sum->backend;
     rs->initial_cost = sum->initial_cost;
     rs->final_cost = sum->final_cost;
     rs->iterations = sum->iterations;
