@@ -142,7 +142,8 @@ std::string OptionsJson(const StereoSlamOptions& o, const std::string& preset) {
     << ", \"refinement\": " << (o.refinement ? "true" : "false")
     << ", \"features\": {\"type\": \"" << ToString(o.features.type) << "\", \"max_features\": " << o.features.max_features
     << ", \"max_matches\": " << o.features.max_matches << ", \"ratio\": " << Num(o.features.ratio)
-    << ", \"mutual_check\": " << (o.features.mutual_check ? "true" : "false") << "}"
+    << ", \"mutual_check\": " << (o.features.mutual_check ? "true" : "false") << ", \"grid_cols\": " << o.features.grid_cols
+    << ", \"grid_rows\": " << o.features.grid_rows << "}"
     << ", \"stereo\": {\"min_disparity\": " << o.stereo.min_disparity << ", \"max_disparity\": " << o.stereo.max_disparity
     << ", \"num_paths\": " << o.stereo.num_paths << "}"
     << ", \"graph\": {\"node_spacing_m\": " << Num(o.graph.node_spacing) << ", \"nodes_per_point\": "
@@ -150,11 +151,14 @@ std::string OptionsJson(const StereoSlamOptions& o, const std::string& preset) {
     << ", \"tracking\": {\"min_matches\": " << o.tracking.min_matches << ", \"min_inlier_ratio\": "
     << Num(o.tracking.min_inlier_ratio) << ", \"degraded_inlier_ratio\": " << Num(o.tracking.degraded_inlier_ratio)
     << ", \"uncertainty_gate\": " << Num(o.tracking.uncertainty_gate) << ", \"min_depth_m\": " << Num(o.tracking.min_depth)
-    << ", \"max_depth_m\": " << Num(o.tracking.max_depth) << "}"
+    << ", \"max_depth_m\": " << Num(o.tracking.max_depth) << ", \"rigid_fit_robust_scale_m\": "
+    << Num(o.tracking.rigid_fit_robust_scale) << ", \"anchored_split\": " << (o.tracking.anchored_split ? "true" : "false") << "}"
     << ", \"refine\": {\"solver\": \"" << ToString(o.refine.solver) << "\", \"max_iterations\": " << o.refine.max_iterations
     << ", \"arap_weight\": " << Num(o.refine.arap_weight) << ", \"huber_delta_m\": " << Num(o.refine.huber_delta)
     << ", \"prior_weight\": " << Num(o.refine.prior_weight) << "}"
-    << ", \"template\": {\"stride\": " << o.templ.stride << ", \"cell_px\": " << o.templ.cell_px << "}}";
+    << ", \"template\": {\"stride\": " << o.templ.stride << ", \"cell_px\": " << o.templ.cell_px << "}"
+    << ", \"mosaic\": {\"enabled\": " << (o.mosaic_enabled ? "true" : "false") << ", \"blending\": \""
+    << (o.mosaic.blending == ColorBlending::kMultiBand ? "multi-band" : "linear") << "\"}}";
   return j.str();
 }
 
