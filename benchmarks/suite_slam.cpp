@@ -1,0 +1,114 @@
+// nrslam_bench --suite slam: StereoSlam end to end on a rendered 640 x 480 tissue sequence (stereo
+// from the pair, ORB 1500 features / 500 matches, EMDQ, refinement, mosaic), per stage and total
+// process() time, on every backend; and the surface error of the final mosaic against the
+// renderer's canonical surface (gt/canonical_surface.ply's points): distance of each mosaic point
+// to the nearest GT surface point.
+#include <cmath>
+#include <limits>
+#include <map>
+#include <unordered_map>
+
+#include "bench.hpp"
+#include "nrslam/sim/tissue_scene.hpp"
+#include "nrslam/slam/stereo_slam.hpp"
+
+namespace {
+
+using namespace nrslam;
+using namespace nrslam::bench;
+
+// Nearest-point distances through a hash grid (cell = search radius).
+struct PointGrid {
+  double cell;
+  std::unordered_map<std::int64_t, std::vector<Eigen::Vector3f>> bins;
+  static std::int64_t Key(int x, int y, int z) {
+    return (static_cast<std::int64_t>(x + (1 << 20)) << 42) | (static_cast<std::int64_t>(y + (1 << 20)) << 21) |
+           static_cast<std::int64_t>(z + (1 << 20));
+  }
+  PointGrid(const std::vector<Eigen::Vector3f>& pts, double c) : cell(c) {
+    for (const auto& p : pts)
+      bins[Key(int(std::floor(p.x() / cell)), int(std::floor(p.y() / cell)), int(std::floor(p.z() / cell)))].push_back(p);
+  }
+  double Nearest(const Eigen::Vector3f& q) const {
+    const int ix = int(std::floor(q.x() / cell)), iy = int(std::floor(q.y() / cell)), iz = int(std::floor(q.z() / cell));
+    double best = std::numeric_limits<double>::infinity();
+    for (int dz = -1; dz <= 1; ++dz)
+      for (int dy = -1; dy <= 1; ++dy)
+        for (int dx = -1; dx <= 1; ++dx) {
+          auto it = bins.find(Key(ix + dx, iy + dy, iz + dz));
+          if (it == bins.end()) continue;
+          for (const auto& p : it->second) best = std::min(best, static_cast<double>((p - q).squaredNorm()));
+        }
+    return std::sqrt(best);
+  }
+};
+
+void Run(const SuiteEnv& env, Reporter& reporter) {
+  const int frames = env.quick ? 10 : 40;
+  for (const Context& ctx : env.contexts) {
+    auto cpu = Context::Cpu(ctx.num_threads());
+    sim::TissueSceneOptions so;  // 640 x 480, breathing, scanning camera
+    auto scene = Check(sim::TissueScene::Create(cpu, so), "TissueScene::Create");
+    std::vector<io::Frame> seq;
+    for (int i = 0; i < frames; ++i) seq.push_back(Check(scene.Render(i), "Render"));
+    auto slam = Check(StereoSlam::Create(ctx, scene.rig(), StereoSlamOptions::Default()), "StereoSlam::Create");
+    std::map<std::string, std::vector<double>> stage;
+    std::map<std::string, BackendKind> stage_backend;
+    std::vector<double> total;
+    int lost = 0;
+    for (const auto& f : seq) {
+      const auto t0 = std::chrono::steady_clock::now();
+      auto r = Check(slam.Process(f.left, f.right, f.timestamp), "Process");
+      const double ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
+      lost += r.status == TrackingStatus::kLost;
+      if (r.index == 0) continue;  // initialisation
+      total.push_back(ms);
+      for (const auto& s : r.timings) {
+        stage[s.stage].push_back(s.ms);
+        stage_backend[s.stage] = s.backend;
+      }
+    }
+    // Surface error of the mosaic's canonical points against the seen true surface.
+    const PointCloud gt = scene.CanonicalSurface();
+    PointGrid grid(gt.positions, 0.001);
+    const TemplateMap* m = slam.mosaic();
+    std::vector<double> d;
+    if (m) {
+      auto pc = Check(m->ToPointCloud(), "ToPointCloud");
+      for (const auto& p : pc.positions) {
+        const double e = grid.Nearest(p);
+        if (std::isfinite(e)) d.push_back(e * 1e3);
+      }
+    }
+    std::sort(d.begin(), d.end());
+    double mean = 0;
+    for (double x : d) mean += x;
+    mean = d.empty() ? 0 : mean / d.size();
+    const std::size_t mosaic_points = m ? m->size() : 0;
+    auto add = [&](const std::string& name, std::vector<double> samples, BackendKind b) {
+      Record r;
+      r.suite = "slam";
+      r.case_name = name;
+      r.backend = b == BackendKind::kCuda ? "cuda" : "cpu";
+      r.device = b == BackendKind::kCuda ? ctx.device_name() : cpu.device_name();
+      r.items = 640.0 * 480.0;
+      r.samples_ms = std::move(samples);
+      r.Metric("context", std::string(ToString(ctx.backend())));
+      r.Metric("frames", static_cast<double>(frames));
+      r.Metric("lost", static_cast<double>(lost));
+      r.Metric("mosaic_points", static_cast<double>(mosaic_points));
+      r.Metric("surface_error_mean_mm", mean);
+      r.Metric("surface_error_median_mm", d.empty() ? 0.0 : d[d.size() / 2]);
+      r.Metric("surface_error_p95_mm", d.empty() ? 0.0 : d[static_cast<std::size_t>(0.95 * (d.size() - 1))]);
+      r.Metric("surface_points_beyond_1mm", static_cast<double>(d.end() - std::upper_bound(d.begin(), d.end(), 1.0)));
+      reporter.Add(std::move(r));
+    };
+    for (auto& [name, v] : stage) add("stage_" + name, v, stage_backend[name]);
+    // process() is a CPU frame while any stage ran on the host (features always do).
+    add("process_total", total, BackendKind::kCpu);
+  }
+}
+
+}  // namespace
+
+NRSLAM_BENCH_SUITE("slam", "StereoSlam end to end at 640 x 480 (per stage, process() total) and mosaic surface error", Run);
