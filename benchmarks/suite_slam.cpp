@@ -10,38 +10,13 @@
 
 #include "bench.hpp"
 #include "nrslam/sim/tissue_scene.hpp"
+#include "nrslam/slam/evaluation.hpp"
 #include "nrslam/slam/stereo_slam.hpp"
 
 namespace {
 
 using namespace nrslam;
 using namespace nrslam::bench;
-
-// Nearest-point distances through a hash grid (cell = search radius).
-struct PointGrid {
-  double cell;
-  std::unordered_map<std::int64_t, std::vector<Eigen::Vector3f>> bins;
-  static std::int64_t Key(int x, int y, int z) {
-    return (static_cast<std::int64_t>(x + (1 << 20)) << 42) | (static_cast<std::int64_t>(y + (1 << 20)) << 21) |
-           static_cast<std::int64_t>(z + (1 << 20));
-  }
-  PointGrid(const std::vector<Eigen::Vector3f>& pts, double c) : cell(c) {
-    for (const auto& p : pts)
-      bins[Key(int(std::floor(p.x() / cell)), int(std::floor(p.y() / cell)), int(std::floor(p.z() / cell)))].push_back(p);
-  }
-  double Nearest(const Eigen::Vector3f& q) const {
-    const int ix = int(std::floor(q.x() / cell)), iy = int(std::floor(q.y() / cell)), iz = int(std::floor(q.z() / cell));
-    double best = std::numeric_limits<double>::infinity();
-    for (int dz = -1; dz <= 1; ++dz)
-      for (int dy = -1; dy <= 1; ++dy)
-        for (int dx = -1; dx <= 1; ++dx) {
-          auto it = bins.find(Key(ix + dx, iy + dy, iz + dz));
-          if (it == bins.end()) continue;
-          for (const auto& p : it->second) best = std::min(best, static_cast<double>((p - q).squaredNorm()));
-        }
-    return std::sqrt(best);
-  }
-};
 
 void Run(const SuiteEnv& env, Reporter& reporter) {
   const int frames = env.quick ? 10 : 40;
@@ -70,20 +45,9 @@ void Run(const SuiteEnv& env, Reporter& reporter) {
     }
     // Surface error of the mosaic's canonical points against the seen true surface.
     const PointCloud gt = scene.CanonicalSurface();
-    PointGrid grid(gt.positions, 0.001);
     const TemplateMap* m = slam.mosaic();
-    std::vector<double> d;
-    if (m) {
-      auto pc = Check(m->ToPointCloud(), "ToPointCloud");
-      for (const auto& p : pc.positions) {
-        const double e = grid.Nearest(p);
-        if (std::isfinite(e)) d.push_back(e * 1e3);
-      }
-    }
-    std::sort(d.begin(), d.end());
-    double mean = 0;
-    for (double x : d) mean += x;
-    mean = d.empty() ? 0 : mean / d.size();
+    SurfaceErrorStats se;
+    if (m) se = Check(PointToSurfaceError(Check(m->ToPointCloud(), "ToPointCloud").positions, gt.positions), "PointToSurfaceError");
     const std::size_t mosaic_points = m ? m->size() : 0;
     auto add = [&](const std::string& name, std::vector<double> samples, BackendKind b) {
       Record r;
@@ -97,10 +61,10 @@ void Run(const SuiteEnv& env, Reporter& reporter) {
       r.Metric("frames", static_cast<double>(frames));
       r.Metric("lost", static_cast<double>(lost));
       r.Metric("mosaic_points", static_cast<double>(mosaic_points));
-      r.Metric("surface_error_mean_mm", mean);
-      r.Metric("surface_error_median_mm", d.empty() ? 0.0 : d[d.size() / 2]);
-      r.Metric("surface_error_p95_mm", d.empty() ? 0.0 : d[static_cast<std::size_t>(0.95 * (d.size() - 1))]);
-      r.Metric("surface_points_beyond_1mm", static_cast<double>(d.end() - std::upper_bound(d.begin(), d.end(), 1.0)));
+      r.Metric("surface_error_mean_mm", se.mean_mm);
+      r.Metric("surface_error_median_mm", se.median_mm);
+      r.Metric("surface_error_p95_mm", se.p95_mm);
+      r.Metric("surface_points_beyond_5mm", static_cast<double>(se.beyond));
       reporter.Add(std::move(r));
     };
     for (auto& [name, v] : stage) add("stage_" + name, v, stage_backend[name]);

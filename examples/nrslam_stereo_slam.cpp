@@ -81,6 +81,8 @@ class FrameSource {
   virtual const StereoRig& rig() const = 0;
   virtual Expected<io::Frame> Read(int i) = 0;
   virtual std::string description() const = 0;
+  // The true canonical surface when the source has one (gt/canonical_surface.ply), else empty.
+  virtual PointCloud CanonicalSurface() const = 0;
 };
 
 class ReaderSource final : public FrameSource {
@@ -91,6 +93,11 @@ class ReaderSource final : public FrameSource {
   Expected<io::Frame> Read(int i) override { return r_->Read(i); }
   std::string description() const override {
     return r_->info().path + " (" + std::string(io::ToString(r_->info().format)) + ")";
+  }
+  PointCloud CanonicalSurface() const override {
+    if (!r_->info().has_ground_truth) return {};
+    auto s = r_->ReadCanonicalSurface();
+    return s.ok() ? std::move(s).value() : PointCloud{};
   }
 
  private:
@@ -104,6 +111,7 @@ class SimSource final : public FrameSource {
   const StereoRig& rig() const override { return s_.rig(); }
   Expected<io::Frame> Read(int i) override { return s_.Render(i); }
   std::string description() const override { return d_; }
+  PointCloud CanonicalSurface() const override { return s_.CanonicalSurface(); }
 
  private:
   sim::TissueScene s_;
@@ -388,6 +396,18 @@ int main(int argc, char** argv) {
       << ", \"p95\": " << Num(e.p95_mm) << ", \"samples\": " << e.samples << "}";
     auto ate = evaluator->AteMm();
     j << ",\n  \"ate_mm\": " << (ate ? Num(*ate) : "null");
+    const PointCloud surface = source->CanonicalSurface();
+    if (!surface.empty() && slam->mosaic()) {
+      auto pc = slam->mosaic()->ToPointCloud();
+      if (!pc.ok()) return Fail(pc.status().ToString());
+      auto se = PointToSurfaceError(pc->positions, surface.positions);
+      if (!se.ok()) return Fail(se.status().ToString());
+      j << ",\n  \"mosaic_surface_error_mm\": {\"mean\": " << Num(se->mean_mm) << ", \"median\": " << Num(se->median_mm)
+        << ", \"p95\": " << Num(se->p95_mm) << ", \"rms\": " << Num(se->rms_mm) << ", \"points\": " << se->points
+        << ", \"beyond_5mm\": " << se->beyond << "}";
+      std::printf("mosaic surface error (canonical points vs the true surface): mean %.3f mm, median %.3f mm, p95 %.3f mm\n",
+                  se->mean_mm, se->median_mm, se->p95_mm);
+    }
     std::printf("tracking error (template points in view): mean %.3f mm, median %.3f mm, p95 %.3f mm (%zu samples)\n",
                 e.mean_mm, e.median_mm, e.p95_mm, e.samples);
     if (ate) std::printf("camera trajectory error (ATE, RMS): %.3f mm\n", *ate);

@@ -269,3 +269,21 @@ TEST_CASE("StereoSlam on stereo depth: full tracking error small on a short brea
   REQUIRE(ev.AteMm().has_value());
   CHECK(*ev.AteMm() < 1.5);
 }
+
+TEST_CASE("PointToSurfaceError measures known offsets and rejects bad input", "[slam]") {
+  std::vector<Eigen::Vector3f> surface, pts;
+  for (int y = 0; y <= 100; ++y)
+    for (int x = 0; x <= 100; ++x) surface.emplace_back(x * 1e-4f, y * 1e-4f, 0.05f);  // 0.1 mm grid, 10 mm square
+  for (int i = 0; i < 50; ++i) pts.emplace_back(0.002f + i * 1e-4f, 0.005f, 0.05f + 3e-4f);  // 0.3 mm above
+  pts.emplace_back(0.005f, 0.005f, 0.07f);                                                  // 20 mm away
+  auto e = PointToSurfaceError(pts, surface);
+  REQUIRE(e.ok());
+  CHECK(e->points == 50);
+  CHECK(e->beyond == 1);
+  CHECK(e->mean_mm == Catch::Detail::Approx(0.3).epsilon(1e-3));
+  CHECK(e->p95_mm == Catch::Detail::Approx(0.3).epsilon(1e-3));
+  CHECK(!PointToSurfaceError(pts, {}).ok());
+  CHECK(!PointToSurfaceError(pts, surface, 0).ok());
+  pts[3].x() = std::nanf("");
+  CHECK(PointToSurfaceError(pts, surface).status().message().find("point 3") != std::string::npos);
+}

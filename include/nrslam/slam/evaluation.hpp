@@ -45,6 +45,19 @@ struct SlamFrameError {
   double position_error_mm = -1;  // camera position error; -1 without GT pose
 };
 
+// Distance of each point to the nearest point of a dense reference surface (e.g. the mosaic's
+// canonical points against gt/canonical_surface.ply, whose points are <= 0.2 mm apart). Points
+// farther than `max_distance` (metres) from every surface point are counted as `beyond`, not in
+// the statistics. Errors: empty surface, non-finite coordinates, max_distance <= 0.
+struct SurfaceErrorStats {
+  std::size_t points = 0;   // measured (within max_distance)
+  std::size_t beyond = 0;   // farther than max_distance
+  double mean_mm = 0, median_mm = 0, p95_mm = 0, rms_mm = 0;
+};
+NRSLAM_EXPORT Expected<SurfaceErrorStats> PointToSurfaceError(const std::vector<Eigen::Vector3f>& points,
+                                                              const std::vector<Eigen::Vector3f>& surface,
+                                                              double max_distance = 0.005);
+
 class NRSLAM_EXPORT SlamEvaluator {
  public:
   static Expected<SlamEvaluator> Create(const CameraIntrinsics& camera, const SlamEvaluationOptions& o = {});

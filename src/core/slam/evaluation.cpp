@@ -199,4 +199,59 @@ std::optional<double> SlamEvaluator::AteMm() const {
 
 int SlamEvaluator::frames_with_gt() const { return impl_->frames_gt; }
 
+Expected<SurfaceErrorStats> PointToSurfaceError(const std::vector<Eigen::Vector3f>& points,
+                                                const std::vector<Eigen::Vector3f>& surface, double max_distance) {
+  if (surface.empty()) return InvalidArgument("PointToSurfaceError: the reference surface is empty");
+  if (!(max_distance > 0) || !std::isfinite(max_distance))
+    return InvalidArgument("PointToSurfaceError: max_distance must be > 0");
+  for (std::size_t i = 0; i < surface.size(); ++i)
+    if (!surface[i].allFinite()) return InvalidArgument("PointToSurfaceError: surface point " + std::to_string(i) + " is not finite");
+  const double cell = max_distance;
+  auto cell_of = [&](const Eigen::Vector3f& p) {
+    return Eigen::Vector3i(static_cast<int>(std::floor(p.x() / cell)), static_cast<int>(std::floor(p.y() / cell)),
+                           static_cast<int>(std::floor(p.z() / cell)));
+  };
+  std::vector<std::pair<std::int64_t, std::int32_t>> entries(surface.size());
+  for (std::size_t i = 0; i < surface.size(); ++i) {
+    const Eigen::Vector3i c = cell_of(surface[i]);
+    entries[i] = {Key(c.x(), c.y(), c.z()), static_cast<std::int32_t>(i)};
+  }
+  std::sort(entries.begin(), entries.end());
+  SurfaceErrorStats st;
+  std::vector<double> d;
+  d.reserve(points.size());
+  for (std::size_t q = 0; q < points.size(); ++q) {
+    if (!points[q].allFinite()) return InvalidArgument("PointToSurfaceError: point " + std::to_string(q) + " is not finite");
+    const Eigen::Vector3i c = cell_of(points[q]);
+    double best = std::numeric_limits<double>::infinity();
+    for (int dz = -1; dz <= 1; ++dz)
+      for (int dy = -1; dy <= 1; ++dy)
+        for (int dx = -1; dx <= 1; ++dx) {
+          const std::int64_t k = Key(c.x() + dx, c.y() + dy, c.z() + dz);
+          auto it = std::lower_bound(entries.begin(), entries.end(), std::pair<std::int64_t, std::int32_t>{k, -1});
+          for (; it != entries.end() && it->first == k; ++it)
+            best = std::min(best, static_cast<double>((surface[it->second] - points[q]).squaredNorm()));
+        }
+    best = std::sqrt(best);
+    if (best > max_distance) {
+      ++st.beyond;
+      continue;
+    }
+    d.push_back(best * 1e3);
+  }
+  st.points = d.size();
+  if (d.empty()) return st;
+  double sum = 0, sum2 = 0;
+  for (double x : d) {
+    sum += x;
+    sum2 += x * x;
+  }
+  st.mean_mm = sum / d.size();
+  st.rms_mm = std::sqrt(sum2 / d.size());
+  std::sort(d.begin(), d.end());
+  st.median_mm = d[d.size() / 2];
+  st.p95_mm = d[static_cast<std::size_t>(0.95 * (d.size() - 1))];
+  return st;
+}
+
 }  // namespace nrslam
