@@ -8,7 +8,11 @@
 //       model uses that dataset's convention: x_A ~ H x_B, or x_A^T F x_B = 0.
 //   nrslam_match_eval --synthetic OUTLIER_RATIO [--num N] [--dims 2|3] [--seed S]
 //       Synthetic matches (design/EMDQ.md section 5) with generation labels; 3D runs EMDQ only.
-//   nrslam_match_eval --sequence DIR --frames I J      (not available yet: see docs/emdq.md)
+//   nrslam_match_eval --sequence DIR --frames I J
+//       A frame pair of a sequence with gt/canonical (e.g. nrslam_sim output): features on the left
+//       (or colour) images; a match is a GT inlier when the pixel of frame J that sees the same
+//       material point as x_A (by GT canonical coordinates) lies within 3 px of x_B. OpenCV's
+//       methods fit a fundamental matrix (2 px), the closest rigid model.
 // Options: --scale S (EMDQ 2D scale; default from the image size, else the bounding box),
 //          --emdq-threshold PX (EMDQ's inlier threshold H; default 0 = EMDQ's own 20 px * scale;
 //          negative = the evaluation threshold below), --emdq-decision PX (EMDQ's final decision
@@ -36,6 +40,7 @@
 #include "nrslam/emdq/emdq.hpp"
 #include "nrslam/emdq/synthetic.hpp"
 #include "nrslam/features/feature_matcher.hpp"
+#include "nrslam/io/sequence.hpp"
 
 namespace {
 
@@ -159,17 +164,18 @@ int main(int argc, char** argv) {
           "usage: nrslam_match_eval --image-a A --image-b B (--homography H | --fundamental F)\n"
           "       nrslam_match_eval --pts FILE [--model FILE] [--model-type homography|fundamental]\n"
           "       nrslam_match_eval --synthetic OUTLIER_RATIO [--num N] [--dims 2|3]\n"
+          "       nrslam_match_eval --sequence DIR --frames I J\n"
           "  [--scale S] [--features orb|sift|akaze] [--mask-out FILE] [--out-png FILE] [--json FILE] [--seed S]\n");
       return 0;
     } else Fail("unknown argument '" + k + "' (try --help)");
   }
-  if (!a.sequence.empty())
-    Fail("--sequence is not available in this build: it needs the renderer sequence reader (io/sim), see docs/emdq.md");
   if (a.model_type != "homography" && a.model_type != "fundamental")
     Fail("--model-type must be homography or fundamental, got '" + a.model_type + "'");
   if (a.scale < 0 || !std::isfinite(a.scale)) Fail("--scale must be > 0");
   const int modes = (!a.image_a.empty() || !a.image_b.empty() ? 1 : 0);
-  if (a.pts.empty() && !a.synthetic && modes == 0) Fail("give --image-a/--image-b, --pts or --synthetic (try --help)");
+  if (a.pts.empty() && !a.synthetic && modes == 0 && a.sequence.empty())
+    Fail("give --image-a/--image-b, --pts, --synthetic or --sequence (try --help)");
+  const bool sequence_mode = !a.sequence.empty();
 
   // ---- inputs: matches xa/xb, GT labels ----
   std::vector<cv::Point2d> xa, xb;
@@ -180,7 +186,66 @@ int main(int argc, char** argv) {
   double threshold = kHomographyThresholdPx;
   cv::Mat img_a, img_b;
   std::string input;
-  if (a.synthetic) {
+  if (sequence_mode) {
+    if (a.frame_i < 0 || a.frame_j < 0 || a.frame_i == a.frame_j) Fail("--sequence needs --frames I J (two different frames >= 0)");
+    auto reader = nrslam::io::OpenSequence(a.sequence);
+    if (!reader.ok()) Fail(reader.status().ToString(), 1);
+    const int nf = (*reader)->info().num_frames;
+    if (a.frame_i >= nf || a.frame_j >= nf)
+      Fail("--frames " + std::to_string(a.frame_i) + " " + std::to_string(a.frame_j) + ": the sequence has " +
+           std::to_string(nf) + " frames", 1);
+    auto fi = (*reader)->Read(a.frame_i);
+    if (!fi.ok()) Fail(fi.status().ToString(), 1);
+    auto fj = (*reader)->Read(a.frame_j);
+    if (!fj.ok()) Fail(fj.status().ToString(), 1);
+    if (fi->gt_canonical.empty() || fj->gt_canonical.empty())
+      Fail(a.sequence + " has no gt/canonical for frames " + std::to_string(a.frame_i) + " and " + std::to_string(a.frame_j), 1);
+    img_a = fi->left.empty() ? fi->color : fi->left;
+    img_b = fj->left.empty() ? fj->color : fj->left;
+    auto ft = nrslam::ParseFeatureType(a.features);
+    if (!ft.ok()) Fail(ft.status().message());
+    nrslam::FeatureMatcherOptions fo;
+    fo.type = *ft;
+    auto fm = nrslam::FeatureMatcher::Create(fo);
+    if (!fm.ok()) Fail(fm.status().ToString());
+    auto m = fm->Match(img_a, img_b);
+    if (!m.ok()) Fail(m.status().ToString(), 1);
+    const cv::Mat& CA = fi->gt_canonical;
+    const cv::Mat& CB = fj->gt_canonical;
+    auto valid = [](const cv::Vec3f& c) { return !(c[0] == 0 && c[1] == 0 && c[2] == 0) && std::isfinite(c[0]); };
+    for (std::size_t i = 0; i < m->xa.size(); ++i) {
+      xa.emplace_back(m->xa[i].x(), m->xa[i].y());
+      xb.emplace_back(m->xb[i].x(), m->xb[i].y());
+      const int ua = static_cast<int>(std::lround(xa.back().x)), va = static_cast<int>(std::lround(xa.back().y));
+      const int ub = static_cast<int>(std::lround(xb.back().x)), vb = static_cast<int>(std::lround(xb.back().y));
+      std::uint8_t label = 0;
+      if (ua >= 0 && va >= 0 && ua < CA.cols && va < CA.rows && valid(CA.at<cv::Vec3f>(va, ua))) {
+        const cv::Vec3f c = CA.at<cv::Vec3f>(va, ua);
+        // The pixel of frame J nearest (in canonical coordinates) to the material point, within 6 px of x_B.
+        double best = 1e30;
+        int bu = -1, bv = -1;
+        for (int v = std::max(0, vb - 6); v <= std::min(CB.rows - 1, vb + 6); ++v)
+          for (int u = std::max(0, ub - 6); u <= std::min(CB.cols - 1, ub + 6); ++u) {
+            const cv::Vec3f& q = CB.at<cv::Vec3f>(v, u);
+            if (!valid(q)) continue;
+            const double d = cv::norm(q - c);
+            if (d < best) { best = d; bu = u; bv = v; }
+          }
+        if (bu >= 0 && bu > 0 && bv > 0 && bu < CB.cols - 1 && bv < CB.rows - 1) {
+          // The material point must really be there: within 1.5 pixel footprints of that pixel.
+          const double foot = std::max(cv::norm(CB.at<cv::Vec3f>(bv, bu + 1) - CB.at<cv::Vec3f>(bv, bu - 1)),
+                                       cv::norm(CB.at<cv::Vec3f>(bv + 1, bu) - CB.at<cv::Vec3f>(bv - 1, bu))) / 2;
+          label = best < 1.5 * foot && std::hypot(bu - xb.back().x, bv - xb.back().y) < kHomographyThresholdPx;
+        }
+      }
+      gt.push_back(label);
+    }
+    have_gt = true;
+    fundamental = true;
+    input = a.sequence + " frames " + std::to_string(a.frame_i) + " " + std::to_string(a.frame_j) + " features=" + a.features;
+    std::printf("front end: %s, %d / %d features, %zu matches\n", a.features.c_str(), m->num_features_a, m->num_features_b,
+                m->xa.size());
+  } else if (a.synthetic) {
     nrslam::SyntheticMatchOptions so = a.dims == 3 ? nrslam::SyntheticMatchOptions3D() : nrslam::SyntheticMatchOptions();
     so.num_matches = a.num;
     so.outlier_ratio = *a.synthetic;
@@ -277,8 +342,12 @@ int main(int argc, char** argv) {
   if (have_gt) {
     int g = 0;
     for (auto v : gt) g += v;
-    std::printf(", GT inliers: %d (%s, %s < %g px)", g, fundamental ? "fundamental" : "homography",
-                fundamental ? "Sampson distance" : "transfer error", threshold);
+    if (sequence_mode)
+      std::printf(", GT inliers: %d (GT canonical coordinates, < %g px; OpenCV: fundamental, Sampson < %g px)", g,
+                  kHomographyThresholdPx, threshold);
+    else
+      std::printf(", GT inliers: %d (%s, %s < %g px)", g, fundamental ? "fundamental" : "homography",
+                  fundamental ? "Sampson distance" : "transfer error", threshold);
   }
   std::printf("\n");
 
