@@ -16,7 +16,8 @@
 //                   repeat the last good pose (summary.json counts them).
 //   summary.json    frames, ms_per_frame {mean, median} of Process() alone, ms per stage, status
 //                   counts, backend, the options that ran, and with ground truth
-//                   tracking_error_mm {mean, median, p95} and ate_mm.
+//                   tracking_error_mm {mean, median, p95} (sparse tracking template),
+//                   mosaic_tracking_error_mm (the mosaic's points), ate_mm, mosaic_surface_error_mm.
 //   frames.csv      per frame: index, status, ms, matches, inliers, nodes, error, reason.
 //   mosaic.ply      the mosaic's canonical points x_p0 (world frame of trajectory.txt, metres),
 //                   normals and colours; mosaic_mesh.ply a mesh of it seen from the overview camera.
@@ -394,6 +395,13 @@ int main(int argc, char** argv) {
     const SlamErrorStats e = evaluator->PointErrors();
     j << ",\n  \"tracking_error_mm\": {\"mean\": " << Num(e.mean_mm) << ", \"median\": " << Num(e.median_mm)
       << ", \"p95\": " << Num(e.p95_mm) << ", \"samples\": " << e.samples << "}";
+    const SlamErrorStats me = evaluator->MosaicPointErrors();
+    if (me.samples > 0) {
+      j << ",\n  \"mosaic_tracking_error_mm\": {\"mean\": " << Num(me.mean_mm) << ", \"median\": " << Num(me.median_mm)
+        << ", \"p95\": " << Num(me.p95_mm) << ", \"samples\": " << me.samples << "}";
+      std::printf("tracking error (mosaic points in view, every 16th): mean %.3f mm, median %.3f mm, p95 %.3f mm (%zu samples)\n",
+                  me.mean_mm, me.median_mm, me.p95_mm, me.samples);
+    }
     auto ate = evaluator->AteMm();
     j << ",\n  \"ate_mm\": " << (ate ? Num(*ate) : "null");
     const PointCloud surface = source->CanonicalSurface();

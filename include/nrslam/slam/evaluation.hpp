@@ -43,6 +43,8 @@ struct SlamFrameError {
   std::size_t points_in_view = 0;
   double mean_mm = 0;        // over the frame's points in view; 0 when none
   double position_error_mm = -1;  // camera position error; -1 without GT pose
+  std::size_t mosaic_points_in_view = 0;  // the same for the mosaic's points (every 16th)
+  double mosaic_mean_mm = 0;
 };
 
 // Distance of each point to the nearest point of a dense reference surface (e.g. the mosaic's
@@ -71,11 +73,15 @@ class NRSLAM_EXPORT SlamEvaluator {
   // Over all frames added: template-point error statistics (tracked frames only: lost frames are
   // counted in `lost_frames`, not in the error) and ATE.
   SlamErrorStats PointErrors() const;
+  // The same error for the mosaic's points (every 16th point, registered in the frame that created
+  // it through its projection there): the fused template of pipeline step 7.
+  SlamErrorStats MosaicPointErrors() const;
   std::optional<double> AteMm() const;  // nullopt without GT poses
   int frames_with_gt() const;
 
- private:
   struct Impl;
+
+ private:
   explicit SlamEvaluator(std::unique_ptr<Impl> impl);
   std::unique_ptr<Impl> impl_;
 };

@@ -81,7 +81,35 @@ struct SlamEvaluator::Impl {
   int ate_n = 0;
   int frames_gt = 0;
   CanonicalGrid grid;
+  // Mosaic points: every mosaic_stride-th point, registered when created (pixel from its
+  // projection in the frame it was added), with its true material point.
+  std::size_t mosaic_registered_up_to = 0;
+  std::vector<std::int32_t> mosaic_ids;
+  std::vector<Eigen::Vector3d> mosaic_gt;
+  std::vector<float> mosaic_errors_mm;
 };
+
+namespace {
+constexpr std::size_t kMosaicStride = 16;
+// Deformed world positions of some canonical points under the slam's current field.
+Expected<std::vector<Eigen::Vector3f>> Deform(const StereoSlam& slam, const std::vector<Eigen::Vector3f>& x0,
+                                              const std::vector<Eigen::Vector3f>& disp) {
+  std::vector<Eigen::Vector3f> out = x0;
+  if (x0.empty()) return out;
+  auto sk = slam.graph().ComputeSkinning(x0);
+  if (!sk.ok()) return sk.status();
+  auto ids = sk->node_index.ToHost();
+  if (!ids.ok()) return ids.status();
+  auto w = sk->weight.ToHost();
+  if (!w.ok()) return w.status();
+  for (std::size_t p = 0; p < x0.size(); ++p)
+    for (int k = 0; k < sk->k; ++k) {
+      const std::int32_t id = (*ids)[p * sk->k + k];
+      if (id >= 0 && static_cast<std::size_t>(id) < disp.size()) out[p] += (*w)[p * sk->k + k] * disp[id];
+    }
+  return out;
+}
+}  // namespace
 
 SlamEvaluator::SlamEvaluator(std::unique_ptr<Impl> impl) : impl_(std::move(impl)) {}
 SlamEvaluator::SlamEvaluator(SlamEvaluator&&) noexcept = default;
@@ -95,6 +123,59 @@ Expected<SlamEvaluator> SlamEvaluator::Create(const CameraIntrinsics& camera, co
   im->K = camera;
   im->o = o;
   return SlamEvaluator(std::move(im));
+}
+
+template <typename TruthFn>
+static Status EvaluateMosaicImpl(SlamEvaluator::Impl& im, const StereoSlam& slam, const StereoSlamFrame& r,
+                                 const io::Frame& gt, const SE3& T_cw, const TruthFn& truth_of, SlamFrameError* fe) {
+  const TemplateMap* m = slam.mosaic();
+  if (!m || m->size() == 0) return Status::Ok();
+  auto all = m->canonical_positions().ToHost();
+  if (!all.ok()) return all.status();
+  const int W = im.K.width, H = im.K.height;
+  // Register the points added since the last frame (every kMosaicStride-th index).
+  std::vector<Eigen::Vector3f> fresh;
+  std::vector<std::int32_t> fresh_ids;
+  std::size_t first = (im.mosaic_registered_up_to + kMosaicStride - 1) / kMosaicStride * kMosaicStride;
+  for (std::size_t i = first; i < all->size(); i += kMosaicStride) {
+    fresh.emplace_back((*all)[i].x, (*all)[i].y, (*all)[i].z);
+    fresh_ids.push_back(static_cast<std::int32_t>(i));
+  }
+  im.mosaic_registered_up_to = all->size();
+  auto fresh_w = Deform(slam, fresh, r.node_displacements);
+  if (!fresh_w.ok()) return fresh_w.status();
+  for (std::size_t j = 0; j < fresh.size(); ++j) {
+    const Eigen::Vector3d xc = T_cw * (*fresh_w)[j].cast<double>();
+    if (xc.z() <= 0) continue;
+    const Eigen::Vector2d uv = im.K.Project(xc);
+    const int u = static_cast<int>(std::lround(uv.x())), v = static_cast<int>(std::lround(uv.y()));
+    if (u < 0 || v < 0 || u >= W || v >= H) continue;
+    const cv::Vec3f c = gt.gt_canonical.at<cv::Vec3f>(v, u);
+    if (!ValidCanon(c)) continue;
+    im.mosaic_ids.push_back(fresh_ids[j]);
+    im.mosaic_gt.emplace_back(c[0], c[1], c[2]);
+  }
+  // Errors of the registered points seen in this frame.
+  std::vector<Eigen::Vector3f> x0(im.mosaic_ids.size());
+  for (std::size_t j = 0; j < x0.size(); ++j) {
+    const Float3& p = (*all)[im.mosaic_ids[j]];
+    x0[j] = Eigen::Vector3f(p.x, p.y, p.z);
+  }
+  auto xw = Deform(slam, x0, r.node_displacements);
+  if (!xw.ok()) return xw.status();
+  double sum = 0;
+  std::size_t n = 0;
+  for (std::size_t j = 0; j < x0.size(); ++j) {
+    Eigen::Vector3d truth;
+    if (!truth_of(im.mosaic_gt[j], &truth)) continue;
+    const double e = (T_cw * (*xw)[j].cast<double>() - truth).norm() * 1e3;
+    im.mosaic_errors_mm.push_back(static_cast<float>(e));
+    sum += e;
+    ++n;
+  }
+  fe->mosaic_points_in_view = n;
+  fe->mosaic_mean_mm = n ? sum / static_cast<double>(n) : 0;
+  return Status::Ok();
 }
 
 Expected<SlamFrameError> SlamEvaluator::AddFrame(const StereoSlam& slam, const StereoSlamFrame& r, const io::Frame& gt) {
@@ -139,47 +220,57 @@ Expected<SlamFrameError> SlamEvaluator::AddFrame(const StereoSlam& slam, const S
   const cv::Mat& C = gt.gt_canonical;
   const cv::Mat& D = gt.gt_depth;
   double sum = 0;
-  for (std::size_t p = 0; p < deformed->size() && p < im.gt_canon.size(); ++p) {
-    const Eigen::Vector3d& c = im.gt_canon[p];
-    if (!c.allFinite()) continue;
+  // The true camera-frame position of material point c in this frame, when the frame's GT sees it.
+  auto truth_of = [&](const Eigen::Vector3d& c, Eigen::Vector3d* truth) {
     double dist = 0;
     const int idx = im.grid.Nearest(C, c, &dist);
-    if (idx < 0 || dist > 2 * im.o.grid_cell) continue;
+    if (idx < 0 || dist > 2 * im.o.grid_cell) return false;
     const int u = idx % W, v = idx / W;
-    if (u < 1 || v < 1 || u >= W - 1 || v >= H - 1) continue;
+    if (u < 1 || v < 1 || u >= W - 1 || v >= H - 1) return false;
     const cv::Vec3f c0 = C.at<cv::Vec3f>(v, u), cxp = C.at<cv::Vec3f>(v, u + 1), cxm = C.at<cv::Vec3f>(v, u - 1),
                     cyp = C.at<cv::Vec3f>(v + 1, u), cym = C.at<cv::Vec3f>(v - 1, u);
-    if (!ValidCanon(cxp) || !ValidCanon(cxm) || !ValidCanon(cyp) || !ValidCanon(cym)) continue;
+    if (!ValidCanon(cxp) || !ValidCanon(cxm) || !ValidCanon(cyp) || !ValidCanon(cym)) return false;
     const float z0 = D.at<float>(v, u), zxp = D.at<float>(v, u + 1), zxm = D.at<float>(v, u - 1),
                 zyp = D.at<float>(v + 1, u), zym = D.at<float>(v - 1, u);
-    if (!(z0 > 0 && zxp > 0 && zxm > 0 && zyp > 0 && zym > 0)) continue;
+    if (!(z0 > 0 && zxp > 0 && zxm > 0 && zyp > 0 && zym > 0)) return false;
     auto V = [](const cv::Vec3f& a) { return Eigen::Vector3d(a[0], a[1], a[2]); };
     Eigen::Matrix<double, 3, 2> J;
     J.col(0) = 0.5 * (V(cxp) - V(cxm));
     J.col(1) = 0.5 * (V(cyp) - V(cym));
     const Eigen::Matrix2d JtJ = J.transpose() * J;
-    if (std::abs(JtJ.determinant()) < 1e-30) continue;
+    if (std::abs(JtJ.determinant()) < 1e-30) return false;
     Eigen::Vector2d delta = JtJ.ldlt().solve(J.transpose() * (c - V(c0)));
     delta = delta.cwiseMax(-1.0).cwiseMin(1.0);
-    if ((V(c0) + J * delta - c).norm() > im.o.match_tolerance) continue;  // not seen (occluded or at an edge)
+    if ((V(c0) + J * delta - c).norm() > im.o.match_tolerance) return false;  // not seen (occluded or at an edge)
     auto P = [&](int uu, int vv, float z) { return im.K.Unproject(uu, vv, z); };
     const Eigen::Vector3d P0 = P(u, v, z0);
     const Eigen::Vector3d Pu = 0.5 * (P(u + 1, v, zxp) - P(u - 1, v, zxm));
     const Eigen::Vector3d Pv = 0.5 * (P(u, v + 1, zyp) - P(u, v - 1, zym));
-    const Eigen::Vector3d truth = P0 + Pu * delta.x() + Pv * delta.y();
+    *truth = P0 + Pu * delta.x() + Pv * delta.y();
+    return true;
+  };
+  for (std::size_t p = 0; p < deformed->size() && p < im.gt_canon.size(); ++p) {
+    const Eigen::Vector3d& c = im.gt_canon[p];
+    if (!c.allFinite()) continue;
+    Eigen::Vector3d truth;
+    if (!truth_of(c, &truth)) continue;
     const Eigen::Vector3d est = T_cw * (*deformed)[p].cast<double>();
     const double e = (est - truth).norm() * 1e3;
     im.errors_mm.push_back(static_cast<float>(e));
     sum += e;
     ++fe.points_in_view;
   }
+  NRSLAM_RETURN_IF_ERROR(EvaluateMosaicImpl(im, slam, r, gt, T_cw, truth_of, &fe));
   if (fe.points_in_view) fe.mean_mm = sum / static_cast<double>(fe.points_in_view);
   return fe;
 }
 
-SlamErrorStats SlamEvaluator::PointErrors() const {
+static SlamErrorStats Stats(std::vector<float> e);
+SlamErrorStats SlamEvaluator::PointErrors() const { return Stats(impl_->errors_mm); }
+SlamErrorStats SlamEvaluator::MosaicPointErrors() const { return Stats(impl_->mosaic_errors_mm); }
+
+static SlamErrorStats Stats(std::vector<float> e) {
   SlamErrorStats s;
-  std::vector<float> e = impl_->errors_mm;
   s.samples = e.size();
   if (e.empty()) return s;
   double sum = 0;
