@@ -268,6 +268,10 @@ TEST_CASE("StereoSlam on stereo depth: full tracking error small on a short brea
   CHECK(e.mean_mm < 1.5);
   REQUIRE(ev.AteMm().has_value());
   CHECK(*ev.AteMm() < 1.5);
+  // The mosaic's points (depth fused over frames) are evaluated too, and are not worse.
+  const auto me = ev.MosaicPointErrors();
+  CHECK(me.samples > 1000);
+  CHECK(me.mean_mm < e.mean_mm * 1.1);
 }
 
 TEST_CASE("PointToSurfaceError measures known offsets and rejects bad input", "[slam]") {
