@@ -264,7 +264,7 @@ TEST_CASE("mosaic: deformation through a graph keeps canonical positions on the 
   CHECK(co.frac_off > 0.2);  // ignoring the deformation leaves points off the surface
   CHECK(pw.size() < po.size());  // and makes layers: more points for the same area
   // Render of the deformed template from the last camera matches the GT depth.
-  disp_check : {
+  {
     std::vector<Eigen::Vector3f> d(graph->num_nodes());
     for (int i = 0; i < graph->num_nodes(); ++i) {
       const Eigen::Vector3d x = graph->nodes()[i].cast<double>();

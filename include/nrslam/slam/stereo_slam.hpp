@@ -31,6 +31,7 @@
 #include <cstdint>
 #include <memory>
 #include <opencv2/core.hpp>
+#include <span>
 #include <string>
 #include <string_view>
 #include <vector>
@@ -249,6 +250,9 @@ class NRSLAM_EXPORT StereoSlam {
   const std::vector<Eigen::Vector3f>& template_points() const;
   // Current (deformed) world positions x_0 + sum_i w_i d_i of all template points.
   Expected<std::vector<Eigen::Vector3f>> DeformedTemplatePoints() const;
+  // The same for any canonical points (world frame, metres), e.g. the mosaic's; empty before
+  // initialised(). Errors: non-finite points (index named).
+  Expected<std::vector<Eigen::Vector3f>> DeformPoints(std::span<const Eigen::Vector3f> canonical) const;
   // The mosaic, nullptr when mosaic_enabled is false or before the first tracked frame.
   const TemplateMap* mosaic() const;
 

@@ -51,10 +51,11 @@ Expected<FeatureMatcher> FeatureMatcher::Create(const FeatureMatcherOptions& opt
 
 namespace {
 
-Status CheckImage(const cv::Mat& im, const char* name) {
-  if (im.empty()) return InvalidArgument(std::string("FeatureMatcher::Match: image ") + name + " is empty");
+Status CheckImage(const cv::Mat& im, const char* name, const char* where = "FeatureMatcher::Match") {
+  const std::string what = std::string(where) + ": image" + (*name ? std::string(" ") + name : std::string());
+  if (im.empty()) return InvalidArgument(what + " is empty");
   if (im.depth() != CV_8U || (im.channels() != 1 && im.channels() != 3))
-    return InvalidArgument(std::string("FeatureMatcher::Match: image ") + name +
+    return InvalidArgument(what +
                            " must be 8-bit gray or BGR, got type " + std::to_string(im.type()));
   return Status::Ok();
 }
@@ -96,7 +97,7 @@ void DetectImpl(const FeatureMatcherOptions& o, const cv::Mat& gray, std::vector
 }  // namespace
 
 Expected<FeatureSet> FeatureMatcher::Detect(const cv::Mat& image) const {
-  NRSLAM_RETURN_IF_ERROR(CheckImage(image, "A"));
+  NRSLAM_RETURN_IF_ERROR(CheckImage(image, "", "FeatureMatcher::Detect"));
   cv::Mat g;
   if (image.channels() == 3) cv::cvtColor(image, g, cv::COLOR_BGR2GRAY); else g = image;
   FeatureSet fs;

@@ -22,40 +22,40 @@ std::int64_t Key(int x, int y, int z) {
   return ((x + kOff) << 42) | ((y + kOff) << 21) | (z + kOff);
 }
 
-// GT canonical positions of a frame's pixels, hashed by cell.
-struct CanonicalGrid {
+// Points hashed by cell (sorted keys); nearest-point queries search the 27 cells around a query,
+// so they are exact within one cell size. Used for the GT pixel lookup and the surface distances.
+struct CellGrid {
   double cell = 5e-4;
   std::vector<std::pair<std::int64_t, std::int32_t>> entries;
-  void Build(const cv::Mat& canon, double c) {
+  Eigen::Vector3i CellOf(const Eigen::Vector3d& p) const {
+    return {static_cast<int>(std::floor(p.x() / cell)), static_cast<int>(std::floor(p.y() / cell)),
+            static_cast<int>(std::floor(p.z() / cell))};
+  }
+  // pos(i) for i in [0, n) where use(i).
+  template <typename Pos, typename Use>
+  void Build(std::size_t n, double c, const Pos& pos, const Use& use) {
     cell = c;
     entries.clear();
-    for (int v = 0; v < canon.rows; ++v) {
-      const cv::Vec3f* row = canon.ptr<cv::Vec3f>(v);
-      for (int u = 0; u < canon.cols; ++u) {
-        const cv::Vec3f& p = row[u];
-        if (p[0] == 0 && p[1] == 0 && p[2] == 0) continue;
-        if (!std::isfinite(p[0]) || !std::isfinite(p[1]) || !std::isfinite(p[2])) continue;
-        entries.push_back({Key(static_cast<int>(std::floor(p[0] / cell)), static_cast<int>(std::floor(p[1] / cell)),
-                               static_cast<int>(std::floor(p[2] / cell))),
-                           v * canon.cols + u});
-      }
+    for (std::size_t i = 0; i < n; ++i) {
+      if (!use(i)) continue;
+      const Eigen::Vector3i k = CellOf(pos(i));
+      entries.push_back({Key(k.x(), k.y(), k.z()), static_cast<std::int32_t>(i)});
     }
     std::sort(entries.begin(), entries.end());
   }
-  // Nearest pixel (index) to c, or -1.
-  int Nearest(const cv::Mat& canon, const Eigen::Vector3d& c, double* dist) const {
-    const int ix = static_cast<int>(std::floor(c.x() / cell)), iy = static_cast<int>(std::floor(c.y() / cell)),
-              iz = static_cast<int>(std::floor(c.z() / cell));
+  // Index of the nearest point to q, or -1; *dist its distance (inf when none).
+  template <typename Pos>
+  int Nearest(const Eigen::Vector3d& q, const Pos& pos, double* dist) const {
+    const Eigen::Vector3i c = CellOf(q);
     int best = -1;
     double bd = std::numeric_limits<double>::infinity();
     for (int dz = -1; dz <= 1; ++dz)
       for (int dy = -1; dy <= 1; ++dy)
         for (int dx = -1; dx <= 1; ++dx) {
-          const std::int64_t k = Key(ix + dx, iy + dy, iz + dz);
+          const std::int64_t k = Key(c.x() + dx, c.y() + dy, c.z() + dz);
           auto it = std::lower_bound(entries.begin(), entries.end(), std::pair<std::int64_t, std::int32_t>{k, -1});
           for (; it != entries.end() && it->first == k; ++it) {
-            const cv::Vec3f& p = canon.at<cv::Vec3f>(it->second / canon.cols, it->second % canon.cols);
-            const double d = (Eigen::Vector3d(p[0], p[1], p[2]) - c).squaredNorm();
+            const double d = (pos(static_cast<std::size_t>(it->second)) - q).squaredNorm();
             if (d < bd) {
               bd = d;
               best = it->second;
@@ -67,7 +67,18 @@ struct CanonicalGrid {
   }
 };
 
-bool ValidCanon(const cv::Vec3f& p) { return !(p[0] == 0 && p[1] == 0 && p[2] == 0) && std::isfinite(p[0]); }
+bool ValidCanon(const cv::Vec3f& p) {
+  return !(p[0] == 0 && p[1] == 0 && p[2] == 0) && std::isfinite(p[0]) && std::isfinite(p[1]) && std::isfinite(p[2]);
+}
+
+// The GT canonical position of pixel i (row-major) of a CV_32FC3 map.
+struct CanonPixel {
+  const cv::Mat* m;
+  Eigen::Vector3d operator()(std::size_t i) const {
+    const cv::Vec3f& p = m->at<cv::Vec3f>(static_cast<int>(i) / m->cols, static_cast<int>(i) % m->cols);
+    return {p[0], p[1], p[2]};
+  }
+};
 
 }  // namespace
 
@@ -80,7 +91,7 @@ struct SlamEvaluator::Impl {
   double ate_sum2 = 0;
   int ate_n = 0;
   int frames_gt = 0;
-  CanonicalGrid grid;
+  CellGrid grid;
   // Mosaic points: every mosaic_stride-th point, registered when created (pixel from its
   // projection in the frame it was added), with its true material point.
   std::size_t mosaic_registered_up_to = 0;
@@ -91,24 +102,6 @@ struct SlamEvaluator::Impl {
 
 namespace {
 constexpr std::size_t kMosaicStride = 16;
-// Deformed world positions of some canonical points under the slam's current field.
-Expected<std::vector<Eigen::Vector3f>> Deform(const StereoSlam& slam, const std::vector<Eigen::Vector3f>& x0,
-                                              const std::vector<Eigen::Vector3f>& disp) {
-  std::vector<Eigen::Vector3f> out = x0;
-  if (x0.empty()) return out;
-  auto sk = slam.graph().ComputeSkinning(x0);
-  if (!sk.ok()) return sk.status();
-  auto ids = sk->node_index.ToHost();
-  if (!ids.ok()) return ids.status();
-  auto w = sk->weight.ToHost();
-  if (!w.ok()) return w.status();
-  for (std::size_t p = 0; p < x0.size(); ++p)
-    for (int k = 0; k < sk->k; ++k) {
-      const std::int32_t id = (*ids)[p * sk->k + k];
-      if (id >= 0 && static_cast<std::size_t>(id) < disp.size()) out[p] += (*w)[p * sk->k + k] * disp[id];
-    }
-  return out;
-}
 }  // namespace
 
 SlamEvaluator::SlamEvaluator(std::unique_ptr<Impl> impl) : impl_(std::move(impl)) {}
@@ -142,7 +135,7 @@ static Status EvaluateMosaicImpl(SlamEvaluator::Impl& im, const StereoSlam& slam
     fresh_ids.push_back(static_cast<std::int32_t>(i));
   }
   im.mosaic_registered_up_to = all->size();
-  auto fresh_w = Deform(slam, fresh, r.node_displacements);
+  auto fresh_w = slam.DeformPoints(fresh);
   if (!fresh_w.ok()) return fresh_w.status();
   for (std::size_t j = 0; j < fresh.size(); ++j) {
     const Eigen::Vector3d xc = T_cw * (*fresh_w)[j].cast<double>();
@@ -161,7 +154,7 @@ static Status EvaluateMosaicImpl(SlamEvaluator::Impl& im, const StereoSlam& slam
     const Float3& p = (*all)[im.mosaic_ids[j]];
     x0[j] = Eigen::Vector3f(p.x, p.y, p.z);
   }
-  auto xw = Deform(slam, x0, r.node_displacements);
+  auto xw = slam.DeformPoints(x0);
   if (!xw.ok()) return xw.status();
   double sum = 0;
   std::size_t n = 0;
@@ -215,7 +208,10 @@ Expected<SlamFrameError> SlamEvaluator::AddFrame(const StereoSlam& slam, const S
   if (!have_canon) return fe;
   auto deformed = slam.DeformedTemplatePoints();
   if (!deformed.ok()) return deformed.status();
-  im.grid.Build(gt.gt_canonical, im.o.grid_cell);
+  const CanonPixel canon_px{&gt.gt_canonical};
+  im.grid.Build(static_cast<std::size_t>(W) * H, im.o.grid_cell, canon_px, [&](std::size_t i) {
+    return ValidCanon(gt.gt_canonical.at<cv::Vec3f>(static_cast<int>(i) / W, static_cast<int>(i) % W));
+  });
   const SE3 T_cw = r.T_world_camera.inverse();
   const cv::Mat& C = gt.gt_canonical;
   const cv::Mat& D = gt.gt_depth;
@@ -223,7 +219,7 @@ Expected<SlamFrameError> SlamEvaluator::AddFrame(const StereoSlam& slam, const S
   // The true camera-frame position of material point c in this frame, when the frame's GT sees it.
   auto truth_of = [&](const Eigen::Vector3d& c, Eigen::Vector3d* truth) {
     double dist = 0;
-    const int idx = im.grid.Nearest(C, c, &dist);
+    const int idx = im.grid.Nearest(c, canon_px, &dist);
     if (idx < 0 || dist > 2 * im.o.grid_cell) return false;
     const int u = idx % W, v = idx / W;
     if (u < 1 || v < 1 || u >= W - 1 || v >= H - 1) return false;
@@ -297,33 +293,16 @@ Expected<SurfaceErrorStats> PointToSurfaceError(const std::vector<Eigen::Vector3
     return InvalidArgument("PointToSurfaceError: max_distance must be > 0");
   for (std::size_t i = 0; i < surface.size(); ++i)
     if (!surface[i].allFinite()) return InvalidArgument("PointToSurfaceError: surface point " + std::to_string(i) + " is not finite");
-  const double cell = max_distance;
-  auto cell_of = [&](const Eigen::Vector3f& p) {
-    return Eigen::Vector3i(static_cast<int>(std::floor(p.x() / cell)), static_cast<int>(std::floor(p.y() / cell)),
-                           static_cast<int>(std::floor(p.z() / cell)));
-  };
-  std::vector<std::pair<std::int64_t, std::int32_t>> entries(surface.size());
-  for (std::size_t i = 0; i < surface.size(); ++i) {
-    const Eigen::Vector3i c = cell_of(surface[i]);
-    entries[i] = {Key(c.x(), c.y(), c.z()), static_cast<std::int32_t>(i)};
-  }
-  std::sort(entries.begin(), entries.end());
+  auto surf = [&](std::size_t i) { return Eigen::Vector3d(surface[i].cast<double>()); };
+  CellGrid grid;
+  grid.Build(surface.size(), max_distance, surf, [](std::size_t) { return true; });
   SurfaceErrorStats st;
   std::vector<double> d;
   d.reserve(points.size());
   for (std::size_t q = 0; q < points.size(); ++q) {
     if (!points[q].allFinite()) return InvalidArgument("PointToSurfaceError: point " + std::to_string(q) + " is not finite");
-    const Eigen::Vector3i c = cell_of(points[q]);
-    double best = std::numeric_limits<double>::infinity();
-    for (int dz = -1; dz <= 1; ++dz)
-      for (int dy = -1; dy <= 1; ++dy)
-        for (int dx = -1; dx <= 1; ++dx) {
-          const std::int64_t k = Key(c.x() + dx, c.y() + dy, c.z() + dz);
-          auto it = std::lower_bound(entries.begin(), entries.end(), std::pair<std::int64_t, std::int32_t>{k, -1});
-          for (; it != entries.end() && it->first == k; ++it)
-            best = std::min(best, static_cast<double>((surface[it->second] - points[q]).squaredNorm()));
-        }
-    best = std::sqrt(best);
+    double best = 0;
+    grid.Nearest(points[q].cast<double>(), surf, &best);
     if (best > max_distance) {
       ++st.beyond;
       continue;

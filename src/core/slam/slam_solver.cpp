@@ -9,7 +9,6 @@ Expected<SlamSolver> SlamSolver::Create(const Context& ctx, const SlamSolverOpti
   return SlamSolver(ctx, o);
 }
 
-bool SlamSolver::runs_on_device() const { return o_.solver == RefineSolver::kGaussNewtonPcg && ctx_.is_cuda(); }
 
 Expected<SlamSolveSummary> SlamSolver::Solve(const RefineProblem& p, RefineState* state) const {
   if (o_.solver == RefineSolver::kGaussNewtonPcg) {

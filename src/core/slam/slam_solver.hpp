@@ -32,7 +32,6 @@ class SlamSolver {
   // kUnavailable when the solver is not built into this library.
   static Expected<SlamSolver> Create(const Context& ctx, const SlamSolverOptions& o);
   Expected<SlamSolveSummary> Solve(const RefineProblem& p, RefineState* state) const;
-  bool runs_on_device() const;
   const SlamSolverOptions& options() const { return o_; }
 
  private:

@@ -4,8 +4,6 @@
 #include <algorithm>
 #include <chrono>
 #include <cmath>
-#include <cstdio>
-#include <cstdlib>
 #include <opencv2/imgproc.hpp>
 #include <optional>
 
@@ -214,10 +212,10 @@ struct StereoSlam::Impl {
   std::vector<Eigen::Vector3f> tmpl;   // template canonical positions
   HostSkinning tmpl_skin;
   Pose pose;                           // last good pose
-  BackendKind im_refine_backend = BackendKind::kCpu;  // where the last refinement ran
+  BackendKind refine_backend = BackendKind::kCpu;  // where the last refinement ran
 
   // Reference frame: the last frame that was tracked.
-  cv::Mat ref_grey, ref_depth;
+  cv::Mat ref_depth;
   FeatureSet ref_features;
   Pose ref_pose;
   std::vector<Float3> ref_disp;
@@ -508,7 +506,7 @@ struct StereoSlam::Impl {
         if (!degraded_why.empty()) degraded_why += "; ";
         degraded_why += "refinement rejected";
       }
-      out.timings.push_back({"refine", MsSince(t0), im_refine_backend});
+      out.timings.push_back({"refine", MsSince(t0), refine_backend});
       if (!opt.emdq_tracking && !out.refine.accepted)
         return lost("refinement diverged and no EMDQ tracking to fall back on");
     }
@@ -519,7 +517,6 @@ struct StereoSlam::Impl {
     NRSLAM_RETURN_IF_ERROR(UploadDisplacements());
     ref_pose = pose;
     ref_disp = disp;
-    ref_grey = grey;
     ref_depth = depth;
     ref_features = std::move(cur_features).value();
     t0 = Clock::now();
@@ -586,7 +583,7 @@ struct StereoSlam::Impl {
     auto sum = solver.Solve(p, &s);
     if (!sum.ok()) return sum.status();
     rs->solver = sum->solver;
-    im_refine_backend = sum->backend;
+    refine_backend = sum->backend;
     rs->initial_cost = sum->initial_cost;
     rs->final_cost = sum->final_cost;
     rs->iterations = sum->iterations;
@@ -700,7 +697,7 @@ Expected<StereoSlamFrame> StereoSlam::ProcessDepth(const cv::Mat& left, const cv
   if (left.type() == CV_8UC3)
     cv::cvtColor(left, grey, cv::COLOR_BGR2GRAY);
   else
-    grey = left.clone();
+    grey = left;  // only read (feature detection)
 
   Expected<StereoSlamFrame> result = Status::Ok();
   if (!im.initialised) {
@@ -720,7 +717,6 @@ Expected<StereoSlamFrame> StereoSlam::ProcessDepth(const cv::Mat& left, const cv
         auto fs = im.features.Detect(grey);
         if (!fs.ok()) return fs.status();
         im.ref_features = std::move(fs).value();
-        im.ref_grey = grey;
         im.ref_depth = depth;
         im.ref_pose = im.pose;
         im.ref_disp = im.disp;
@@ -758,6 +754,16 @@ const DeformationGraph& StereoSlam::graph() const {
 }
 const Buffer<Float3>& StereoSlam::node_displacements() const { return impl_->disp_dev; }
 const std::vector<Eigen::Vector3f>& StereoSlam::template_points() const { return impl_->tmpl; }
+Expected<std::vector<Eigen::Vector3f>> StereoSlam::DeformPoints(std::span<const Eigen::Vector3f> canonical) const {
+  const Impl& im = *impl_;
+  std::vector<Eigen::Vector3f> out(canonical.begin(), canonical.end());
+  if (!im.graph || canonical.empty()) return out;
+  auto skin = SkinHost(*im.graph, canonical);
+  if (!skin.ok()) return skin.status();
+  for (std::size_t p = 0; p < out.size(); ++p) out[p] += Displacement(*skin, p, im.disp).cast<float>();
+  return out;
+}
+
 const TemplateMap* StereoSlam::mosaic() const { return impl_->mosaic ? &*impl_->mosaic : nullptr; }
 
 Expected<std::vector<Eigen::Vector3f>> StereoSlam::DeformedTemplatePoints() const {
