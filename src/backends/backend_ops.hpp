@@ -25,9 +25,14 @@ struct SkinningArgs {
   bool continuous = true;
   std::int32_t* out_ids = nullptr;
   float* out_w = nullptr;
+  // When filter.marked is set, only points in marked cells are recomputed (in place; the others keep
+  // their rows), and the counters below refer to the recomputed points.
+  kernels::CellFilterView filter;
 };
 struct SkinningResult {
   std::size_t num_unbound = 0;
+  std::size_t num_recomputed = 0;
+  std::size_t num_unbound_before = 0;  // recomputed points that were unbound before (filtered mode)
   std::int64_t first_nonfinite = -1;  // index of the first non-finite point, -1 if none
 };
 

@@ -4,6 +4,7 @@
 #include <tbb/parallel_sort.h>
 
 #include <algorithm>
+#include <atomic>
 #include <cmath>
 #include <numeric>
 #include <random>
@@ -54,6 +55,7 @@ class DeformationGraph::Impl {
  public:
   Context ctx;
   DeformationGraphOptions options;
+  std::uint64_t id = 0;  // see DeformationGraph::id()
   std::vector<Eigen::Vector3f> nodes;
   std::vector<GraphEdge> edges;
   // Host spatial hash over the nodes (always kept, for host-side queries).
@@ -83,6 +85,9 @@ class DeformationGraph::Impl {
   }
 
   Status Rebuild();  // grid + edges + backend copies after the node set changed
+  // Runs the skinning kernel of the backend into s (k, buffers set), optionally filtered.
+  Status RunSkinning(const Buffer<Float3>& points, Skinning& s, const kernels::CellFilterView& filter,
+                     backends::SkinningResult* r) const;
 };
 
 static_assert(sizeof(Eigen::Vector3f) == sizeof(Float3), "Eigen::Vector3f must be 3 packed floats");
@@ -284,6 +289,8 @@ Expected<DeformationGraph> DeformationGraph::Build(const Context& ctx, std::span
   Impl& im = *g.impl_;
   im.ctx = ctx;
   im.options = options;
+  static std::atomic<std::uint64_t> next_id{1};
+  im.id = next_id.fetch_add(1);
   auto b1 = Buffer<Float3>::Create(ctx, 0);
   auto b2 = Buffer<std::int32_t>::Create(ctx, 0);
   auto b3 = Buffer<std::int32_t>::Create(ctx, 0);
@@ -354,6 +361,7 @@ Expected<Skinning> DeformationGraph::ComputeSkinning(const Buffer<Float3>& point
   s.k = k;
   s.num_points = points.size();
   s.num_nodes = im.nodes.size();
+  s.graph_id = im.id;
   auto ids = Buffer<std::int32_t>::Create(im.ctx, points.size() * k);
   if (!ids.ok()) return ids.status();
   auto w = Buffer<float>::Create(im.ctx, points.size() * k);
@@ -362,33 +370,96 @@ Expected<Skinning> DeformationGraph::ComputeSkinning(const Buffer<Float3>& point
   s.weight = std::move(w).value();
   if (points.empty()) return s;
 
-  backends::SkinningArgs a;
-  a.grid = im.BackendView();
-  a.points = points.data();
-  a.num_points = points.size();
-  a.k = k;
-  const double sup = im.options.support();
-  a.max_d2 = static_cast<float>(sup * sup);
-  a.inv_two_sigma2 = static_cast<float>(1.0 / (2.0 * im.options.sigma() * im.options.sigma()));
-  a.min_weight = static_cast<float>(im.options.min_weight);
-  a.continuous = im.options.continuous_weights;
-  a.out_ids = s.node_index.data();
-  a.out_w = s.weight.data();
   backends::SkinningResult r;
-#if NRSLAM_WITH_CUDA
-  if (im.ctx.is_cuda()) {
-    NRSLAM_RETURN_IF_ERROR(backends::cuda::ComputeSkinning(im.ctx, a, &r));
-  } else
-#endif
-  {
-    NRSLAM_RETURN_IF_ERROR(backends::cpu::ComputeSkinning(im.ctx, a, &r));
-  }
+  NRSLAM_RETURN_IF_ERROR(im.RunSkinning(points, s, kernels::CellFilterView{}, &r));
   if (r.first_nonfinite >= 0)
     return InvalidArgument("ComputeSkinning: point " + std::to_string(r.first_nonfinite) +
                            " has non-finite coordinates");
   s.num_unbound = r.num_unbound;
   return s;
 }
+
+Status DeformationGraph::Impl::RunSkinning(const Buffer<Float3>& points, Skinning& s,
+                                           const kernels::CellFilterView& filter,
+                                           backends::SkinningResult* r) const {
+  backends::SkinningArgs a;
+  a.grid = BackendView();
+  a.points = points.data();
+  a.num_points = points.size();
+  a.k = s.k;
+  const double sup = options.support();
+  a.max_d2 = static_cast<float>(sup * sup);
+  a.inv_two_sigma2 = static_cast<float>(1.0 / (2.0 * options.sigma() * options.sigma()));
+  a.min_weight = static_cast<float>(options.min_weight);
+  a.continuous = options.continuous_weights;
+  a.out_ids = s.node_index.data();
+  a.out_w = s.weight.data();
+  a.filter = filter;
+#if NRSLAM_WITH_CUDA
+  if (ctx.is_cuda()) return backends::cuda::ComputeSkinning(ctx, a, r);
+#endif
+  return backends::cpu::ComputeSkinning(ctx, a, r);
+}
+
+Expected<std::size_t> DeformationGraph::UpdateSkinning(const Buffer<Float3>& points, Skinning& s) const {
+  const Impl& im = *impl_;
+  constexpr const char* kFn = "DeformationGraph::UpdateSkinning";
+  if (!im.ctx.valid()) return FailedPrecondition(std::string(kFn) + " on a graph that was not built");
+  const bool same_graph = s.graph_id == im.id && s.k == im.options.nodes_per_point &&
+                          s.num_nodes <= im.nodes.size() && s.node_index.size() == s.num_points * s.k &&
+                          s.weight.size() == s.num_points * s.k;
+  if (!same_graph || s.num_points != points.size()) {
+    if (same_graph)
+      return InvalidArgument(std::string(kFn) + ": the skinning covers " + std::to_string(s.num_points) +
+                             " points but " + std::to_string(points.size()) + " were given");
+    auto full = ComputeSkinning(points);
+    if (!full.ok()) return full.status();
+    s = std::move(full).value();
+    return points.size();
+  }
+  if (points.has_context() && points.memory() != im.dev_nodes.memory())
+    return InvalidArgument(std::string(kFn) + ": the points are not in the memory of the graph's backend");
+  if (s.num_nodes == im.nodes.size() || points.empty()) {
+    s.num_nodes = im.nodes.size();
+    return std::size_t{0};
+  }
+  // Mark every cell (the grid's cells, hashed into a table) within the support radius of a new
+  // node: a point elsewhere cannot have a new node among its neighbours.
+  const float cell = im.cell;
+  const double sup = im.options.support();
+  const int rings = static_cast<int>(std::ceil(sup / cell));
+  const std::size_t added = im.nodes.size() - s.num_nodes;
+  std::uint32_t table = 1024;
+  const std::size_t cells = added * static_cast<std::size_t>((2 * rings + 1) * (2 * rings + 1) * (2 * rings + 1));
+  while (table < 4 * cells && table < (1u << 24)) table <<= 1;
+  std::vector<std::uint8_t> marked(table, 0);
+  const float inv = 1.f / cell;
+  for (std::size_t i = s.num_nodes; i < im.nodes.size(); ++i) {
+    const auto& q = im.nodes[i];
+    const int cx = kernels::CellCoord(q.x(), inv), cy = kernels::CellCoord(q.y(), inv),
+              cz = kernels::CellCoord(q.z(), inv);
+    for (int dz = -rings; dz <= rings; ++dz)
+      for (int dy = -rings; dy <= rings; ++dy)
+        for (int dx = -rings; dx <= rings; ++dx) marked[kernels::HashCell(cx + dx, cy + dy, cz + dz, table - 1)] = 1;
+  }
+  auto dev = Buffer<std::uint8_t>::Create(im.ctx, table);
+  if (!dev.ok()) return dev.status();
+  NRSLAM_RETURN_IF_ERROR(dev->Upload(std::span<const std::uint8_t>(marked)));
+  kernels::CellFilterView f;
+  f.marked = dev->data();
+  f.mask = table - 1;
+  f.inv_cell = inv;
+  backends::SkinningResult r;
+  NRSLAM_RETURN_IF_ERROR(im.RunSkinning(points, s, f, &r));
+  if (r.first_nonfinite >= 0)
+    return InvalidArgument(std::string(kFn) + ": point " + std::to_string(r.first_nonfinite) +
+                           " has non-finite coordinates");
+  s.num_unbound = s.num_unbound + r.num_unbound - r.num_unbound_before;
+  s.num_nodes = im.nodes.size();
+  return r.num_recomputed;
+}
+
+std::uint64_t DeformationGraph::id() const { return impl_->id; }
 
 Expected<Skinning> DeformationGraph::ComputeSkinning(std::span<const Eigen::Vector3f> points) const {
   if (!impl_->ctx.valid()) return FailedPrecondition("ComputeSkinning on a graph that was not built");

@@ -121,3 +121,22 @@ TEST_CASE("CUDA skinning reports non-finite points and unbound points like the C
   auto host_pts = UploadPoints(test::CpuContext(), pts).value();
   CHECK(g.ComputeSkinning(host_pts).status().code() == StatusCode::kInvalidArgument);
 }
+
+TEST_CASE("CUDA skinning update after the graph grew equals recomputing it", "[cuda][graph][update]") {
+  const Context gpu = test::CudaContext();
+  const auto a = test::SheetPoints(8000, 0.04f, 0.04f, 6);
+  auto g = DeformationGraph::Build(gpu, a).value();
+  const auto grown = test::SheetPoints(16000, 0.08f, 0.04f, 7);
+  auto pts = UploadPoints(gpu, grown).value();
+  REQUIRE(pts.memory() == MemoryKind::kCuda);
+  auto cached = g.ComputeSkinning(pts).value();
+  REQUIRE(*g.AddNodesForUncoveredPoints(grown) > 0);
+  auto n = g.UpdateSkinning(pts, cached);
+  REQUIRE(n.ok());
+  CHECK(*n > 0);
+  CHECK(*n < grown.size());
+  const auto full = g.ComputeSkinning(pts).value();
+  CHECK(cached.num_unbound == full.num_unbound);
+  CHECK(cached.node_index.ToHost().value() == full.node_index.ToHost().value());
+  CHECK(cached.weight.ToHost().value() == full.weight.ToHost().value());
+}

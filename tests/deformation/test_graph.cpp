@@ -294,6 +294,53 @@ TEST_CASE("adding nodes where the template grows restores coverage", "[graph]") 
   CHECK(*g.AddNodesForUncoveredPoints(a) == 0);
 }
 
+namespace {
+// Skinning rows of a buffer as host vectors (ids, weights).
+std::pair<std::vector<std::int32_t>, std::vector<float>> Rows(const Skinning& s) {
+  return {s.node_index.ToHost().value(), s.weight.ToHost().value()};
+}
+}  // namespace
+
+TEST_CASE("updating a skinning after the graph grew equals recomputing it", "[graph]") {
+  const Context ctx = test::CpuContext();
+  const auto a = test::SheetPoints(8000, 0.04f, 0.04f, 6);
+  auto g = DeformationGraph::Build(ctx, a).value();
+  const auto grown = test::SheetPoints(16000, 0.08f, 0.04f, 7);
+  auto pts = UploadPoints(ctx, grown).value();
+  auto cached = g.ComputeSkinning(pts).value();
+  const std::size_t unbound_before = cached.num_unbound;
+  REQUIRE(unbound_before > 0);
+  const int added = g.AddNodesForUncoveredPoints(grown).value();
+  REQUIRE(added > 0);
+  CHECK(cached.graph_id == g.id());  // growing keeps the node set's identity
+  auto n = g.UpdateSkinning(pts, cached);
+  REQUIRE(n.ok());
+  INFO(*n << " of " << grown.size() << " points recomputed for " << added << " new nodes");
+  CHECK(*n > 0);
+  CHECK(*n < grown.size());  // only the points near the new nodes
+  const auto full = g.ComputeSkinning(pts).value();
+  CHECK(cached.num_nodes == full.num_nodes);
+  CHECK(cached.num_unbound == full.num_unbound);
+  const auto [ids_u, w_u] = Rows(cached);
+  const auto [ids_f, w_f] = Rows(full);
+  CHECK(ids_u == ids_f);
+  CHECK(w_u == w_f);
+  // Up to date already: nothing to do.
+  CHECK(*g.UpdateSkinning(pts, cached) == 0);
+  // A skinning of another graph is recomputed in full; a wrong point count is an error.
+  auto other = DeformationGraph::Build(ctx, grown).value();
+  CHECK(other.id() != g.id());
+  auto r = other.UpdateSkinning(pts, cached);
+  REQUIRE(r.ok());
+  CHECK(*r == grown.size());
+  CHECK(cached.graph_id == other.id());
+  auto fewer = UploadPoints(ctx, std::vector<Eigen::Vector3f>(grown.begin(), grown.begin() + 100)).value();
+  auto bad = other.UpdateSkinning(fewer, cached);
+  REQUIRE_FALSE(bad.ok());
+  CHECK(bad.status().code() == StatusCode::kInvalidArgument);
+  CHECK(bad.status().message().find("16000 points") != std::string::npos);
+}
+
 TEST_CASE("sampling is deterministic for a seed", "[graph]") {
   const Context ctx = test::CpuContext();
   const auto pts = test::SheetPoints(6000, 0.06f, 0.04f, 8);

@@ -87,6 +87,7 @@ struct Skinning {
   Buffer<std::int32_t> node_index; // num_points * k; slot order: nearest node first; -1 = unused
   Buffer<float> weight;            // num_points * k; used slots sum to 1; all 0 for uncovered points
   std::size_t num_unbound = 0;     // points with no node inside the support radius (they do not move)
+  std::uint64_t graph_id = 0;      // DeformationGraph::id() of the graph it was computed for
 };
 
 class NRSLAM_EXPORT DeformationGraph {
@@ -112,6 +113,15 @@ class NRSLAM_EXPORT DeformationGraph {
   Expected<Skinning> ComputeSkinning(const Buffer<Float3>& points) const;
   // Same, for host points (uploaded to the backend first).
   Expected<Skinning> ComputeSkinning(std::span<const Eigen::Vector3f> points) const;
+  // Brings `skinning` of `points` (the same points it was computed for) up to date after nodes
+  // were added: only points within the support radius of a new node are recomputed, in place, so
+  // the result equals ComputeSkinning(points) at a fraction of the cost. A skinning of another graph
+  // (other id()) or another k is recomputed in full. Returns how many points were recomputed.
+  Expected<std::size_t> UpdateSkinning(const Buffer<Float3>& points, Skinning& skinning) const;
+
+  // Identifies this graph's node set: set by Build(), unchanged by AddNodesForUncoveredPoints()
+  // (which only appends nodes), so a skinning stays valid for its first num_nodes nodes.
+  std::uint64_t id() const;
 
   const Context& context() const;
   const DeformationGraphOptions& options() const;

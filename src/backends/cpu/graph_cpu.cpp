@@ -10,17 +10,24 @@
 namespace nrslam::backends::cpu {
 
 Status ComputeSkinning(const Context& ctx, const SkinningArgs& a, SkinningResult* r) {
-  std::atomic<std::size_t> unbound{0};
+  std::atomic<std::size_t> unbound{0}, recomputed{0}, unbound_before{0};
   std::atomic<std::int64_t> first_bad{std::numeric_limits<std::int64_t>::max()};
   ctx.impl().Run([&] {
     tbb::parallel_for(tbb::blocked_range<std::size_t>(0, a.num_points, 2048), [&](const auto& range) {
       std::int32_t ids[kernels::kMaxK + 1];
       float d2[kernels::kMaxK + 1];
-      std::size_t local_unbound = 0;
+      std::size_t local_unbound = 0, local_recomputed = 0, local_before = 0;
       for (std::size_t i = range.begin(); i < range.end(); ++i) {
         const Float3 p = a.points[i];
         std::int32_t* oi = a.out_ids + i * a.k;
         float* ow = a.out_w + i * a.k;
+        if (a.filter.marked != nullptr) {
+          if (kernels::IsFinite(p.x) && kernels::IsFinite(p.y) && kernels::IsFinite(p.z) &&
+              !kernels::CellMarked(a.filter, p))
+            continue;
+          ++local_recomputed;
+          local_before += oi[0] < 0 ? 1 : 0;
+        }
         if (!kernels::IsFinite(p.x) || !kernels::IsFinite(p.y) || !kernels::IsFinite(p.z)) {
           std::int64_t cur = first_bad.load();
           const auto ii = static_cast<std::int64_t>(i);
@@ -34,9 +41,13 @@ Status ComputeSkinning(const Context& ctx, const SkinningArgs& a, SkinningResult
         kernels::SkinningWeights(c, a.k, d2, ids, a.inv_two_sigma2, a.min_weight, a.continuous, a.max_d2, oi, ow);
       }
       unbound += local_unbound;
+      recomputed += local_recomputed;
+      unbound_before += local_before;
     });
   });
   r->num_unbound = unbound.load();
+  r->num_recomputed = a.filter.marked != nullptr ? recomputed.load() : a.num_points;
+  r->num_unbound_before = unbound_before.load();
   const std::int64_t fb = first_bad.load();
   r->first_nonfinite = fb == std::numeric_limits<std::int64_t>::max() ? -1 : fb;
   return Status::Ok();

@@ -16,6 +16,8 @@ unsigned Blocks(std::size_t n) { return static_cast<unsigned>((n + kBlock - 1) /
 struct SkinningCounters {
   unsigned long long unbound;
   unsigned long long first_bad;
+  unsigned long long recomputed;
+  unsigned long long unbound_before;
 };
 
 __global__ void SkinningKernel(SkinningArgs a, SkinningCounters* counters) {
@@ -26,7 +28,13 @@ __global__ void SkinningKernel(SkinningArgs a, SkinningCounters* counters) {
   const Float3 p = a.points[i];
   std::int32_t* oi = a.out_ids + i * a.k;
   float* ow = a.out_w + i * a.k;
-  if (!kernels::IsFinite(p.x) || !kernels::IsFinite(p.y) || !kernels::IsFinite(p.z)) {
+  const bool finite = kernels::IsFinite(p.x) && kernels::IsFinite(p.y) && kernels::IsFinite(p.z);
+  if (a.filter.marked != nullptr) {
+    if (finite && !kernels::CellMarked(a.filter, p)) return;
+    atomicAdd(&counters->recomputed, 1ull);
+    if (oi[0] < 0) atomicAdd(&counters->unbound_before, 1ull);
+  }
+  if (!finite) {
     atomicMin(&counters->first_bad, static_cast<unsigned long long>(i));
     kernels::SkinningWeights(0, a.k, d2, ids, a.inv_two_sigma2, a.min_weight, a.continuous, a.max_d2, oi, ow);
     return;
@@ -87,7 +95,7 @@ Status ComputeSkinning(const Context& ctx, const SkinningArgs& a, SkinningResult
   cudaStream_t s = StreamOf(ctx);
   SkinningCounters* dc = nullptr;
   NRSLAM_CUDA_RETURN_IF_ERROR(cudaMallocAsync(reinterpret_cast<void**>(&dc), sizeof(SkinningCounters), s));
-  const SkinningCounters init{0ull, ~0ull};
+  const SkinningCounters init{0ull, ~0ull, 0ull, 0ull};
   cudaError_t e = cudaMemcpyAsync(dc, &init, sizeof(init), cudaMemcpyHostToDevice, s);
   if (e == cudaSuccess) {
     SkinningKernel<<<Blocks(a.num_points), kBlock, 0, s>>>(a, dc);
@@ -100,6 +108,8 @@ Status ComputeSkinning(const Context& ctx, const SkinningArgs& a, SkinningResult
   NRSLAM_CUDA_RETURN_IF_ERROR(e);
   r->num_unbound = static_cast<std::size_t>(host.unbound);
   r->first_nonfinite = host.first_bad == ~0ull ? -1 : static_cast<std::int64_t>(host.first_bad);
+  r->num_recomputed = a.filter.marked != nullptr ? static_cast<std::size_t>(host.recomputed) : a.num_points;
+  r->num_unbound_before = static_cast<std::size_t>(host.unbound_before);
   return Status::Ok();
 }
 

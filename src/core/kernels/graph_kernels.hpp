@@ -23,6 +23,14 @@ struct NodeGridView {
   float inv_cell = 0;
 };
 
+// A conservative set of grid cells (hashed; a collision only marks more): points whose cell is not
+// marked are skipped by a filtered skinning update.
+struct CellFilterView {
+  const std::uint8_t* marked = nullptr;  // mask + 1 entries; null = no filter
+  std::uint32_t mask = 0;
+  float inv_cell = 0;
+};
+
 NRSLAM_HD std::uint32_t HashCell(int ix, int iy, int iz, std::uint32_t mask) {
   const std::uint32_t h = static_cast<std::uint32_t>(ix) * 73856093u ^
                           static_cast<std::uint32_t>(iy) * 19349663u ^
@@ -31,6 +39,11 @@ NRSLAM_HD std::uint32_t HashCell(int ix, int iy, int iz, std::uint32_t mask) {
 }
 
 NRSLAM_HD int CellCoord(float v, float inv_cell) { return static_cast<int>(floorf(v * inv_cell)); }
+
+NRSLAM_HD bool CellMarked(const CellFilterView& f, const Float3& p) {
+  return f.marked[HashCell(CellCoord(p.x, f.inv_cell), CellCoord(p.y, f.inv_cell), CellCoord(p.z, f.inv_cell),
+                           f.mask)] != 0;
+}
 
 NRSLAM_HD float Dist2(const Float3& a, const Float3& b) {
   const float dx = a.x - b.x, dy = a.y - b.y, dz = a.z - b.z;

@@ -132,7 +132,6 @@ class TemplateMap::Impl {
   Buffer<float> cweight, tweight, radius;
   // Cached skinning of the first skin.num_points points.
   Skinning skin;
-  const DeformationGraph* skin_graph = nullptr;
   bool skin_valid = false;
 
   // Work buffers (mutable: Render reuses them).
@@ -232,19 +231,19 @@ class TemplateMap::Impl {
     return Status::Ok();
   }
 
-  // Makes the skinning cover all n points for `graph`.
+  // Makes the skinning cover all n points for `graph`. When the graph only grew since the cache
+  // was computed, just the points near its new nodes are recomputed (DeformationGraph::UpdateSkinning).
   Status UpdateSkinning(const DeformationGraph& graph) {
-    const bool stale = !skin_valid || skin_graph != &graph ||
-                       skin.num_nodes != static_cast<std::size_t>(graph.num_nodes()) ||
-                       skin.k != graph.options().nodes_per_point || skin.num_points != n;
-    if (stale) {
-      auto s = graph.ComputeSkinning(canon);
-      if (!s.ok()) return s.status().Prepend("TemplateMap: skinning");
-      skin = std::move(s).value();
-      skin_graph = &graph;
-      skin_valid = true;
+    if (skin_valid && skin.graph_id == graph.id() && skin.num_points == n) {
+      if (skin.num_nodes == static_cast<std::size_t>(graph.num_nodes())) return Status::Ok();
+      auto r = graph.UpdateSkinning(canon, skin);
+      if (!r.ok()) return r.status().Prepend("TemplateMap: skinning update");
       return Status::Ok();
     }
+    auto s = graph.ComputeSkinning(canon);
+    if (!s.ok()) return s.status().Prepend("TemplateMap: skinning");
+    skin = std::move(s).value();
+    skin_valid = true;
     return Status::Ok();
   }
 
@@ -436,7 +435,7 @@ Status TemplateMap::Impl::Integrate(const cv::Mat& color, const cv::Mat& depth_i
       auto s = graph->ComputeSkinning(tmp_x0);
       if (!s.ok()) return s.status().Prepend("TemplateMap: skinning of new points");
       // The cache is current for `graph` (Deformed() ran), so the new rows extend it.
-      if (skin_valid && skin_graph == graph && skin.num_points == first) {
+      if (skin_valid && skin.graph_id == graph->id() && skin.num_points == first) {
         NRSLAM_RETURN_IF_ERROR(AppendSkinning(*s));
       } else {
         skin_valid = false;
