@@ -76,7 +76,10 @@ struct NRSLAM_EXPORT TemplateMapOptions {
   std::size_t initial_capacity = std::size_t{1} << 18;
   std::size_t max_points = std::size_t{40} << 20;
   // Fixed-point iterations of the canonical position of a new point under deformation. In [0, 10].
-  int canonical_iterations = 3;
+  // Each costs a skinning of the new points; on the 60-frame renderer sequence of nrslam_stereo_slam
+  // 1 and 3 iterations give the same mosaic tracking error (0.366 vs 0.369 mm mean), 0 is worse
+  // (0.313 vs 0.301 mm surface error), so 1 is the default.
+  int canonical_iterations = 1;
   // Depths outside [min_depth_m, max_depth_m] are treated as missing. 0 < min < max.
   double min_depth_m = 0.005;
   double max_depth_m = 2.0;
