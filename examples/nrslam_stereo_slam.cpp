@@ -26,6 +26,7 @@
 //                   frame_NNNNNN.png every K-th frame (left image | mosaic rendered from that camera).
 #include <algorithm>
 #include <chrono>
+#include <cstdlib>
 #include <cstdio>
 #include <filesystem>
 #include <fstream>
@@ -53,6 +54,7 @@ void Usage() {
                "                          [--backend auto|cpu|cuda] [--max-frames N]\n"
                "                          [--variant full|emdq-only|refine-only] [--preset default|paper]\n"
                "                          [--solver ceres-cgnr|ceres-eigen-sparse|ceres-suitesparse|gn-pcg]\n"
+               "                          [--refine-prior W]   weight of the displacement prior (default 1e-3)\n"
                "                          [--threads N] [--quiet] [--render-every K]\n"
                "                          [--sim-frames N] [--sim-deformation breathing,heartbeat,tool|none]\n"
                "                          [--sim-trajectory scan|hover|orbit] [--sim-seed S]\n"
@@ -175,7 +177,7 @@ std::string OptionsJson(const StereoSlamOptions& o, const std::string& preset) {
 
 int main(int argc, char** argv) {
   std::string input, format_s = "auto", calibration, out = "out/stereo_slam", backend_s = "auto", variant_s = "full",
-              preset = "default", solver_s, sim_def = "breathing", sim_traj = "scan";
+              preset = "default", solver_s, prior_s, sim_def = "breathing", sim_traj = "scan";
   long long max_frames = -1, threads = 0, sim_frames = 60, sim_seed = 1, render_every = 0;
   bool quiet = false;
   for (int i = 1; i < argc; ++i) {
@@ -203,6 +205,7 @@ int main(int argc, char** argv) {
     else if (a == "--variant") variant_s = v;
     else if (a == "--preset") preset = v;
     else if (a == "--solver") solver_s = v;
+    else if (a == "--refine-prior") prior_s = v;
     else if (a == "--sim-deformation") sim_def = v;
     else if (a == "--sim-trajectory") sim_traj = v;
     else if (a == "--max-frames") num = &max_frames;
@@ -236,6 +239,12 @@ int main(int argc, char** argv) {
     auto s = ParseRefineSolver(solver_s);
     if (!s.ok()) return Fail("--solver: " + s.status().message());
     base.refine.solver = *s;
+  }
+  if (!prior_s.empty()) {
+    char* end = nullptr;
+    const double w = std::strtod(prior_s.c_str(), &end);
+    if (end == prior_s.c_str() || *end != '\0') return Fail("--refine-prior: expects a number, got '" + prior_s + "'");
+    base.refine.prior_weight = w;  // range checked by StereoSlamOptions::Validate
   }
   StereoSlamOptions opt = StereoSlamOptions::ForVariant(*variant, base);
 
