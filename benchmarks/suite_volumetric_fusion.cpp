@@ -1,0 +1,87 @@
+// Suite "volumetric" (second file, same suite name: `--suite volumetric` runs both): one full
+// VolumetricFusion::Process per repetition on the 640 x 480 casting scene (depth + colour +
+// thermal), on every requested backend. The volume is created from the first frame (auto bounds,
+// 1.5 mm voxels); two frames are processed before timing (the first has no solve). Presets:
+// "default" (kAuto: Ceres on the CPU, GN/PCG on CUDA) and "fast" (GN/PCG everywhere, 30k samples,
+// K = 3 keyframes). Per-stage medians are metrics, with the backend each stage ran on.
+#include <algorithm>
+#include <map>
+
+#include "bench.hpp"
+
+namespace nrslam::bench {
+namespace {
+
+double MedianOf(std::vector<double> v) {
+  if (v.empty()) return 0;
+  std::sort(v.begin(), v.end());
+  return v[v.size() / 2];
+}
+
+void RunFusion(const SuiteEnv& env, Reporter& rep) {
+  const Context host = Context::Cpu();
+  sim::CastingSceneOptions so;  // 640 x 480
+  const int last = 150;
+  const int repeats = env.quick ? 2 : 5;
+  const int warm = 2;
+  const int nframes = warm + repeats + 1;
+  auto scene = Check(sim::CastingScene::Create(host, so, last), "casting scene");
+  std::vector<FusionFrame> frames;
+  SE3 T0;
+  for (int f = last - nframes + 1; f <= last; ++f) {
+    auto fr = Check(scene.Render(f), "render");
+    if (frames.empty()) T0 = *fr.gt_T_world_camera;
+    FusionFrame o;
+    o.depth = fr.depth;
+    o.color = fr.color;
+    o.thermal = fr.thermal;
+    o.timestamp = fr.timestamp;
+    frames.push_back(o);
+  }
+  for (const Context& ctx : env.contexts) {
+    for (const char* preset : {"default", "fast"}) {
+      const bool fast = std::string(preset) == "fast";
+      VolumetricFusionOptions opt = fast ? VolumetricFusionOptions::Fast() : VolumetricFusionOptions::Default();
+      auto fusion = Check(VolumetricFusion::Create(ctx, scene.intrinsics(), opt, T0), "fusion");
+      std::size_t k = 0;
+      for (; k < static_cast<std::size_t>(warm); ++k) Check(fusion.Process(frames[k]), "process (warm-up)");
+      std::map<std::string, std::vector<double>> stage;
+      std::map<std::string, std::string> stage_backend;
+      FusionFrameResult lastr;
+      auto samples = TimeRepeated(ctx, 0, repeats, [&] {
+        lastr = Check(fusion.Process(frames[k++ % frames.size()]), "process");
+        for (const auto& s : lastr.timings) {
+          stage[s.stage].push_back(s.ms);
+          stage_backend[s.stage] = std::string(ToString(s.backend));
+        }
+      });
+      Record r;
+      r.suite = "volumetric";
+      r.case_name = std::string("fusion_frame_640x480_") + preset;
+      r.backend = std::string(ToString(ctx.backend()));
+      r.device = ctx.device_name();
+      r.items = 640.0 * 480.0;
+      r.samples_ms = samples;
+      const auto& vo = fusion.volume().options();
+      r.Metric("voxels", static_cast<double>(vo.num_voxels()));
+      r.Metric("voxel_mm", vo.voxel_size * 1e3);
+      r.Metric("samples", static_cast<double>(lastr.samples));
+      r.Metric("nodes", static_cast<double>(lastr.nodes));
+      r.Metric("anchors", static_cast<double>(lastr.anchors));
+      r.Metric("solver", lastr.solve.method);
+      r.Metric("solve_iterations", static_cast<double>(lastr.optimisation_steps));
+      for (const auto& [name, v] : stage) {
+        r.Metric("ms_" + name, MedianOf(v));
+        r.Metric("backend_" + name, stage_backend[name]);
+      }
+      rep.Add(std::move(r));
+    }
+  }
+}
+
+}  // namespace
+
+NRSLAM_BENCH_SUITE("volumetric", "VolumetricFusion: one full Process() of a 640x480 casting frame (default, fast)",
+                   RunFusion);
+
+}  // namespace nrslam::bench
