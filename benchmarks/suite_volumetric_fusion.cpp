@@ -4,6 +4,8 @@
 // 1.5 mm voxels); two frames are processed before timing (the first has no solve). Presets:
 // "default" (kAuto: Ceres on the CPU, GN/PCG on CUDA) and "fast" (GN/PCG everywhere, 30k samples,
 // K = 3 keyframes). Per-stage medians are metrics, with the backend each stage ran on.
+#include <sys/resource.h>
+
 #include <algorithm>
 #include <map>
 
@@ -11,6 +13,13 @@
 
 namespace nrslam::bench {
 namespace {
+
+// CPU time of this process (all threads), ms: on a loaded machine wall time overstates the cost.
+double ProcessCpuMs() {
+  rusage u{};
+  getrusage(RUSAGE_SELF, &u);
+  return (u.ru_utime.tv_sec + u.ru_stime.tv_sec) * 1e3 + (u.ru_utime.tv_usec + u.ru_stime.tv_usec) * 1e-3;
+}
 
 double MedianOf(std::vector<double> v) {
   if (v.empty()) return 0;
@@ -48,8 +57,11 @@ void RunFusion(const SuiteEnv& env, Reporter& rep) {
       std::map<std::string, std::vector<double>> stage;
       std::map<std::string, std::string> stage_backend;
       FusionFrameResult lastr;
+      std::vector<double> cpu_ms;
       auto samples = TimeRepeated(ctx, 0, repeats, [&] {
+        const double c0 = ProcessCpuMs();
         lastr = Check(fusion.Process(frames[k++ % frames.size()]), "process");
+        cpu_ms.push_back(ProcessCpuMs() - c0);
         for (const auto& s : lastr.timings) {
           stage[s.stage].push_back(s.ms);
           stage_backend[s.stage] = std::string(ToString(s.backend));
@@ -63,6 +75,8 @@ void RunFusion(const SuiteEnv& env, Reporter& rep) {
       r.items = 640.0 * 480.0;
       r.samples_ms = samples;
       const auto& vo = fusion.volume().options();
+      r.Metric("cpu_ms_median", MedianOf(cpu_ms));
+      r.Metric("threads", static_cast<double>(ctx.num_threads()));
       r.Metric("voxels", static_cast<double>(vo.num_voxels()));
       r.Metric("voxel_mm", vo.voxel_size * 1e3);
       r.Metric("samples", static_cast<double>(lastr.samples));

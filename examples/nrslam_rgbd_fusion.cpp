@@ -40,6 +40,8 @@
 #include <string>
 #include <vector>
 
+#include <sys/resource.h>
+
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 
@@ -92,6 +94,13 @@ double Median(std::vector<double> v) {
   std::sort(v.begin(), v.end());
   return v.size() % 2 ? v[v.size() / 2] : 0.5 * (v[v.size() / 2 - 1] + v[v.size() / 2]);
 }
+// CPU time of this process (all threads), ms.
+double ProcessCpuMs() {
+  rusage u{};
+  getrusage(RUSAGE_SELF, &u);
+  return (u.ru_utime.tv_sec + u.ru_stime.tv_sec) * 1e3 + (u.ru_utime.tv_usec + u.ru_stime.tv_usec) * 1e-3;
+}
+
 double Mean(const std::vector<double>& v) {
   return v.empty() ? 0 : std::accumulate(v.begin(), v.end(), 0.0) / static_cast<double>(v.size());
 }
@@ -393,7 +402,7 @@ int main(int argc, char** argv) {
               << (opt.nonrigid ? "non-rigid" : "rigid") << ", voxel " << opt.voxel_size * 1e3 << " mm, temperature "
               << temp_source << ", backend " << ctx->device_name() << "\n";
 
-  std::vector<double> ms;
+  std::vector<double> ms, cpu_ms;
   std::map<std::string, std::vector<double>> stage_ms;
   std::map<std::string, std::string> stage_backend;
   std::vector<io::TimedPose> trajectory;
@@ -410,7 +419,9 @@ int main(int argc, char** argv) {
     ff.color = frame->color;
     if (use_thermal) ff.thermal = frame->thermal;
     ff.timestamp = frame->timestamp;
+    const double c0 = ProcessCpuMs();
     auto r = fusion->Process(ff);
+    cpu_ms.push_back(ProcessCpuMs() - c0);
     if (!r.ok()) return Fail("frame " + std::to_string(idx) + ": " + r.status().ToString());
     if (rigid) {
       auto rr = rigid->Process(ff);
@@ -483,11 +494,14 @@ int main(int argc, char** argv) {
     << "  \"mode\": \"" << (opt.nonrigid ? "nonrigid" : "rigid") << "\",\n"
     << "  \"voxel_size_m\": " << Num(opt.voxel_size) << ",\n"
     << "  \"node_spacing_m\": " << Num(opt.node_spacing()) << ",\n"
+    << "  \"volume_dims\": [" << fusion->volume().options().dims[0] << ", " << fusion->volume().options().dims[1] << ", "
+    << fusion->volume().options().dims[2] << "],\n"
     << "  \"temperature_source\": \"" << temp_source << "\",\n";
   if (opt.temperature) j << "  \"pouring_temperature_c\": " << Num(fusion->pouring_temperature_c()) << ",\n";
   j << "  \"ms_per_frame\": {\"mean\": " << Num(Mean(ms)) << ", \"median\": " << Num(Median(ms))
     << ", \"mean_after_first\": " << Num(ms.size() > 1 ? Mean(std::vector<double>(ms.begin() + 1, ms.end())) : Mean(ms))
-    << "},\n  \"ms_per_stage\": {";
+    << "},\n  \"cpu_ms_per_frame\": {\"mean\": " << Num(Mean(cpu_ms)) << ", \"median\": " << Num(Median(cpu_ms))
+    << ", \"threads\": " << ctx->num_threads() << "},\n  \"ms_per_stage\": {";
   bool firstk = true;
   for (const auto& [stage, v] : stage_ms) {
     j << (firstk ? "" : ", ") << "\"" << stage << "\": {\"mean\": " << Num(Mean(v)) << ", \"median\": " << Num(Median(v))

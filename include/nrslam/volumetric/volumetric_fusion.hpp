@@ -103,7 +103,7 @@ struct NRSLAM_EXPORT VolumetricFusionOptions {
   // The defaults (1.5 mm voxels, Ceres on the CPU backend, GN/PCG on CUDA).
   static VolumetricFusionOptions Default();
   // Default() with every length that depends on the scene scale set from the voxel size:
-  // ICP max_distance max(2 cm, 12 voxels), association max_distance max(1 cm, 6 voxels),
+  // ICP max_distance max(1 cm, 6 voxels) (4x that at the coarsest of 3 levels), association max_distance max(1 cm, 6 voxels),
   // max_depth_jump max(1 cm, 6 voxels), bounds_margin max(2 cm, 12 voxels).
   static VolumetricFusionOptions ForVoxelSize(double voxel_size);
   // Default() but GN/PCG on every backend, at most 30k samples, K = 3 keyframes: the preset

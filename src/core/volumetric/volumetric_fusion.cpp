@@ -56,7 +56,7 @@ VolumetricFusionOptions VolumetricFusionOptions::Default() { return ForVoxelSize
 VolumetricFusionOptions VolumetricFusionOptions::ForVoxelSize(double voxel) {
   VolumetricFusionOptions o;
   o.voxel_size = voxel;
-  o.icp.max_distance = std::max(0.02, 12 * voxel);
+  o.icp.max_distance = std::max(0.01, 6 * voxel);
   o.association.max_distance = std::max(0.01, 6 * voxel);
   o.association.max_depth_jump = std::max(0.01, 6 * voxel);
   o.bounds_margin = std::max(0.02, 12 * voxel);
