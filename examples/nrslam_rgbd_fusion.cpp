@@ -427,7 +427,7 @@ int main(int argc, char** argv) {
       auto rr = rigid->Process(ff);
       if (!rr.ok()) return Fail("frame " + std::to_string(idx) + " (rigid comparison): " + rr.status().ToString());
     }
-    if (compare_rigid && frame->gt_T_world_camera) input_poses.push_back(*frame->gt_T_world_camera);
+    if (frame->gt_T_world_camera) input_poses.push_back(*frame->gt_T_world_camera);
     last_color = frame->color;
     ms.push_back(r->total_ms);
     for (const auto& st : r->timings) {
@@ -514,6 +514,14 @@ int main(int argc, char** argv) {
     << "  \"nodes\": " << fusion->field().num_nodes() << ",\n"
     << "  \"mesh\": {\"vertices\": " << canonical->num_vertices() << ", \"triangles\": " << canonical->num_triangles() << "}";
 
+  if (static_cast<int>(input_poses.size()) == frames) {
+    double ate = 0;
+    for (int i = 0; i < frames; ++i)
+      ate += (trajectory[i].T_world_camera.translation() - input_poses[i].translation()).squaredNorm();
+    ate = std::sqrt(ate / frames) * 1e3;
+    j << ",\n  \"trajectory_rms_vs_input_poses_mm\": " << Num(ate);
+    std::printf("camera positions vs the input's poses: RMS %.3f mm\n", ate);
+  }
   const PointCloud gt = source->CanonicalSurface();
   if (!gt.empty()) {
     if (!reaches_last) {
@@ -555,7 +563,7 @@ int main(int argc, char** argv) {
                   cmp->accuracy.rms_mm, cmp->completeness.rms_mm, 100 * cmp->completeness_fraction);
       any = true;
     }
-    if (static_cast<int>(input_poses.size()) == frames) {
+    if (compare_rigid && static_cast<int>(input_poses.size()) == frames) {
       // A rigid fusion with the input's poses (e.g. Redwood trajectory.log), identity warp.
       TsdfVolumeOptions vo;
       const auto& host = fusion->volume().options();
@@ -590,10 +598,6 @@ int main(int argc, char** argv) {
       std::printf("non-rigid vs rigid fusion with the input's poses: accuracy RMS %.3f mm, completeness RMS %.3f mm, "
                   "%.1f %% within 2 mm\n",
                   cmp->accuracy.rms_mm, cmp->completeness.rms_mm, 100 * cmp->completeness_fraction);
-      double ate = 0;
-      for (int i = 0; i < frames; ++i)
-        ate += (trajectory[i].T_world_camera.translation() - input_poses[i].translation()).squaredNorm();
-      j << ", \"trajectory_rms_vs_input_poses_mm\": " << Num(std::sqrt(ate / frames) * 1e3);
     }
     j << "}";
   }

@@ -1,0 +1,62 @@
+// CPU vs CUDA equivalence of VolumetricFusion: the same casting frames through the whole per-frame
+// pipeline (ICP, dense association, anchors, GN/PCG solve, fusion through the warp) on both
+// backends. The pieces' kernels round differently (FMA, atomics order), so the comparison is on
+// outcomes: camera poses within 0.2 mm, the deformed meshes within a small fraction of a voxel of
+// each other, and both against the ground-truth surface.
+#include <catch2/catch.hpp>
+
+#include "support/test_support.hpp"
+
+using namespace nrslam;
+
+TEST_CASE("cuda fusion: the casting pipeline on CUDA matches the CPU oracle", "[cuda][volumetric]") {
+  const Context cpu = test::CpuContext();
+  const Context gpu = test::CudaContext();
+  sim::CastingSceneOptions so;
+  so.width = 320;
+  so.height = 240;
+  so.focal_px = 262.5;
+  const int last = 150, first = 145;
+  auto scene = sim::CastingScene::Create(cpu, so, last).value();
+  std::vector<io::Frame> frames;
+  for (int k = first; k <= last; ++k) frames.push_back(scene.Render(k).value());
+  const PointCloud gt = scene.CanonicalSurface();
+  REQUIRE(gt.size() > 1000);
+  VolumetricFusionOptions o = VolumetricFusionOptions::Fast();  // GN/PCG on both backends
+  o.max_samples = 20000;
+  auto a = VolumetricFusion::Create(cpu, scene.intrinsics(), o, *frames[0].gt_T_world_camera).value();
+  auto b = VolumetricFusion::Create(gpu, scene.intrinsics(), o, *frames[0].gt_T_world_camera).value();
+  for (const auto& f : frames) {
+    FusionFrame ff;
+    ff.depth = f.depth;
+    ff.color = f.color;
+    ff.thermal = f.thermal;
+    auto ra = a.Process(ff);
+    auto rb = b.Process(ff);
+    REQUIRE(ra.ok());
+    REQUIRE(rb.ok());
+    CHECK(ra->fused == rb->fused);
+    CHECK(rb->integration.backend == BackendKind::kCuda);
+    if (rb->solved) {
+      CHECK(rb->solve.backend == BackendKind::kCuda);
+      CHECK(rb->solve.method == "gauss_newton_pcg");
+    }
+    CHECK((ra->T_world_camera.inverse() * rb->T_world_camera).translation().norm() < 2e-4);
+  }
+  CHECK(a.field().num_nodes() == b.field().num_nodes());
+  auto ma = a.DeformedMesh().value();
+  auto mb = b.DeformedMesh().value();
+  REQUIRE(ma.num_triangles() > 1000);
+  CHECK(std::abs(static_cast<double>(ma.num_vertices()) - static_cast<double>(mb.num_vertices())) <
+        0.01 * static_cast<double>(ma.num_vertices()));
+  auto ab = CompareSurfaces(mb, ma.Vertices()).value();
+  INFO("CUDA vs CPU mesh: accuracy RMS " << ab.accuracy.rms_mm << " mm, completeness RMS " << ab.completeness.rms_mm);
+  CHECK(ab.accuracy.rms_mm < 0.1 * o.voxel_size * 1e3);
+  SurfaceComparisonOptions co;
+  co.max_distance = 0.003;
+  auto ga = CompareSurfaces(ma, gt, co).value();
+  auto gb = CompareSurfaces(mb, gt, co).value();
+  CHECK(gb.accuracy.rms_mm < 0.5 * o.voxel_size * 1e3);
+  CHECK(std::abs(gb.accuracy.rms_mm - ga.accuracy.rms_mm) < 0.05);
+  CHECK(gb.temperature_error_pct < 1.0);
+}
