@@ -1,7 +1,7 @@
 // Suite "volumetric" (second file, same suite name: `--suite volumetric` runs both): one full
 // VolumetricFusion::Process per repetition on the 640 x 480 casting scene (depth + colour +
 // thermal), on every requested backend. The volume is created from the first frame (auto bounds,
-// 1.5 mm voxels); two frames are processed before timing (the first has no solve). Presets:
+// 1.5 mm voxels); 21 frames are processed before timing (the keyframe ring is full; --quick: 2). Presets:
 // "default" (kAuto: Ceres on the CPU, GN/PCG on CUDA) and "fast" (GN/PCG everywhere, 30k samples,
 // K = 3 keyframes). Per-stage medians are metrics, with the backend each stage ran on.
 #include <sys/resource.h>
@@ -32,7 +32,9 @@ void RunFusion(const SuiteEnv& env, Reporter& rep) {
   sim::CastingSceneOptions so;  // 640 x 480
   const int last = 150;
   const int repeats = env.quick ? 2 : 5;
-  const int warm = 2;
+  // Warm-up until the keyframe ring is full (K = 5 keyframes, one every 5 frames: frame 20), so the
+  // anchors stage costs what it costs in steady state; --quick: 2 frames (ring of 1).
+  const int warm = env.quick ? 2 : 21;
   const int nframes = warm + repeats + 1;
   auto scene = Check(sim::CastingScene::Create(host, so, last), "casting scene");
   std::vector<FusionFrame> frames;
@@ -82,6 +84,7 @@ void RunFusion(const SuiteEnv& env, Reporter& rep) {
       r.Metric("samples", static_cast<double>(lastr.samples));
       r.Metric("nodes", static_cast<double>(lastr.nodes));
       r.Metric("anchors", static_cast<double>(lastr.anchors));
+      r.Metric("warmup_frames", static_cast<double>(warm));
       r.Metric("solver", lastr.solve.method);
       r.Metric("solve_iterations", static_cast<double>(lastr.optimisation_steps));
       for (const auto& [name, v] : stage) {
