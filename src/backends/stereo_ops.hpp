@@ -3,6 +3,7 @@
 #pragma once
 
 #include <cstdint>
+#include <memory>
 
 #include "kernels/stereo_kernels.hpp"
 #include "nrslam/config.hpp"
@@ -25,6 +26,7 @@ struct StereoWorkspace {
   Buffer<float> disparity;         // h x w, NaN = invalid
   Buffer<float> confidence;        // h x w
   Buffer<std::uint8_t> valid;      // h x w, 255 / 0
+  std::shared_ptr<void> cpu_fast;  // buffers of the fast CPU kernel (backends/cpu/stereo_cpu_fast.cpp)
 };
 
 // Host-side inputs: padded grey images (see stereo_kernels.hpp). Outputs land in host memory.

@@ -10,6 +10,7 @@
 #include <limits>
 #include <vector>
 
+#include "backends/cpu/stereo_cpu_fast.hpp"
 #include "backends/stereo_ops.hpp"
 #include "context_impl.hpp"
 
@@ -277,8 +278,16 @@ void SweepVerticalStrips(const StereoParams& p, const std::uint8_t* left_padded,
 
 }  // namespace
 
+void StereoFlagsRow(const std::uint8_t* c, const std::uint8_t* r, int pitch, int width, int saturation,
+                    int texture_min_sum, int* colsum, std::uint8_t* out) {
+  FlagsRow(c, r, pitch, width, saturation, texture_min_sum, colsum, out);
+}
+
 Status ComputeStereo(const Context& ctx, const StereoParams& p, int num_paths, const StereoFrame& f,
                      StereoWorkspace* ws) {
+  // The fast kernel (4 paths, 8-bit path costs) where it is exact, else the reference below.
+  if (const StereoCpuKernel k = SelectStereoCpuKernel(p, num_paths); k != StereoCpuKernel::kReference)
+    return ComputeStereoFast(ctx, p, f, ws, k);
   const std::size_t npix = static_cast<std::size_t>(p.width) * p.height;
   const std::size_t nvol = npix * p.dstride;
   NRSLAM_RETURN_IF_ERROR(ws->census_left.Resize(npix));

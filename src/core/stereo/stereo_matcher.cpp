@@ -65,13 +65,19 @@ Status StereoOptions::Validate() const {
 
 namespace {
 
-// Invalidates 4-connected regions of similar disparity smaller than `window` pixels.
-void SpeckleFilter(float* disp, float* conf, std::uint8_t* valid, int w, int h, int window, float range) {
+// Invalidates 4-connected regions of similar disparity smaller than `window` pixels. The work
+// vectors are kept by the caller between frames.
+struct SpeckleBuffers {
+  std::vector<std::int32_t> label, stack, members;
+};
+void SpeckleFilter(float* disp, float* conf, std::uint8_t* valid, int w, int h, int window, float range,
+                   SpeckleBuffers* buf) {
   if (window <= 0) return;
   const std::size_t n = static_cast<std::size_t>(w) * h;
-  std::vector<std::int32_t> label(n, 0);
-  std::vector<std::int32_t> stack;
-  std::vector<std::int32_t> members;
+  std::vector<std::int32_t>& label = buf->label;
+  std::vector<std::int32_t>& stack = buf->stack;
+  std::vector<std::int32_t>& members = buf->members;
+  label.assign(n, 0);
   std::int32_t next = 0;
   for (std::size_t s = 0; s < n; ++s) {
     if (!valid[s] || label[s] != 0) continue;
@@ -130,20 +136,25 @@ Status CheckInputs(const ImageView& left, const ImageView& right, const StereoOp
   return Status::Ok();
 }
 
-cv::Mat PaddedGrey(const ImageView& v) {
+// Grey, border-replicated copy of `v` in `padded` (re-used when the size is unchanged).
+void PaddedGrey(const ImageView& v, cv::Mat* grey_buf, cv::Mat* padded) {
   cv::Mat src = v.AsMat();
   cv::Mat grey;
-  if (v.format == PixelFormat::kBgr8)
-    cv::cvtColor(src, grey, cv::COLOR_BGR2GRAY);
-  else if (v.format == PixelFormat::kRgb8)
-    cv::cvtColor(src, grey, cv::COLOR_RGB2GRAY);
-  else
+  if (v.format == PixelFormat::kBgr8) {
+    cv::cvtColor(src, *grey_buf, cv::COLOR_BGR2GRAY);
+    grey = *grey_buf;
+  } else if (v.format == PixelFormat::kRgb8) {
+    cv::cvtColor(src, *grey_buf, cv::COLOR_RGB2GRAY);
+    grey = *grey_buf;
+  } else {
     grey = src;
-  cv::Mat padded;
-  cv::copyMakeBorder(grey, padded, kernels::kPadY, kernels::kPadY, kernels::kPadX, kernels::kPadX,
-                     cv::BORDER_REPLICATE);
-  return padded;  // continuous
+  }
+  cv::copyMakeBorder(grey, *padded, kernels::kPadY, kernels::kPadY, kernels::kPadX, kernels::kPadX,
+                     cv::BORDER_REPLICATE);  // continuous
 }
+
+// True when nobody but the matcher holds `m` (so that it can be written again).
+bool Unshared(const cv::Mat& m) { return m.u != nullptr && m.u->refcount == 1; }
 
 }  // namespace
 
@@ -151,6 +162,16 @@ struct StereoMatcher::Impl {
   Context ctx;
   StereoOptions options;
   backends::StereoWorkspace ws;
+  // Host buffers kept between frames (fresh allocations cost page faults every frame).
+  cv::Mat grey[2], padded[2];
+  SpeckleBuffers speckle;
+  // Two sets of result images: a set is written again only when the caller no longer holds it
+  // (its cv::Mat reference count is back to 1), else a new set is allocated.
+  struct ResultSet {
+    cv::Mat disparity, confidence, valid;
+  };
+  ResultSet results[2];
+  int next_replaced = 0;
 };
 
 StereoMatcher::StereoMatcher(std::unique_ptr<Impl> impl) : impl_(std::move(impl)) {}
@@ -197,8 +218,10 @@ Expected<StereoMatcher> StereoMatcher::Create(const Context& ctx, const StereoOp
 Expected<StereoResult> StereoMatcher::Compute(const ImageView& left, const ImageView& right) {
   const StereoOptions& o = impl_->options;
   NRSLAM_RETURN_IF_ERROR(CheckInputs(left, right, o));
-  const cv::Mat lp = PaddedGrey(left);
-  const cv::Mat rp = PaddedGrey(right);
+  PaddedGrey(left, &impl_->grey[0], &impl_->padded[0]);
+  PaddedGrey(right, &impl_->grey[1], &impl_->padded[1]);
+  const cv::Mat& lp = impl_->padded[0];
+  const cv::Mat& rp = impl_->padded[1];
 
   kernels::StereoParams p;
   p.width = left.width;
@@ -218,9 +241,24 @@ Expected<StereoResult> StereoMatcher::Compute(const ImageView& left, const Image
   p.texture_min_sum = static_cast<int>(std::ceil(o.min_texture * (kernels::kCensusW - 1) * kernels::kCensusH));
 
   StereoResult result;
-  result.disparity.create(p.height, p.width, CV_32FC1);
-  result.confidence.create(p.height, p.width, CV_32FC1);
-  result.valid.create(p.height, p.width, CV_8UC1);
+  {
+    Impl::ResultSet* set = nullptr;
+    for (auto& r : impl_->results)
+      if (!set && Unshared(r.disparity) && Unshared(r.confidence) && Unshared(r.valid)) set = &r;
+    for (auto& r : impl_->results)
+      if (!set && r.disparity.empty()) set = &r;
+    if (!set) {  // the caller holds both sets: keep them to the caller, allocate a new one
+      set = &impl_->results[impl_->next_replaced];
+      impl_->next_replaced ^= 1;
+      *set = Impl::ResultSet{};
+    }
+    set->disparity.create(p.height, p.width, CV_32FC1);
+    set->confidence.create(p.height, p.width, CV_32FC1);
+    set->valid.create(p.height, p.width, CV_8UC1);
+    result.disparity = set->disparity;
+    result.confidence = set->confidence;
+    result.valid = set->valid;
+  }
   backends::StereoFrame frame;
   frame.left_padded = lp.ptr<std::uint8_t>();
   frame.right_padded = rp.ptr<std::uint8_t>();
@@ -240,7 +278,7 @@ Expected<StereoResult> StereoMatcher::Compute(const ImageView& left, const Image
   }
   if (!s.ok()) return s.Prepend("StereoMatcher::Compute");
   SpeckleFilter(frame.out_disparity, frame.out_confidence, frame.out_valid, p.width, p.height, o.speckle_window,
-                o.speckle_range);
+                o.speckle_range, &impl_->speckle);
   result.backend = impl_->ctx.backend();
   result.valid_fraction = static_cast<double>(cv::countNonZero(result.valid)) / (static_cast<double>(p.width) * p.height);
   return result;

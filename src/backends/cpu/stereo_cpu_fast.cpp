@@ -1,0 +1,333 @@
+// Fast CPU stereo kernel: driver, buffers and run-time dispatch over the instruction-set levels
+// of stereo_cpu_fast_kernel.inc (generic 16-byte vectors, AVX2, AVX-512 with BITALG/VBMI).
+#include "backends/cpu/stereo_cpu_fast.hpp"
+
+#include <tbb/enumerable_thread_specific.h>
+#include <tbb/parallel_for.h>
+
+#include <algorithm>
+#include <ctime>
+#include <cstdio>
+#include <cstdlib>
+#include <cstring>
+#include <limits>
+#include <memory>
+#include <string>
+#include <utility>
+#include <vector>
+
+#if defined(__x86_64__) && defined(__GNUC__)
+#include <immintrin.h>
+#define NRSLAM_STEREO_X86 1
+#else
+#define NRSLAM_STEREO_X86 0
+#endif
+
+#include "context_impl.hpp"
+
+namespace nrslam::backends::cpu {
+namespace fast {
+
+constexpr int kBlockRows = 8;
+constexpr int kMaxVW = 64;
+
+// 64-byte aligned, zero-initialised bytes; re-allocated (and zeroed) only when growing.
+struct AlignedBytes {
+  std::vector<std::uint8_t> raw;
+  std::uint8_t* ptr = nullptr;
+  void Resize(std::size_t n) {
+    if (raw.size() < n + 64) raw.assign(n + 64, 0);
+    ptr = raw.data() + ((64 - reinterpret_cast<std::uintptr_t>(raw.data()) % 64) % 64);
+  }
+  template <class T>
+  T* as() {
+    return reinterpret_cast<T*>(ptr);
+  }
+};
+
+struct FastGeometry {
+  int width = 0, height = 0, num_disp = 0, min_disp = 0;
+  int dv = 0;  // num_disp rounded up to the vector width
+  int nc = 0;  // vectors per pixel
+  int p1 = 0, big = 0;
+  int roff = 0, rlen = 0;  // reversed right planes: row length and offset
+  std::size_t lplane_stride = 0, rplane_stride = 0;
+  int block_rows = kBlockRows, nblocks = 0;
+  alignas(64) std::uint8_t keep_last[kMaxVW];  // 0xFF on the real lanes of the last vector
+  alignas(64) std::uint8_t big_last[kMaxVW];   // big on its padding lanes
+  const std::uint16_t* pad16 = nullptr;        // dv entries: 0xFFFF on padding lanes
+  alignas(64) std::uint8_t iota8[kMaxVW];      // 0, 1, 2, ...
+  alignas(64) std::int16_t iota16[kMaxVW / 2];
+};
+
+struct FastBuffers {
+  std::uint8_t* lplanes;   // 8 x (h x w)
+  std::uint8_t* rplanes;   // 8 x (h x rlen), reversed
+  std::uint8_t* flags;     // h x w
+  std::int16_t* right_disp;
+  std::uint8_t* bu_state;  // w x dv
+  int* bu_pm;              // w
+  std::uint8_t* td_state;
+  int* td_pm;
+  std::uint8_t* ckpt;      // nblocks x w x dv: bottom-up path at the top row of every block
+  int* ckpt_pm;            // nblocks x w
+  std::uint8_t* blk_cost;  // block_rows x w x dv
+  std::uint8_t* blk_td;
+  std::uint8_t* blk_bu;
+};
+
+// Work buffers of one row of pass 2b.
+struct RowBuffers {
+  std::uint8_t* rl;     // w x dv, right-to-left path costs of the row
+  std::int16_t* rk;        // w, right-view disparity index by j = (w - 1) - xr
+  kernels::WtaResult* wta;  // w
+};
+
+// Per-thread row buffers for two rows.
+struct RowScratch {
+  AlignedBytes bytes[2];
+  std::vector<std::int16_t> rk[2];
+  std::vector<kernels::WtaResult> wta[2];
+  RowBuffers rows[2];
+  RowBuffers* ptrs[2] = {&rows[0], &rows[1]};
+  void Prepare(int width, int dv, int vw) {
+    const std::size_t rl_bytes = static_cast<std::size_t>(width) * dv;
+    for (int i = 0; i < 2; ++i) {
+      bytes[i].Resize(rl_bytes);
+      rows[i].rl = bytes[i].ptr;
+      rk[i].resize(static_cast<std::size_t>(width) + vw);
+      wta[i].resize(static_cast<std::size_t>(width));
+      rows[i].rk = rk[i].data();
+      rows[i].wta = wta[i].data();
+    }
+  }
+};
+
+struct Frame {
+  const FastGeometry* g;
+  const kernels::StereoParams* p;
+  const StereoFrame* f;
+  FastBuffers* b;
+};
+
+struct Workspace {
+  AlignedBytes lplanes, rplanes, bu_state, td_state, ckpt, blk_cost, pad16;
+  std::vector<int> bu_pm, td_pm, ckpt_pm;
+  tbb::enumerable_thread_specific<RowScratch> scratch;
+};
+
+using KernelCensusRow = void (*)(const Frame&, int, int*, std::uint8_t*);
+using KernelBottomUp = void (*)(const Frame&, int, int, std::uint8_t*);
+using KernelBlockVertical = void (*)(const Frame&, int, int, int, int, int);
+using KernelBlockRows = void (*)(const Frame&, int, int, int, RowBuffers* const*);
+struct KernelTable {
+  int vw;
+  KernelCensusRow census_row;
+  KernelBottomUp bottom_up;
+  KernelBlockVertical block_vertical;
+  KernelBlockRows block_rows;
+};
+
+}  // namespace fast
+
+#pragma GCC diagnostic push
+#pragma GCC diagnostic ignored "-Wpsabi"
+
+namespace fast::generic {
+#define NRSLAM_VW 16
+#define NRSLAM_LEVEL 0
+#include "backends/cpu/stereo_cpu_fast_kernel.inc"
+#undef NRSLAM_VW
+#undef NRSLAM_LEVEL
+constexpr KernelTable kTable = {VW, &CensusRow, &BottomUpCheckpoints, &BlockVertical, &BlockRows};
+}  // namespace fast::generic
+
+#if NRSLAM_STEREO_X86
+#pragma GCC push_options
+#pragma GCC target("avx2,popcnt")
+namespace fast::avx2 {
+#define NRSLAM_VW 32
+#define NRSLAM_LEVEL 1
+#include "backends/cpu/stereo_cpu_fast_kernel.inc"
+#undef NRSLAM_VW
+#undef NRSLAM_LEVEL
+constexpr KernelTable kTable = {VW, &CensusRow, &BottomUpCheckpoints, &BlockVertical, &BlockRows};
+}  // namespace fast::avx2
+#pragma GCC pop_options
+
+#pragma GCC push_options
+#pragma GCC target("avx2,popcnt,avx512f,avx512bw,avx512vl,avx512dq,avx512vbmi,avx512bitalg")
+namespace fast::avx512 {
+#define NRSLAM_VW 64
+#define NRSLAM_LEVEL 2
+#include "backends/cpu/stereo_cpu_fast_kernel.inc"
+#undef NRSLAM_VW
+#undef NRSLAM_LEVEL
+constexpr KernelTable kTable = {VW, &CensusRow, &BottomUpCheckpoints, &BlockVertical, &BlockRows};
+}  // namespace fast::avx512
+#pragma GCC pop_options
+#endif
+
+#pragma GCC diagnostic pop
+
+bool StereoCpuKernelSupported(StereoCpuKernel k) {
+  switch (k) {
+    case StereoCpuKernel::kReference:
+    case StereoCpuKernel::kGeneric: return true;
+#if NRSLAM_STEREO_X86
+    case StereoCpuKernel::kAvx2: return __builtin_cpu_supports("avx2") && __builtin_cpu_supports("popcnt");
+    case StereoCpuKernel::kAvx512:
+      return __builtin_cpu_supports("avx2") && __builtin_cpu_supports("avx512f") &&
+             __builtin_cpu_supports("avx512bw") && __builtin_cpu_supports("avx512vl") &&
+             __builtin_cpu_supports("avx512dq") && __builtin_cpu_supports("avx512vbmi") &&
+             __builtin_cpu_supports("avx512bitalg");
+#endif
+    default: return false;
+  }
+}
+
+std::string_view ToString(StereoCpuKernel k) {
+  switch (k) {
+    case StereoCpuKernel::kReference: return "reference";
+    case StereoCpuKernel::kGeneric: return "generic";
+    case StereoCpuKernel::kAvx2: return "avx2";
+    case StereoCpuKernel::kAvx512: return "avx512";
+  }
+  return "unknown";
+}
+
+StereoCpuKernel SelectStereoCpuKernel(const kernels::StereoParams& p, int num_paths) {
+  if (num_paths != 4 || p.p1 + p.p2 + kernels::kMaxCensusCost >= 255) return StereoCpuKernel::kReference;
+  StereoCpuKernel want = StereoCpuKernel::kAvx512;
+  if (const char* env = std::getenv("NRSLAM_STEREO_CPU_KERNEL")) {
+    const std::string e(env);
+    if (e == "reference") return StereoCpuKernel::kReference;
+    if (e == "generic") want = StereoCpuKernel::kGeneric;
+    if (e == "avx2") want = StereoCpuKernel::kAvx2;
+  }
+  for (int k = static_cast<int>(want); k > 0; --k)
+    if (StereoCpuKernelSupported(static_cast<StereoCpuKernel>(k))) return static_cast<StereoCpuKernel>(k);
+  // Without AVX2 the generic 16-byte kernel is slower than the reference kernel on x86-64 (its
+  // byte shuffles have no SSE2 instructions); it runs only when asked for.
+  if (want != StereoCpuKernel::kGeneric && NRSLAM_STEREO_X86) return StereoCpuKernel::kReference;
+  return StereoCpuKernel::kGeneric;
+}
+
+Status ComputeStereoFast(const Context& ctx, const kernels::StereoParams& p, const StereoFrame& f,
+                         StereoWorkspace* ws, StereoCpuKernel level) {
+  using namespace fast;
+  const KernelTable* kt = &generic::kTable;
+#if NRSLAM_STEREO_X86
+  if (level == StereoCpuKernel::kAvx2) kt = &avx2::kTable;
+  if (level == StereoCpuKernel::kAvx512) kt = &avx512::kTable;
+#endif
+  const int vw = kt->vw;
+  if (!ws->cpu_fast) ws->cpu_fast = std::make_shared<Workspace>();
+  Workspace& w = *static_cast<Workspace*>(ws->cpu_fast.get());
+
+  FastGeometry g;
+  g.width = p.width;
+  g.height = p.height;
+  g.num_disp = p.num_disp;
+  g.min_disp = p.min_disp;
+  g.dv = (p.num_disp + vw - 1) / vw * vw;
+  g.nc = g.dv / vw;
+  g.p1 = p.p1;
+  g.big = 255 - p.p1;
+  g.roff = std::max(0, -p.min_disp);
+  g.rlen = g.roff + p.width + std::max(0, p.min_disp) + g.dv + vw;
+  g.lplane_stride = static_cast<std::size_t>(p.width) * p.height;
+  g.rplane_stride = static_cast<std::size_t>(g.rlen) * p.height;
+  g.nblocks = (p.height + kBlockRows - 1) / kBlockRows;
+  for (int l = 0; l < kMaxVW; ++l) g.iota8[l] = static_cast<std::uint8_t>(l);
+  for (int l = 0; l < kMaxVW / 2; ++l) g.iota16[l] = static_cast<std::int16_t>(l);
+  for (int l = 0; l < kMaxVW; ++l) {
+    const bool real = (g.nc - 1) * vw + l < p.num_disp;
+    g.keep_last[l] = real ? 0xFF : 0;
+    g.big_last[l] = real ? 0 : static_cast<std::uint8_t>(g.big);
+  }
+  w.pad16.Resize(static_cast<std::size_t>(g.dv) * 2);
+  for (int k = 0; k < g.dv; ++k) w.pad16.as<std::uint16_t>()[k] = k < p.num_disp ? 0 : 0xFFFF;
+  g.pad16 = w.pad16.as<std::uint16_t>();
+
+  const std::size_t npix = static_cast<std::size_t>(p.width) * p.height;
+  const std::size_t rowvol = static_cast<std::size_t>(p.width) * g.dv;
+  NRSLAM_RETURN_IF_ERROR(ws->flags.Resize(npix));
+  NRSLAM_RETURN_IF_ERROR(ws->right_disp.Resize(npix));
+  w.lplanes.Resize(8 * g.lplane_stride);
+  w.rplanes.Resize(8 * g.rplane_stride);
+  w.bu_state.Resize(rowvol);
+  w.td_state.Resize(rowvol);
+  w.ckpt.Resize(rowvol * g.nblocks);
+  // The three block buffers in one allocation, staggered by 1 KiB + 64 bytes so that their
+  // elements of one pixel do not share the low address bits (4K aliasing of loads and stores).
+  const std::size_t blk_bytes = (rowvol * kBlockRows + 1088 + 63) / 64 * 64;
+  w.blk_cost.Resize(3 * blk_bytes + 2 * 1088);
+  w.bu_pm.resize(p.width);
+  w.td_pm.resize(p.width);
+  w.ckpt_pm.resize(static_cast<std::size_t>(p.width) * g.nblocks);
+
+  FastBuffers b;
+  b.lplanes = w.lplanes.ptr;
+  b.rplanes = w.rplanes.ptr;
+  b.flags = ws->flags.data();
+  b.right_disp = ws->right_disp.data();
+  b.bu_state = w.bu_state.ptr;
+  b.bu_pm = w.bu_pm.data();
+  b.td_state = w.td_state.ptr;
+  b.td_pm = w.td_pm.data();
+  b.ckpt = w.ckpt.ptr;
+  b.ckpt_pm = w.ckpt_pm.data();
+  b.blk_cost = w.blk_cost.ptr;
+  b.blk_td = w.blk_cost.ptr + blk_bytes + 1088;
+  b.blk_bu = w.blk_cost.ptr + 2 * (blk_bytes + 1088);
+  const Frame fr{&g, &p, &f, &b};
+
+  static const bool kProfile = std::getenv("NRSLAM_STEREO_PROFILE") != nullptr;
+  // Thread CPU time of the calling thread (with one thread: the whole work, unaffected by load).
+  auto now = [] {
+    timespec ts;
+    clock_gettime(CLOCK_THREAD_CPUTIME_ID, &ts);
+    return ts.tv_sec * 1e3 + ts.tv_nsec * 1e-6;
+  };
+  double t_census = 0, t_bu = 0, t_vert = 0, t_rows = 0;
+  auto since = [&](double t0) { return now() - t0; };
+  ctx.impl().Run([&] {
+    auto t0 = now();
+    tbb::parallel_for(tbb::blocked_range<int>(0, p.height, 4), [&](const auto& r) {
+      std::vector<int> colsum(p.width + 2 * kernels::kPadX);
+      std::vector<std::uint8_t> rtmp(8 * static_cast<std::size_t>(p.width));
+      for (int y = r.begin(); y < r.end(); ++y) kt->census_row(fr, y, colsum.data(), rtmp.data());
+    });
+    t_census = since(t0);
+    t0 = now();
+    constexpr int kColumnGrain = 32;
+    tbb::parallel_for(tbb::blocked_range<int>(0, p.width, kColumnGrain), [&](const auto& r) {
+      AlignedBytes tmp;
+      tmp.Resize(static_cast<std::size_t>(g.dv) + 64);
+      kt->bottom_up(fr, r.begin(), r.end(), tmp.ptr);
+    });
+    t_bu = since(t0);
+    for (int blk = 0; blk < g.nblocks; ++blk) {
+      const int y0 = blk * kBlockRows, y1 = std::min(p.height, y0 + kBlockRows);
+      t0 = now();
+      tbb::parallel_for(tbb::blocked_range<int>(0, p.width, kColumnGrain), [&](const auto& r) {
+        kt->block_vertical(fr, blk, y0, y1, r.begin(), r.end());
+      });
+      t_vert += since(t0);
+      t0 = now();
+      tbb::parallel_for(tbb::blocked_range<int>(y0, y1, 2), [&](const auto& r) {
+        RowScratch& s = w.scratch.local();
+        s.Prepare(p.width, g.dv, vw);
+        kt->block_rows(fr, y0, r.begin(), r.end(), s.ptrs);
+      });
+      t_rows += since(t0);
+    }
+  });
+  if (kProfile)
+    std::fprintf(stderr, "stereo fast %s: census %.2f bottom-up %.2f vertical %.2f rows %.2f ms\n",
+                 std::string(ToString(level)).c_str(), t_census, t_bu, t_vert, t_rows);
+  return Status::Ok();
+}
+
+}  // namespace nrslam::backends::cpu

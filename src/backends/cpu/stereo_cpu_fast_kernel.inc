@@ -1,0 +1,564 @@
+// Body of the fast CPU stereo kernel (4 paths, 8-bit path costs), included by stereo_cpu_fast.cpp
+// once per instruction-set level, each time inside its own namespace and `#pragma GCC target`
+// region, with NRSLAM_VW = vector width in bytes (16, 32 or 64) and NRSLAM_LEVEL = 0 (generic),
+// 1 (AVX2) or 2 (AVX-512 BW/VBMI/BITALG); GCC does not define __AVX2__ etc. inside such regions. Written with GCC vector
+// extensions; only the per-byte population count uses level-specific intrinsics.
+//
+// Exact re-implementation of the reference algorithm (stereo_cpu.cpp, kernels/stereo_kernels.hpp):
+// every path cost L_r(p, d) = C + min(L(p-r, d), L(p-r, d+-1) + P1, min L(p-r) + P2') - min L(p-r)
+// lies in [0, 62 + P2], so with P1 + P2 + 62 < 255 it is held exactly in 8 bits (the sentinel
+// "big" = 255 - P1 never wins and never overflows); the 4-path sum (<= 4 * 254) in 16 bits.
+//
+// Passes (no full-size cost or aggregation volume, which would be limited by memory bandwidth):
+//   0. census of both images as 8 byte planes (left in x order, right reversed, so that the 128
+//      right pixels of one left pixel are contiguous), flags;
+//   1. bottom-up path over the whole image, column ranges in parallel; only its state at the top
+//      row of every block of kBlockRows rows is kept (checkpoints);
+//   2. per block of rows, top to bottom: (a) column ranges in parallel: costs of the block, the
+//      bottom-up path of the block again from its checkpoint, the top-down path (state carried
+//      from the previous block); (b) rows in parallel: right-to-left and left-to-right paths, the
+//      sum, winner-take-all, right-view disparities and the final decision of every pixel.
+
+constexpr int VW = NRSLAM_VW;
+typedef std::uint8_t VB __attribute__((vector_size(VW)));
+typedef std::uint8_t VBh __attribute__((vector_size(VW / 2)));
+typedef std::uint16_t VH __attribute__((vector_size(VW)));
+
+#define NRSLAM_AI inline __attribute__((always_inline))
+
+NRSLAM_AI VB LoadB(const std::uint8_t* p) {
+  VB v;
+  std::memcpy(&v, p, sizeof(v));
+  return v;
+}
+NRSLAM_AI void StoreB(std::uint8_t* p, VB v) { std::memcpy(p, &v, sizeof(v)); }
+NRSLAM_AI VH LoadH(const std::uint16_t* p) {
+  VH v;
+  std::memcpy(&v, p, sizeof(v));
+  return v;
+}
+NRSLAM_AI void StoreH(std::uint16_t* p, VH v) { std::memcpy(p, &v, sizeof(v)); }
+NRSLAM_AI VB SplatB(int v) { return VB{} + static_cast<std::uint8_t>(v); }
+NRSLAM_AI VH SplatH(int v) { return VH{} + static_cast<std::uint16_t>(v); }
+NRSLAM_AI VB MinB(VB a, VB b) { return a < b ? a : b; }
+NRSLAM_AI VH MinH(VH a, VH b) { return a < b ? a : b; }
+
+template <std::size_t... I>
+NRSLAM_AI VB ShiftUpI(VB before, VB a, std::index_sequence<I...>) {
+  return __builtin_shufflevector(before, a, (I + VW - 1)...);
+}
+template <std::size_t... I>
+NRSLAM_AI VB ShiftDownI(VB a, VB after, std::index_sequence<I...>) {
+  return __builtin_shufflevector(a, after, (I + 1)...);
+}
+// out[k] = a[k - 1], out[0] = before[VW - 1].
+NRSLAM_AI VB ShiftUp(VB before, VB a) { return ShiftUpI(before, a, std::make_index_sequence<VW>{}); }
+// out[k] = a[k + 1], out[VW - 1] = after[0].
+NRSLAM_AI VB ShiftDown(VB a, VB after) { return ShiftDownI(a, after, std::make_index_sequence<VW>{}); }
+
+typedef std::int16_t VS __attribute__((vector_size(VW)));
+template <std::size_t... I>
+NRSLAM_AI VS ShiftUpSI(VS before, VS a, std::index_sequence<I...>) {
+  return __builtin_shufflevector(before, a, (I + VW / 2 - 1)...);
+}
+// 16-bit lanes: out[k] = a[k - 1], out[0] = before[last].
+NRSLAM_AI VS ShiftUpS(VS before, VS a) { return ShiftUpSI(before, a, std::make_index_sequence<VW / 2>{}); }
+
+template <int S, std::size_t... I>
+NRSLAM_AI VB RotB(VB v, std::index_sequence<I...>) {
+  return __builtin_shufflevector(v, v, ((I + S) % VW)...);
+}
+template <int S, std::size_t... I>
+NRSLAM_AI VH RotH(VH v, std::index_sequence<I...>) {
+  return __builtin_shufflevector(v, v, ((I + S) % (VW / 2))...);
+}
+NRSLAM_AI int HMinB(VB v) {
+#if NRSLAM_LEVEL >= 1
+  // Fold to 128 bits, pairs of bytes into 16-bit words (high byte 0), then PHMINPOSUW.
+#if NRSLAM_LEVEL == 2
+  const __m512i z = reinterpret_cast<__m512i>(v);
+  const __m256i a = _mm256_min_epu8(_mm512_castsi512_si256(z), _mm512_extracti64x4_epi64(z, 1));
+#else
+  const __m256i a = reinterpret_cast<__m256i>(v);
+#endif
+  __m128i q = _mm_min_epu8(_mm256_castsi256_si128(a), _mm256_extracti128_si256(a, 1));
+  q = _mm_min_epu8(q, _mm_srli_epi16(q, 8));
+  return _mm_cvtsi128_si32(_mm_minpos_epu16(q)) & 0xFF;
+#else
+  if constexpr (VW >= 64) v = MinB(v, RotB<32>(v, std::make_index_sequence<VW>{}));
+  if constexpr (VW >= 32) v = MinB(v, RotB<16>(v, std::make_index_sequence<VW>{}));
+  v = MinB(v, RotB<8>(v, std::make_index_sequence<VW>{}));
+  v = MinB(v, RotB<4>(v, std::make_index_sequence<VW>{}));
+  v = MinB(v, RotB<2>(v, std::make_index_sequence<VW>{}));
+  v = MinB(v, RotB<1>(v, std::make_index_sequence<VW>{}));
+  return v[0];
+#endif
+}
+NRSLAM_AI int HMinH(VH v) {
+#if NRSLAM_LEVEL >= 1
+#if NRSLAM_LEVEL == 2
+  const __m512i z = reinterpret_cast<__m512i>(v);
+  const __m256i a = _mm256_min_epu16(_mm512_castsi512_si256(z), _mm512_extracti64x4_epi64(z, 1));
+#else
+  const __m256i a = reinterpret_cast<__m256i>(v);
+#endif
+  const __m128i q = _mm_min_epu16(_mm256_castsi256_si128(a), _mm256_extracti128_si256(a, 1));
+  return _mm_cvtsi128_si32(_mm_minpos_epu16(q)) & 0xFFFF;
+#else
+  if constexpr (VW >= 64) v = MinH(v, RotH<16>(v, std::make_index_sequence<VW / 2>{}));
+  if constexpr (VW >= 32) v = MinH(v, RotH<8>(v, std::make_index_sequence<VW / 2>{}));
+  v = MinH(v, RotH<4>(v, std::make_index_sequence<VW / 2>{}));
+  v = MinH(v, RotH<2>(v, std::make_index_sequence<VW / 2>{}));
+  v = MinH(v, RotH<1>(v, std::make_index_sequence<VW / 2>{}));
+  return v[0];
+#endif
+}
+NRSLAM_AI bool AnyH(VH v) {
+  std::uint64_t w[VW / 8];
+  std::memcpy(w, &v, sizeof(w));
+  std::uint64_t o = 0;
+  for (int i = 0; i < VW / 8; ++i) o |= w[i];
+  return o != 0;
+}
+
+template <std::size_t... I>
+NRSLAM_AI VBh LoHalfI(VB v, std::index_sequence<I...>) {
+  return __builtin_shufflevector(v, v, I...);
+}
+template <std::size_t... I>
+NRSLAM_AI VBh HiHalfI(VB v, std::index_sequence<I...>) {
+  return __builtin_shufflevector(v, v, (I + VW / 2)...);
+}
+NRSLAM_AI VH WidenLo(VB v) {
+  return __builtin_convertvector(LoHalfI(v, std::make_index_sequence<VW / 2>{}), VH);
+}
+NRSLAM_AI VH WidenHi(VB v) {
+  return __builtin_convertvector(HiHalfI(v, std::make_index_sequence<VW / 2>{}), VH);
+}
+
+// Per-byte population count.
+NRSLAM_AI VB PopCount8(VB v) {
+#if NRSLAM_LEVEL == 2
+  return reinterpret_cast<VB>(_mm512_popcnt_epi8(reinterpret_cast<__m512i>(v)));
+#elif NRSLAM_LEVEL == 1
+  const __m256i lut = _mm256_setr_epi8(0, 1, 1, 2, 1, 2, 2, 3, 1, 2, 2, 3, 2, 3, 3, 4, 0, 1, 1, 2, 1, 2, 2, 3, 1, 2,
+                                       2, 3, 2, 3, 3, 4);
+  const __m256i m = _mm256_set1_epi8(0x0f);
+  const __m256i x = reinterpret_cast<__m256i>(v);
+  const __m256i lo = _mm256_shuffle_epi8(lut, _mm256_and_si256(x, m));
+  const __m256i hi = _mm256_shuffle_epi8(lut, _mm256_and_si256(_mm256_srli_epi16(x, 4), m));
+  return reinterpret_cast<VB>(_mm256_add_epi8(lo, hi));
+#else
+  v = v - ((v >> 1) & 0x55);
+  v = (v & 0x33) + ((v >> 2) & 0x33);
+  return (v + (v >> 4)) & 0x0f;
+#endif
+}
+
+// Vectors per pixel: compile-time NC when > 0, else the run-time value.
+template <int NC>
+NRSLAM_AI int Chunks(const FastGeometry& g) {
+  return NC > 0 ? NC : g.nc;
+}
+constexpr int kMaxChunks = (1024 + VW - 1) / VW;  // num_disp <= 1024
+
+NRSLAM_AI int Intensity(const Frame& fr, int x, int y) {
+  return fr.f->left_padded[static_cast<std::size_t>(y + kernels::kPadY) * fr.p->pitch + x + kernels::kPadX];
+}
+
+// Census planes of row y of both images (see the file comment) and its flags.
+void CensusRow(const Frame& fr, int y, int* colsum, std::uint8_t* rtmp) {
+  const FastGeometry& g = *fr.g;
+  const kernels::StereoParams& p = *fr.p;
+  std::ptrdiff_t offs[62];
+  int t = 0;
+  for (int dy = -kernels::kPadY; dy <= kernels::kPadY; ++dy)
+    for (int dx = -kernels::kPadX; dx <= kernels::kPadX; ++dx)
+      if (dx != 0 || dy != 0) offs[t++] = static_cast<std::ptrdiff_t>(dy) * p.pitch + dx;
+  const std::size_t off = static_cast<std::size_t>(y + kernels::kPadY) * p.pitch + kernels::kPadX;
+  for (int img = 0; img < 2; ++img) {
+    const std::uint8_t* c = (img == 0 ? fr.f->left_padded : fr.f->right_padded) + off;
+    std::uint8_t* out0 = img == 0 ? fr.b->lplanes + static_cast<std::size_t>(y) * g.width : rtmp;
+    const std::size_t pstride = img == 0 ? g.lplane_stride : static_cast<std::size_t>(g.width);
+    int x = 0;
+    for (; x + VW <= g.width; x += VW) {
+      const VB centre = LoadB(c + x);
+      VB planes[8] = {};
+      for (int i = 0; i < 62; ++i) {
+        const VB nb = LoadB(c + x + offs[i]);
+        planes[i >> 3] |= reinterpret_cast<VB>(nb < centre) & static_cast<std::uint8_t>(1u << (i & 7));
+      }
+      for (int b = 0; b < 8; ++b) StoreB(out0 + b * pstride + x, planes[b]);
+    }
+    for (; x < g.width; ++x) {
+      const std::uint64_t bits = kernels::CensusAt(c + x, p.pitch);  // window order, first bit highest
+      std::uint8_t planes[8] = {};
+      for (int i = 0; i < 62; ++i)
+        if ((bits >> (61 - i)) & 1u) planes[i >> 3] |= static_cast<std::uint8_t>(1u << (i & 7));
+      for (int b = 0; b < 8; ++b) out0[b * pstride + x] = planes[b];
+    }
+  }
+  // Right planes reversed: position roff + (width - 1 - xr) of the plane row.
+  for (int b = 0; b < 8; ++b) {
+    std::uint8_t* dst = fr.b->rplanes + b * g.rplane_stride + static_cast<std::size_t>(y) * g.rlen + g.roff;
+    const std::uint8_t* src = rtmp + static_cast<std::size_t>(b) * g.width;
+    for (int xr = 0; xr < g.width; ++xr) dst[g.width - 1 - xr] = src[xr];
+  }
+  StereoFlagsRow(fr.f->left_padded + off, fr.f->right_padded + off, p.pitch, p.width, p.saturation, p.texture_min_sum,
+           colsum, fr.b->flags + static_cast<std::size_t>(y) * g.width);
+}
+
+// Matching costs C(x, y, k), k in [0, dv): Hamming distance of the census strings, 62 where the
+// right pixel x - min_disp - k is outside the image (padding lanes k >= num_disp: don't care).
+template <int NC>
+NRSLAM_AI void Cost(const Frame& fr, int x, int y, std::uint8_t* out) {
+  const FastGeometry& g = *fr.g;
+  const std::uint8_t* lp = fr.b->lplanes + static_cast<std::size_t>(y) * g.width + x;
+  VB lb[8];
+  for (int b = 0; b < 8; ++b) lb[b] = SplatB(lp[b * g.lplane_stride]);
+  const std::uint8_t* rp =
+      fr.b->rplanes + static_cast<std::size_t>(y) * g.rlen + g.roff + (g.width - 1 - x) + g.min_disp;
+  const int khi = x - g.min_disp;                   // last k inside the image
+  const int klo = x - g.min_disp - (g.width - 1);   // first k inside the image
+  const bool masked = klo > 0 || khi < g.num_disp - 1;
+  for (int i = 0; i < Chunks<NC>(g); ++i) {
+    VB acc = {};
+    for (int b = 0; b < 8; ++b) acc += PopCount8(LoadB(rp + b * g.rplane_stride + i * VW) ^ lb[b]);
+    if (masked) {
+      const VB iota = LoadB(g.iota8);
+      const int lo = std::clamp(klo - i * VW, 0, VW), hi = std::clamp(khi - i * VW + 1, 0, VW);
+      const VB inside = reinterpret_cast<VB>(iota >= SplatB(lo)) & reinterpret_cast<VB>(iota < SplatB(hi));
+      acc = (acc & inside) | (SplatB(kernels::kMaxCensusCost) & ~inside);
+    }
+    StoreB(out + i * VW, acc);
+  }
+}
+
+// One SGM step: out = C + min(prev, prev(k -+ 1) + P1, pm + p2) - pm, padding lanes = big.
+// `prev` and `out` may be the same buffer. Returns min(out).
+template <int NC>
+NRSLAM_AI int Step(const FastGeometry& g, const std::uint8_t* prev, const std::uint8_t* cost, std::uint8_t* out, int pm,
+                   int p2) {
+  const VB jump = SplatB(pm + p2), pmv = SplatB(pm), p1v = SplatB(g.p1), bigv = SplatB(g.big);
+  const VB keep = LoadB(g.keep_last), padbig = LoadB(g.big_last);
+  VB vmin = bigv, before = bigv, a = LoadB(prev);
+  for (int i = 0; i < Chunks<NC>(g); ++i) {
+    const VB after = i + 1 < Chunks<NC>(g) ? LoadB(prev + (i + 1) * VW) : bigv;
+    const VB t = MinB(MinB(a, MinB(ShiftUp(before, a), ShiftDown(a, after)) + p1v), jump);
+    VB l = LoadB(cost + i * VW) + (t - pmv);
+    if (i + 1 == Chunks<NC>(g)) l = (l & keep) | padbig;
+    StoreB(out + i * VW, l);
+    vmin = MinB(vmin, l);
+    before = a;
+    a = after;
+  }
+  return HMinB(vmin);
+}
+// The first step of a path: out = C, padding lanes = big.
+template <int NC>
+NRSLAM_AI int StepStart(const FastGeometry& g, const std::uint8_t* cost, std::uint8_t* out) {
+  const VB keep = LoadB(g.keep_last), padbig = LoadB(g.big_last);
+  VB vmin = SplatB(g.big);
+  for (int i = 0; i < Chunks<NC>(g); ++i) {
+    VB l = LoadB(cost + i * VW);
+    if (i + 1 == Chunks<NC>(g)) l = (l & keep) | padbig;
+    StoreB(out + i * VW, l);
+    vmin = MinB(vmin, l);
+  }
+  return HMinB(vmin);
+}
+
+// Pass 1: bottom-up path over all rows for columns [xa, xb), keeping checkpoints.
+template <int NC>
+void BottomUpCheckpointsT(const Frame& fr, int xa, int xb, std::uint8_t* cost_tmp) {
+  const FastGeometry& g = *fr.g;
+  const kernels::StereoParams& p = *fr.p;
+  FastBuffers& b = *fr.b;
+  for (int y = g.height - 1; y >= 0; --y) {
+    for (int x = xa; x < xb; ++x) {
+      std::uint8_t* state = b.bu_state + static_cast<std::size_t>(x) * g.dv;
+      Cost<NC>(fr, x, y, cost_tmp);
+      if (y == g.height - 1) {
+        b.bu_pm[x] = StepStart<NC>(g, cost_tmp, state);
+      } else {
+        const int p2 = kernels::EdgeP2(p.p1, p.p2, p.p2_gamma, Intensity(fr, x, y), Intensity(fr, x, y + 1));
+        b.bu_pm[x] = Step<NC>(g, state, cost_tmp, state, b.bu_pm[x], p2);
+      }
+    }
+    if (y > 0 && y % g.block_rows == 0) {
+      const int blk = y / g.block_rows;
+      std::memcpy(b.ckpt + (static_cast<std::size_t>(blk) * g.width + xa) * g.dv,
+                  b.bu_state + static_cast<std::size_t>(xa) * g.dv, static_cast<std::size_t>(xb - xa) * g.dv);
+      std::memcpy(b.ckpt_pm + static_cast<std::size_t>(blk) * g.width + xa, b.bu_pm + xa,
+                  static_cast<std::size_t>(xb - xa) * sizeof(int));
+    }
+  }
+}
+
+// Pass 2a: block rows [y0, y1), columns [xa, xb): costs, bottom-up (from the checkpoint of the
+// next block) and top-down paths into the block buffers.
+template <int NC>
+void BlockVerticalT(const Frame& fr, int blk, int y0, int y1, int xa, int xb) {
+  const FastGeometry& g = *fr.g;
+  const kernels::StereoParams& p = *fr.p;
+  FastBuffers& b = *fr.b;
+  const std::size_t dv = static_cast<std::size_t>(g.dv);
+  auto at = [&](std::uint8_t* base, int y, int x) { return base + (static_cast<std::size_t>(y - y0) * g.width + x) * dv; };
+  const bool last_block = y1 == g.height;
+  for (int y = y1 - 1; y >= y0; --y) {
+    for (int x = xa; x < xb; ++x) {
+      std::uint8_t* c = at(b.blk_cost, y, x);
+      Cost<NC>(fr, x, y, c);
+      std::uint8_t* out = at(b.blk_bu, y, x);
+      if (last_block && y == y1 - 1) {
+        b.bu_pm[x] = StepStart<NC>(g, c, out);
+      } else {
+        const std::uint8_t* prev = y == y1 - 1 ? b.ckpt + (static_cast<std::size_t>(blk + 1) * g.width + x) * dv
+                                               : at(b.blk_bu, y + 1, x);
+        const int pm = y == y1 - 1 ? b.ckpt_pm[static_cast<std::size_t>(blk + 1) * g.width + x] : b.bu_pm[x];
+        const int p2 = kernels::EdgeP2(p.p1, p.p2, p.p2_gamma, Intensity(fr, x, y), Intensity(fr, x, y + 1));
+        b.bu_pm[x] = Step<NC>(g, prev, c, out, pm, p2);
+      }
+    }
+  }
+  for (int y = y0; y < y1; ++y) {
+    for (int x = xa; x < xb; ++x) {
+      const std::uint8_t* c = at(b.blk_cost, y, x);
+      std::uint8_t* out = at(b.blk_td, y, x);
+      if (y == 0) {
+        b.td_pm[x] = StepStart<NC>(g, c, out);
+      } else {
+        const std::uint8_t* prev = y == y0 ? b.td_state + static_cast<std::size_t>(x) * dv : at(b.blk_td, y - 1, x);
+        const int p2 = kernels::EdgeP2(p.p1, p.p2, p.p2_gamma, Intensity(fr, x, y), Intensity(fr, x, y - 1));
+        b.td_pm[x] = Step<NC>(g, prev, c, out, b.td_pm[x], p2);
+      }
+    }
+  }
+  std::memcpy(b.td_state + static_cast<std::size_t>(xa) * dv, at(b.blk_td, y1 - 1, xa),
+              static_cast<std::size_t>(xb - xa) * dv);
+}
+
+// Pass 2b, one row: state of its horizontal paths and decisions.
+template <int NC>
+struct RowState {
+  static constexpr int kCap = NC > 0 ? NC : kMaxChunks;
+  alignas(64) std::uint8_t path[kCap * VW];          // current horizontal path costs
+  alignas(64) std::int16_t win_cost[kCap * VW];  // right-view window (RowLeftToRight), dv lanes
+  alignas(64) std::int16_t win_k[kCap * VW];
+  alignas(64) std::uint16_t sum[kCap * VW];  // 4-path sum of the current pixel
+  int y = 0;
+  const std::uint8_t* cost = nullptr;  // block buffers of the row
+  const std::uint8_t* td = nullptr;
+  const std::uint8_t* bu = nullptr;
+  RowBuffers* s = nullptr;
+  int pm = 0;
+};
+
+// Right-to-left path at pixel x, its costs kept (8 bits) for the left-to-right pass.
+template <int NC>
+NRSLAM_AI void RowRightToLeft(const Frame& fr, RowState<NC>& r, int x) {
+  const FastGeometry& g = *fr.g;
+  const kernels::StereoParams& p = *fr.p;
+  const std::size_t dv = static_cast<std::size_t>(g.dv);
+  constexpr int HW = VW / 2;
+  std::uint8_t* l = r.path;
+  const std::uint8_t* c = r.cost + x * dv;
+  if (x == g.width - 1) {
+    r.pm = StepStart<NC>(g, c, l);
+  } else {
+    const int p2 = kernels::EdgeP2(p.p1, p.p2, p.p2_gamma, Intensity(fr, x, r.y), Intensity(fr, x + 1, r.y));
+    r.pm = Step<NC>(g, l, c, l, r.pm, p2);
+  }
+  std::uint8_t* rl = r.s->rl + x * dv;
+  for (int i = 0; i < Chunks<NC>(g); ++i) StoreB(rl + i * VW, LoadB(l + i * VW));
+}
+
+// Left-to-right path at pixel x, then the decisions of x with the complete sum.
+template <int NC>
+NRSLAM_AI void RowLeftToRight(const Frame& fr, RowState<NC>& r, int x) {
+  const FastGeometry& g = *fr.g;
+  const kernels::StereoParams& p = *fr.p;
+  const std::size_t dv = static_cast<std::size_t>(g.dv);
+  constexpr int HW = VW / 2;
+  VS lane_idx;
+  std::memcpy(&lane_idx, g.iota16, sizeof(lane_idx));
+  const VH big16 = SplatH(0xFFFF);
+  const std::uint16_t* padmask = g.pad16;  // 0xFFFF on padding lanes
+  const int w = g.width;
+  const int nh = Chunks<NC>(g) * 2;  // 16-bit vectors per pixel
+  std::uint8_t* l = r.path;
+  const std::uint8_t* c = r.cost + x * dv;
+  if (x == 0) {
+    r.pm = StepStart<NC>(g, c, l);
+  } else {
+    const int p2 = kernels::EdgeP2(p.p1, p.p2, p.p2_gamma, Intensity(fr, x, r.y), Intensity(fr, x - 1, r.y));
+    r.pm = Step<NC>(g, l, c, l, r.pm, p2);
+  }
+  // The 4-path sum of pixel x; padding lanes 0xFFFF, so that no minimum below picks them.
+  std::uint16_t* sx = r.sum;
+  VH vm = big16;
+  {
+    const std::uint8_t* td = r.td + x * dv;
+    const std::uint8_t* bu = r.bu + x * dv;
+    const std::uint8_t* rl = r.s->rl + x * dv;
+    for (int i = 0; i < Chunks<NC>(g); ++i) {
+      const VB a = LoadB(td + i * VW), bb = LoadB(bu + i * VW), cr = LoadB(rl + i * VW), cc = LoadB(l + i * VW);
+      const VH lo = (WidenLo(a) + WidenLo(bb) + WidenLo(cr) + WidenLo(cc)) | LoadH(padmask + i * VW);
+      const VH hi = (WidenHi(a) + WidenHi(bb) + WidenHi(cr) + WidenHi(cc)) | LoadH(padmask + i * VW + HW);
+      StoreH(sx + i * VW, lo);
+      StoreH(sx + i * VW + HW, hi);
+      vm = MinH(vm, MinH(lo, hi));
+    }
+  }
+  const int c1 = HMinH(vm);
+  int best = 0;
+  {
+    const VH target = SplatH(c1);
+    for (int j = 0; j < nh; ++j) {
+      const VH eq = reinterpret_cast<VH>(LoadH(sx + j * HW) == target);
+#if NRSLAM_LEVEL == 2
+      const unsigned m = _mm512_movepi16_mask(reinterpret_cast<__m512i>(eq));
+      if (m != 0) {
+        best = j * HW + __builtin_ctz(m);
+        break;
+      }
+#elif NRSLAM_LEVEL == 1
+      const unsigned m = static_cast<unsigned>(_mm256_movemask_epi8(reinterpret_cast<__m256i>(eq)));
+      if (m != 0) {
+        best = j * HW + __builtin_ctz(m) / 2;
+        break;
+      }
+#else
+      if (AnyH(eq)) {
+        best = j * HW;
+        while (sx[best] != c1) ++best;
+        break;
+      }
+#endif
+    }
+  }
+  VH vm2 = big16;
+  {
+    const VS lo = VS{} + static_cast<std::int16_t>(best - 1), hi = VS{} + static_cast<std::int16_t>(best + 1);
+    for (int j = 0; j < nh; ++j) {
+      const VS idx = lane_idx + static_cast<std::int16_t>(j * HW);
+      const VH excl = reinterpret_cast<VH>((idx >= lo) & (idx <= hi));
+      vm2 = MinH(vm2, LoadH(sx + j * HW) | excl);
+    }
+  }
+  const int m2 = HMinH(vm2);
+  const int c2 = m2 == 0xFFFF ? 0x7FFFFFFF : m2;
+  r.s->wta[x] = kernels::WtaFromBest(sx, best, c1, c2, p);
+  // Right view: left pixel x at index k matches right pixel xr = x - min_disp - k, i.e. j =
+  // (w - 1) - xr = j0 + k. A window of num_disp slots, slot k = lineage j0 + k, holds the
+  // running first minimum over k (ascending x is ascending k within a lineage); moving to x + 1
+  // shifts every lineage up one slot and evicts slot num_disp - 1, whose minimum is then final.
+  // Slots of lineages outside the image (j < 0 or j >= w) and padding slots are never read out.
+  // (Kept in registers/aligned memory: no reloads of partially overlapping stores.)
+  const int j0 = (w - 1) - x + p.min_disp;
+  VS* wc = reinterpret_cast<VS*>(r.win_cost);
+  VS* wk = reinterpret_cast<VS*>(r.win_k);
+  const VS fresh_c = VS{} + static_cast<std::int16_t>(0x7FFF), fresh_k = VS{} + static_cast<std::int16_t>(-1);
+  if (x == 0) {
+    for (int j = 0; j < nh; ++j) {
+      wc[j] = fresh_c;
+      wk[j] = fresh_k;
+    }
+  } else {
+    const int jev = j0 + 1 + (p.num_disp - 1);  // lineage of slot num_disp - 1 at x - 1
+    if (jev >= 0 && jev < w) r.s->rk[jev] = r.win_k[p.num_disp - 1];
+    VS bc = fresh_c, bk = fresh_k;
+    for (int j = 0; j < nh; ++j) {
+      const VS ac = wc[j], ak = wk[j];
+      wc[j] = ShiftUpS(bc, ac);
+      wk[j] = ShiftUpS(bk, ak);
+      bc = ac;
+      bk = ak;
+    }
+  }
+  for (int j = 0; j < nh; ++j) {
+    const VS sv = reinterpret_cast<VS>(LoadH(sx + j * HW));
+    const VS upd = sv < wc[j];
+    wc[j] = upd ? sv : wc[j];
+    wk[j] = upd ? lane_idx + static_cast<std::int16_t>(j * HW) : wk[j];
+  }
+  if (x == w - 1)
+    for (int k = 0; k < p.num_disp; ++k)
+      if (j0 + k >= 0 && j0 + k < w) r.s->rk[j0 + k] = r.win_k[k];
+}
+
+// Pass 2b: rows [ya, ya + R) of the block [y0, ...): horizontal paths, sum, winner-take-all,
+// right view, decision. The R rows are interleaved so that their dependency chains overlap.
+template <int NC, int R>
+void BlockRowsT(const Frame& fr, int y0, int ya, RowBuffers* const* bufs) {
+  const FastGeometry& g = *fr.g;
+  const kernels::StereoParams& p = *fr.p;
+  const FastBuffers& b = *fr.b;
+  const int w = g.width;
+  const std::size_t dv = static_cast<std::size_t>(g.dv);
+  RowState<NC> rs[R];
+  for (int i = 0; i < R; ++i) {
+    const std::size_t rbase = static_cast<std::size_t>(ya + i - y0) * w;
+    rs[i].y = ya + i;
+    rs[i].cost = b.blk_cost + rbase * dv;
+    rs[i].td = b.blk_td + rbase * dv;
+    rs[i].bu = b.blk_bu + rbase * dv;
+    rs[i].s = bufs[i];
+    std::fill(bufs[i]->rk, bufs[i]->rk + w, static_cast<std::int16_t>(-1));
+  }
+  for (int x = w - 1; x >= 0; --x)
+    for (int i = 0; i < R; ++i) RowRightToLeft<NC>(fr, rs[i], x);
+  for (int x = 0; x < w; ++x)
+    for (int i = 0; i < R; ++i) RowLeftToRight<NC>(fr, rs[i], x);
+  for (int i = 0; i < R; ++i) {
+    const std::size_t row = static_cast<std::size_t>(ya + i) * w;
+    std::int16_t* rrow = b.right_disp + row;
+    const std::int16_t* rk = bufs[i]->rk;
+    for (int xr = 0; xr < w; ++xr) rrow[xr] = rk[(w - 1) - xr];
+    const std::uint8_t* flags = b.flags + row;
+    const kernels::WtaResult* wta = bufs[i]->wta;
+    for (int x = 0; x < w; ++x) {
+      const std::size_t j = row + x;
+      const bool ok = kernels::FinalizePixel(wta[x], x, flags, rrow, p);
+      fr.f->out_disparity[j] = ok ? wta[x].disparity : std::numeric_limits<float>::quiet_NaN();
+      fr.f->out_confidence[j] = ok ? wta[x].confidence : 0.0f;
+      fr.f->out_valid[j] = ok ? 255 : 0;
+    }
+  }
+}
+
+// Rows [ya, yb) of the block starting at y0, two at a time.
+template <int NC>
+void BlockRowsN(const Frame& fr, int y0, int ya, int yb, RowBuffers* const* bufs) {
+  int y = ya;
+  for (; y + 2 <= yb; y += 2) BlockRowsT<NC, 2>(fr, y0, y, bufs);
+  if (y < yb) BlockRowsT<NC, 1>(fr, y0, y, bufs);
+}
+
+// Entry points: the vector count per pixel as a compile-time constant where it is small.
+#define NRSLAM_STEREO_DISPATCH_NC(call) \
+  switch (fr.g->nc) {                   \
+    case 1: call(1); break;             \
+    case 2: call(2); break;             \
+    case 3: call(3); break;             \
+    case 4: call(4); break;             \
+    default: call(0); break;            \
+  }
+void BottomUpCheckpoints(const Frame& fr, int xa, int xb, std::uint8_t* cost_tmp) {
+#define NRSLAM_CALL(n) BottomUpCheckpointsT<n>(fr, xa, xb, cost_tmp)
+  NRSLAM_STEREO_DISPATCH_NC(NRSLAM_CALL)
+#undef NRSLAM_CALL
+}
+void BlockVertical(const Frame& fr, int blk, int y0, int y1, int xa, int xb) {
+#define NRSLAM_CALL(n) BlockVerticalT<n>(fr, blk, y0, y1, xa, xb)
+  NRSLAM_STEREO_DISPATCH_NC(NRSLAM_CALL)
+#undef NRSLAM_CALL
+}
+void BlockRows(const Frame& fr, int y0, int ya, int yb, RowBuffers* const* bufs) {
+#define NRSLAM_CALL(n) BlockRowsN<n>(fr, y0, ya, yb, bufs)
+  NRSLAM_STEREO_DISPATCH_NC(NRSLAM_CALL)
+#undef NRSLAM_CALL
+}
+#undef NRSLAM_STEREO_DISPATCH_NC
+
+#undef NRSLAM_AI
