@@ -132,6 +132,9 @@ struct KernelTable {
 
 #pragma GCC diagnostic push
 #pragma GCC diagnostic ignored "-Wpsabi"
+// GCC 12 reports its own AVX-512 intrinsics (_mm512_extracti64x4_epi64 and friends) as using an
+// uninitialised value once inlined here; a false positive.
+#pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
 
 namespace fast::generic {
 #define NRSLAM_VW 16

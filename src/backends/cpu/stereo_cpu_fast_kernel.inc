@@ -64,6 +64,12 @@ NRSLAM_AI VS ShiftUpSI(VS before, VS a, std::index_sequence<I...>) {
 // 16-bit lanes: out[k] = a[k - 1], out[0] = before[last].
 NRSLAM_AI VS ShiftUpS(VS before, VS a) { return ShiftUpSI(before, a, std::make_index_sequence<VW / 2>{}); }
 
+template <std::size_t... I>
+NRSLAM_AI VB ReverseI(VB v, std::index_sequence<I...>) {
+  return __builtin_shufflevector(v, v, (VW - 1 - I)...);
+}
+NRSLAM_AI VB Reverse(VB v) { return ReverseI(v, std::make_index_sequence<VW>{}); }
+
 template <int S, std::size_t... I>
 NRSLAM_AI VB RotB(VB v, std::index_sequence<I...>) {
   return __builtin_shufflevector(v, v, ((I + S) % VW)...);
@@ -202,7 +208,9 @@ void CensusRow(const Frame& fr, int y, int* colsum, std::uint8_t* rtmp) {
   for (int b = 0; b < 8; ++b) {
     std::uint8_t* dst = fr.b->rplanes + b * g.rplane_stride + static_cast<std::size_t>(y) * g.rlen + g.roff;
     const std::uint8_t* src = rtmp + static_cast<std::size_t>(b) * g.width;
-    for (int xr = 0; xr < g.width; ++xr) dst[g.width - 1 - xr] = src[xr];
+    int xr = 0;
+    for (; xr + VW <= g.width; xr += VW) StoreB(dst + g.width - VW - xr, Reverse(LoadB(src + xr)));
+    for (; xr < g.width; ++xr) dst[g.width - 1 - xr] = src[xr];
   }
   StereoFlagsRow(fr.f->left_padded + off, fr.f->right_padded + off, p.pitch, p.width, p.saturation, p.texture_min_sum,
            colsum, fr.b->flags + static_cast<std::size_t>(y) * g.width);
@@ -360,7 +368,6 @@ NRSLAM_AI void RowRightToLeft(const Frame& fr, RowState<NC>& r, int x) {
   const FastGeometry& g = *fr.g;
   const kernels::StereoParams& p = *fr.p;
   const std::size_t dv = static_cast<std::size_t>(g.dv);
-  constexpr int HW = VW / 2;
   std::uint8_t* l = r.path;
   const std::uint8_t* c = r.cost + x * dv;
   if (x == g.width - 1) {
