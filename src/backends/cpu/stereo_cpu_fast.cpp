@@ -4,8 +4,11 @@
 
 #include <tbb/enumerable_thread_specific.h>
 #include <tbb/parallel_for.h>
+#include <tbb/task_arena.h>
 
 #include <algorithm>
+#include <atomic>
+#include <thread>
 #include <ctime>
 #include <cstdio>
 #include <cstdlib>
@@ -112,6 +115,7 @@ struct Frame {
 
 struct Workspace {
   AlignedBytes lplanes, rplanes, bu_state, td_state, ckpt, blk_cost, pad16;
+  std::vector<AlignedBytes> lane_blocks;  // block buffers of each thread's loop
   std::vector<int> bu_pm, td_pm, ckpt_pm;
   tbb::enumerable_thread_specific<RowScratch> scratch;
 };
@@ -262,10 +266,12 @@ Status ComputeStereoFast(const Context& ctx, const kernels::StereoParams& p, con
   w.bu_state.Resize(rowvol);
   w.td_state.Resize(rowvol);
   w.ckpt.Resize(rowvol * g.nblocks);
-  // The three block buffers in one allocation, staggered by 1 KiB + 64 bytes so that their
-  // elements of one pixel do not share the low address bits (4K aliasing of loads and stores).
+  // Two sets (even and odd blocks, so that the rows of one block and the vertical pass of the
+  // next can run at the same time) of the three block buffers in one allocation, staggered by
+  // 1 KiB + 64 bytes so that their elements of one pixel do not share the low address bits (4K
+  // aliasing of loads and stores).
   const std::size_t blk_bytes = (rowvol * kBlockRows + 1088 + 63) / 64 * 64;
-  w.blk_cost.Resize(3 * blk_bytes + 2 * 1088);
+  w.blk_cost.Resize(6 * (blk_bytes + 1088));
   w.bu_pm.resize(p.width);
   w.td_pm.resize(p.width);
   w.ckpt_pm.resize(static_cast<std::size_t>(p.width) * g.nblocks);
@@ -281,10 +287,14 @@ Status ComputeStereoFast(const Context& ctx, const kernels::StereoParams& p, con
   b.td_pm = w.td_pm.data();
   b.ckpt = w.ckpt.ptr;
   b.ckpt_pm = w.ckpt_pm.data();
-  b.blk_cost = w.blk_cost.ptr;
-  b.blk_td = w.blk_cost.ptr + blk_bytes + 1088;
-  b.blk_bu = w.blk_cost.ptr + 2 * (blk_bytes + 1088);
-  const Frame fr{&g, &p, &f, &b};
+  FastBuffers bs[2] = {b, b};
+  for (int i = 0; i < 2; ++i) {
+    bs[i].blk_cost = w.blk_cost.ptr + (3 * i) * (blk_bytes + 1088);
+    bs[i].blk_td = w.blk_cost.ptr + (3 * i + 1) * (blk_bytes + 1088);
+    bs[i].blk_bu = w.blk_cost.ptr + (3 * i + 2) * (blk_bytes + 1088);
+  }
+  const Frame frs[2] = {{&g, &p, &f, &bs[0]}, {&g, &p, &f, &bs[1]}};
+  const Frame& fr = frs[0];
 
   static const bool kProfile = std::getenv("NRSLAM_STEREO_PROFILE") != nullptr;
   // Thread CPU time of the calling thread (with one thread: the whole work, unaffected by load).
@@ -311,20 +321,66 @@ Status ComputeStereoFast(const Context& ctx, const kernels::StereoParams& p, con
       kt->bottom_up(fr, r.begin(), r.end(), tmp.ptr);
     });
     t_bu = since(t0);
-    for (int blk = 0; blk < g.nblocks; ++blk) {
-      const int y0 = blk * kBlockRows, y1 = std::min(p.height, y0 + kBlockRows);
-      t0 = now();
-      tbb::parallel_for(tbb::blocked_range<int>(0, p.width, kColumnGrain), [&](const auto& r) {
-        kt->block_vertical(fr, blk, y0, y1, r.begin(), r.end());
+    auto block_y = [&](int blk, int* y0, int* y1) {
+      *y0 = blk * kBlockRows;
+      *y1 = std::min(p.height, *y0 + kBlockRows);
+    };
+    auto vertical = [&](int blk, int xa, int xb) {
+      int y0, y1;
+      block_y(blk, &y0, &y1);
+      kt->block_vertical(frs[blk & 1], blk, y0, y1, xa, xb);
+    };
+    auto rows = [&](int blk, int ya, int yb) {
+      int y0, y1;
+      block_y(blk, &y0, &y1);
+      RowScratch& s = w.scratch.local();
+      s.Prepare(p.width, g.dv, vw);
+      kt->block_rows(frs[blk & 1], y0, ya, yb, s.ptrs);
+    };
+    if (kProfile) {  // the passes one after the other, to time them
+      for (int blk = 0; blk < g.nblocks; ++blk) {
+        int y0, y1;
+        block_y(blk, &y0, &y1);
+        t0 = now();
+        tbb::parallel_for(tbb::blocked_range<int>(0, p.width, kColumnGrain),
+                          [&](const auto& r) { vertical(blk, r.begin(), r.end()); });
+        t_vert += since(t0);
+        t0 = now();
+        tbb::parallel_for(tbb::blocked_range<int>(y0, y1, 2), [&](const auto& r) { rows(blk, r.begin(), r.end()); });
+        t_rows += since(t0);
+      }
+    } else {
+      // Blocks are claimed in order by one loop per thread; a loop runs the vertical pass of its
+      // block (all columns) as soon as the previous block's vertical pass is done (the top-down
+      // state is handed on), then the rows of its block, so that the block buffers stay in the
+      // cache of the core that wrote them and the passes of different blocks overlap. A loop
+      // waits only for a block already claimed by a running loop, so this cannot dead-lock,
+      // whatever number of threads runs the loops.
+      const int lanes = std::max(1, tbb::this_task_arena::max_concurrency());
+      if (static_cast<int>(w.lane_blocks.size()) < lanes) w.lane_blocks.resize(lanes);
+      std::vector<FastBuffers> lane_bufs(lanes, b);
+      for (int i = 0; i < lanes; ++i) {
+        w.lane_blocks[i].Resize(3 * (blk_bytes + 1088));
+        lane_bufs[i].blk_cost = w.lane_blocks[i].ptr;
+        lane_bufs[i].blk_td = w.lane_blocks[i].ptr + (blk_bytes + 1088);
+        lane_bufs[i].blk_bu = w.lane_blocks[i].ptr + 2 * (blk_bytes + 1088);
+      }
+      std::atomic<int> next_block{0}, vertical_done{0};
+      tbb::parallel_for(tbb::blocked_range<int>(0, lanes, 1), [&](const auto& r) {
+        for (int lane = r.begin(); lane < r.end(); ++lane) {
+          const Frame lf{&g, &p, &f, &lane_bufs[lane]};
+          for (int blk = next_block.fetch_add(1); blk < g.nblocks; blk = next_block.fetch_add(1)) {
+            int y0, y1;
+            block_y(blk, &y0, &y1);
+            while (vertical_done.load(std::memory_order_acquire) < blk) std::this_thread::yield();
+            kt->block_vertical(lf, blk, y0, y1, 0, p.width);
+            vertical_done.store(blk + 1, std::memory_order_release);
+            RowScratch& s = w.scratch.local();
+            s.Prepare(p.width, g.dv, vw);
+            kt->block_rows(lf, y0, y0, y1, s.ptrs);
+          }
+        }
       });
-      t_vert += since(t0);
-      t0 = now();
-      tbb::parallel_for(tbb::blocked_range<int>(y0, y1, 2), [&](const auto& r) {
-        RowScratch& s = w.scratch.local();
-        s.Prepare(p.width, g.dv, vw);
-        kt->block_rows(fr, y0, r.begin(), r.end(), s.ptrs);
-      });
-      t_rows += since(t0);
     }
   });
   if (kProfile)
