@@ -92,7 +92,7 @@ struct RowScratch {
   std::vector<std::int16_t> rk[2];
   std::vector<kernels::WtaResult> wta[2];
   RowBuffers rows[2];
-  RowBuffers* ptrs[2] = {&rows[0], &rows[1]};
+  RowBuffers* ptrs[2] = {nullptr, nullptr};
   void Prepare(int width, int dv, int vw) {
     const std::size_t rl_bytes = static_cast<std::size_t>(width) * dv;
     for (int i = 0; i < 2; ++i) {
@@ -102,6 +102,7 @@ struct RowScratch {
       wta[i].resize(static_cast<std::size_t>(width));
       rows[i].rk = rk[i].data();
       rows[i].wta = wta[i].data();
+      ptrs[i] = &rows[i];
     }
   }
 };
