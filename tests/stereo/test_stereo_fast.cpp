@@ -86,7 +86,9 @@ TEST_CASE("Fast CPU stereo kernel: every level equals the reference bit for bit"
   // rows, ranges with padding lanes, a negative minimum, and one range of 224.
   const Case cases[] = {{101, 37, 0, 32, 24, 9.0, 0.05},   {160, 64, -5, 27, 24, 6.0, 0.0},
                         {130, 41, 3, 100, 0, 40.0, 0.1},  {240, 24, 0, 224, 24, 60.0, 0.2},
-                        {96, 50, 0, 64, 24, 12.0, -0.05}, {77, 9, -20, 13, 24, -4.0, 0.02}};
+                        {96, 50, 0, 64, 24, 12.0, -0.05}, {77, 9, -20, 13, 24, -4.0, 0.02},
+                        {40, 5, 0, 40, 24, 6.0, 0.0},     {24, 30, 2, 18, 24, 5.0, 0.05},
+                        {24, 12, -20, 20, 24, 3.0, 0.0}};  // more disparities than columns
   const char* levels[] = {"generic", "avx2", "avx512"};
   for (const Case& c : cases) {
     auto pair = test::PlanePair(c.w, c.h, c.a, c.bx, 0.03, static_cast<std::uint32_t>(c.w * 31 + c.h));
@@ -110,7 +112,7 @@ TEST_CASE("Fast CPU stereo kernel: every level equals the reference bit for bit"
       const StereoResult fast = RunWith(level, pair.left, pair.right, o);
       INFO("level " << level << ", " << c.w << "x" << c.h << ", range [" << c.min_d << ", " << c.max_d << ")");
       CHECK(Differences(ref, fast) == 0);
-      CHECK(ref.valid_fraction > 0.3);
+      CHECK(ref.valid_fraction > (c.w < 64 ? 0.0 : 0.3));
     }
   }
 }
