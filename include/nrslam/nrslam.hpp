@@ -38,3 +38,4 @@
 #include "nrslam/core/triangle_mesh.hpp"
 #include "nrslam/volumetric/temperature.hpp"
 #include "nrslam/volumetric/tsdf_volume.hpp"
+#include "nrslam/features/native_orb.hpp"

@@ -9,14 +9,18 @@
 #include <string_view>
 #include <vector>
 
+#include "nrslam/core/backend.hpp"
 #include "nrslam/core/camera.hpp"
 #include "nrslam/core/status.hpp"
+#include "nrslam/features/native_orb.hpp"
 #include "nrslam/export.hpp"
 
 namespace nrslam {
 
-enum class FeatureType { kOrb, kSift, kAkaze };
-NRSLAM_EXPORT std::string_view ToString(FeatureType t);                 // "orb", "sift", "akaze"
+// kNativeOrb: our own FAST + rotated BRIEF (nrslam/features/native_orb.hpp), which runs on the
+// matcher's context backend (CPU or CUDA); the others are OpenCV's, always on the CPU.
+enum class FeatureType { kOrb, kSift, kAkaze, kNativeOrb };
+NRSLAM_EXPORT std::string_view ToString(FeatureType t);  // "orb", "sift", "akaze", "native-orb"
 NRSLAM_EXPORT Expected<FeatureType> ParseFeatureType(std::string_view text);
 
 struct NRSLAM_EXPORT FeatureMatcherOptions {
@@ -32,6 +36,9 @@ struct NRSLAM_EXPORT FeatureMatcherOptions {
   // keypoints of the whole image). Both 0 or both >= 1.
   int grid_cols = 0;
   int grid_rows = 0;
+  // kNativeOrb only: FAST threshold, pyramid levels and scale. Its max_features, grid_cols and
+  // grid_rows are ignored (the fields above are used).
+  NativeOrbOptions native;
   Status Validate() const;
 };
 
@@ -43,17 +50,24 @@ struct FeatureMatches {
   int rejected_ratio = 0;               // matches removed by the ratio test
   int rejected_mutual = 0;              // by the mutual check
   int capped = 0;                       // by max_matches
+  BackendKind backend = BackendKind::kCpu;  // what ran the descriptor matching
 };
 
 // Keypoints and descriptors of one image (Detect), reusable across Match calls.
 struct FeatureSet {
   std::vector<cv::KeyPoint> keypoints;
   cv::Mat descriptors;
+  BackendKind backend = BackendKind::kCpu;  // what ran the detection
+  // kNativeOrb: the native result (descriptors also on the device for the CUDA backend).
+  std::shared_ptr<const NativeOrbFeatures> native;
 };
 
 class NRSLAM_EXPORT FeatureMatcher {
  public:
+  // A matcher on the CPU; kNativeOrb then runs on a CPU context with the default thread count.
   static Expected<FeatureMatcher> Create(const FeatureMatcherOptions& options = {});
+  // kNativeOrb runs on ctx's backend (CUDA when ctx is CUDA); OpenCV's types ignore ctx.
+  static Expected<FeatureMatcher> Create(const Context& ctx, const FeatureMatcherOptions& options = {});
 
   // Detects, describes and matches two images (8-bit gray or BGR). Errors: empty image, wrong type
   // (which image is named). No features is not an error: the result is empty.
@@ -67,6 +81,7 @@ class NRSLAM_EXPORT FeatureMatcher {
 
  private:
   FeatureMatcherOptions options_;
+  std::shared_ptr<const NativeOrb> native_;  // kNativeOrb only
 };
 
 struct LiftedMatches {

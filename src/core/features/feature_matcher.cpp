@@ -3,6 +3,7 @@
 #include <algorithm>
 #include <cctype>
 #include <cmath>
+#include <cstring>
 #include <numeric>
 #include <opencv2/features2d.hpp>
 #include <opencv2/imgproc.hpp>
@@ -17,6 +18,7 @@ std::string_view ToString(FeatureType t) {
     case FeatureType::kOrb: return "orb";
     case FeatureType::kSift: return "sift";
     case FeatureType::kAkaze: return "akaze";
+    case FeatureType::kNativeOrb: return "native-orb";
   }
   return "unknown";
 }
@@ -27,7 +29,9 @@ Expected<FeatureType> ParseFeatureType(std::string_view text) {
   if (s == "orb") return FeatureType::kOrb;
   if (s == "sift") return FeatureType::kSift;
   if (s == "akaze") return FeatureType::kAkaze;
-  return InvalidArgument("unknown feature type '" + std::string(text) + "' (expected orb, sift or akaze)");
+  if (s == "native-orb" || s == "native_orb") return FeatureType::kNativeOrb;
+  return InvalidArgument("unknown feature type '" + std::string(text) +
+                         "' (expected orb, sift, akaze or native-orb)");
 }
 
 Status FeatureMatcherOptions::Validate() const {
@@ -39,13 +43,38 @@ Status FeatureMatcherOptions::Validate() const {
   NRSLAM_CHECK_OPTION(kOwner, grid_cols, grid_cols >= 0 && (grid_cols == 0) == (grid_rows == 0),
                       ">= 0, and 0 exactly when grid_rows is 0");
   NRSLAM_CHECK_OPTION(kOwner, grid_rows, grid_rows >= 0 && grid_rows <= 64 && grid_cols <= 64, "in [0, 64]");
+  if (type == FeatureType::kNativeOrb) {
+    NativeOrbOptions n = native;
+    n.max_features = max_features;
+    n.grid_cols = grid_cols;
+    n.grid_rows = grid_rows;
+    Status s = n.Validate();
+    if (!s.ok()) return s.Prepend("FeatureMatcherOptions.native");
+  }
   return Status::Ok();
 }
 
 Expected<FeatureMatcher> FeatureMatcher::Create(const FeatureMatcherOptions& options) {
   NRSLAM_RETURN_IF_ERROR(options.Validate());
+  if (options.type == FeatureType::kNativeOrb) return Create(Context::Cpu(), options);
   FeatureMatcher m;
   m.options_ = options;
+  return m;
+}
+
+Expected<FeatureMatcher> FeatureMatcher::Create(const Context& ctx, const FeatureMatcherOptions& options) {
+  NRSLAM_RETURN_IF_ERROR(options.Validate());
+  FeatureMatcher m;
+  m.options_ = options;
+  if (options.type == FeatureType::kNativeOrb) {
+    NativeOrbOptions n = options.native;
+    n.max_features = options.max_features;
+    n.grid_cols = options.grid_cols;
+    n.grid_rows = options.grid_rows;
+    auto orb = NativeOrb::Create(ctx, n);
+    if (!orb.ok()) return orb.status().Prepend("FeatureMatcher::Create");
+    m.native_ = std::make_shared<const NativeOrb>(std::move(orb).value());
+  }
   return m;
 }
 
@@ -70,6 +99,7 @@ void DetectImpl(const FeatureMatcherOptions& o, const cv::Mat& gray, std::vector
       break;
     case FeatureType::kSift: f = cv::SIFT::create(ask); break;
     case FeatureType::kAkaze: f = cv::AKAZE::create(); break;
+    case FeatureType::kNativeOrb: f = cv::ORB::create(ask); break;  // not reached (native_ handles it)
   }
   f->detect(gray, kp);
   if (grid && !kp.empty()) {
@@ -101,6 +131,19 @@ Expected<FeatureSet> FeatureMatcher::Detect(const cv::Mat& image) const {
   cv::Mat g;
   if (image.channels() == 3) cv::cvtColor(image, g, cv::COLOR_BGR2GRAY); else g = image;
   FeatureSet fs;
+  if (native_) {
+    auto nf = native_->Detect(g);
+    if (!nf.ok()) return nf.status();
+    fs.backend = nf->backend;
+    fs.keypoints.reserve(nf->keypoints.size());
+    for (const NativeOrbKeypoint& k : nf->keypoints)
+      fs.keypoints.emplace_back(cv::Point2f(k.x, k.y), k.size, k.angle_deg, k.response, k.level);
+    fs.descriptors.create(static_cast<int>(nf->descriptors.size()), 32, CV_8U);
+    if (!nf->descriptors.empty())
+      std::memcpy(fs.descriptors.data, nf->descriptors.data(), nf->descriptors.size() * 32);
+    fs.native = std::make_shared<const NativeOrbFeatures>(std::move(nf).value());
+    return fs;
+  }
   DetectImpl(options_, g, fs.keypoints, fs.descriptors);
   return fs;
 }
@@ -128,6 +171,28 @@ Expected<FeatureMatches> FeatureMatcher::Match(const FeatureSet& a, const Featur
   FeatureMatches out;
   out.num_features_a = static_cast<int>(ka.size());
   out.num_features_b = static_cast<int>(kb.size());
+  if (native_ && a.native && b.native && a.native->keypoints.size() == ka.size() &&
+      b.native->keypoints.size() == kb.size()) {
+    NativeOrbMatchOptions mo;
+    mo.max_matches = options_.max_matches;
+    mo.ratio = options_.ratio;
+    mo.mutual_check = options_.mutual_check;
+    auto nm = native_->Match(*a.native, *b.native, mo);
+    if (!nm.ok()) return nm.status().Prepend("FeatureMatcher::Match");
+    out.backend = nm->backend;
+    out.rejected_ratio = nm->rejected_ratio;
+    out.rejected_mutual = nm->rejected_mutual;
+    out.capped = nm->capped;
+    for (std::size_t i = 0; i < nm->index_a.size(); ++i) {
+      const int ia = nm->index_a[i], ib = nm->index_b[i];
+      out.xa.emplace_back(ka[ia].pt.x, ka[ia].pt.y);
+      out.xb.emplace_back(kb[ib].pt.x, kb[ib].pt.y);
+      out.distance.push_back(static_cast<float>(nm->distance[i]));
+      out.index_a.push_back(ia);
+      out.index_b.push_back(ib);
+    }
+    return out;
+  }
   if (ka.size() < 2 || kb.size() < 2 || da.empty() || db.empty()) return out;
   const int norm = da.type() == CV_8U ? cv::NORM_HAMMING : cv::NORM_L2;
   cv::BFMatcher bf(norm, false);
