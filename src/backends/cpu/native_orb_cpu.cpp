@@ -26,6 +26,57 @@ struct CpuWorkspace : Workspace {
   std::vector<std::uint64_t> keys;
 };
 
+// ko::FastScore for pixels [x0, x1) of row y, written branch-free and unrolled so that the loop
+// vectorises; the same integers (the CUDA backend calls FastScore itself).
+void FastRow(const std::uint8_t* img, int w, int y, int t, int x0, int x1, std::uint16_t* out) {
+  const std::uint8_t* p = img + static_cast<std::size_t>(y) * w;
+  const int w1 = w, w2 = 2 * w, w3 = 3 * w;
+  for (int x = x0; x < x1; ++x) {
+    const int c = p[x];
+    unsigned b = 0, d = 0;
+    int sb = 0, sd = 0;
+#define NRSLAM_FAST_K(k, off)                                      \
+  {                                                                \
+    const int v = p[x + (off)];                                    \
+    const int db = v - c - t, dd = c - v - t;                      \
+    b |= static_cast<unsigned>(db > 0) << (k);                     \
+    d |= static_cast<unsigned>(dd > 0) << (k);                     \
+    sb += db > 0 ? db : 0;                                         \
+    sd += dd > 0 ? dd : 0;                                         \
+  }
+    NRSLAM_FAST_K(0, -w3)
+    NRSLAM_FAST_K(1, -w3 + 1)
+    NRSLAM_FAST_K(2, -w2 + 2)
+    NRSLAM_FAST_K(3, -w1 + 3)
+    NRSLAM_FAST_K(4, 3)
+    NRSLAM_FAST_K(5, w1 + 3)
+    NRSLAM_FAST_K(6, w2 + 2)
+    NRSLAM_FAST_K(7, w3 + 1)
+    NRSLAM_FAST_K(8, w3)
+    NRSLAM_FAST_K(9, w3 - 1)
+    NRSLAM_FAST_K(10, w2 - 2)
+    NRSLAM_FAST_K(11, w1 - 3)
+    NRSLAM_FAST_K(12, -3)
+    NRSLAM_FAST_K(13, -w1 - 3)
+    NRSLAM_FAST_K(14, -w2 - 2)
+    NRSLAM_FAST_K(15, -w3 - 1)
+#undef NRSLAM_FAST_K
+    const unsigned cb = b | (b << 16), cd = d | (d << 16);
+    unsigned ab = cb, ad = cd;
+    ab &= cb >> 1; ad &= cd >> 1;
+    ab &= cb >> 2; ad &= cd >> 2;
+    ab &= cb >> 3; ad &= cd >> 3;
+    ab &= cb >> 4; ad &= cd >> 4;
+    ab &= cb >> 5; ad &= cd >> 5;
+    ab &= cb >> 6; ad &= cd >> 6;
+    ab &= cb >> 7; ad &= cd >> 7;
+    ab &= cb >> 8; ad &= cd >> 8;
+    const bool isb = (ab & 0xFFFFu) != 0, isd = (ad & 0xFFFFu) != 0;
+    const int s = isb && isd ? (sb > sd ? sb : sd) : (isb ? sb : (isd ? sd : -1));
+    out[x] = static_cast<std::uint16_t>(s + 1);
+  }
+}
+
 }  // namespace
 
 Status Detect(const Context& ctx, const DetectArgs& args, std::unique_ptr<Workspace>* ws_ptr, DetectResult* out) {
@@ -64,18 +115,32 @@ Status Detect(const Context& ctx, const DetectArgs& args, std::unique_ptr<Worksp
       std::uint8_t* sm = ws.smooth.data() + L.offset;
       std::uint16_t* sc = ws.score.data() + L.offset;
       const int w = L.width, h = L.height;
+      // Same integer sums as SmoothRow / the CUDA tile code; the interior without clamping so that
+      // the loops vectorise.
       tbb::parallel_for(0, h, [&](int y) {
-        for (int x = 0; x < w; ++x) hs[y * w + x] = ko::SmoothRow(img, w, x, y);
+        const std::uint8_t* p = img + static_cast<std::size_t>(y) * w;
+        int* o = hs + static_cast<std::size_t>(y) * w;
+        const int r = ko::kSmoothRadius;
+        for (int x = 0; x < std::min(r, w); ++x) o[x] = ko::SmoothRow(img, w, x, y);
+        for (int x = r; x < w - r; ++x)
+          o[x] = (p[x - 4] + p[x + 4]) + 8 * (p[x - 3] + p[x + 3]) + 28 * (p[x - 2] + p[x + 2]) +
+                 56 * (p[x - 1] + p[x + 1]) + 70 * p[x];
+        for (int x = std::max(r, w - r); x < w; ++x) o[x] = ko::SmoothRow(img, w, x, y);
       });
       tbb::parallel_for(0, h, [&](int y) {
+        const int* rows[2 * ko::kSmoothRadius + 1];
+        for (int k = -ko::kSmoothRadius; k <= ko::kSmoothRadius; ++k)
+          rows[k + ko::kSmoothRadius] = hs + static_cast<std::size_t>(ko::ClampInt(y + k, 0, h - 1)) * w;
+        std::uint8_t* so = sm + static_cast<std::size_t>(y) * w;
         for (int x = 0; x < w; ++x) {
-          int s = 0;
-          for (int k = -ko::kSmoothRadius; k <= ko::kSmoothRadius; ++k)
-            s += ko::BinomialWeight(k) * hs[ko::ClampInt(y + k, 0, h - 1) * w + x];
-          sm[y * w + x] = ko::SmoothFinish(s);
-          const bool inside = x >= ko::kEdge && x < w - ko::kEdge && y >= ko::kEdge && y < h - ko::kEdge;
-          sc[y * w + x] = static_cast<std::uint16_t>(inside ? ko::FastScore(img, w, x, y, t) : 0);
+          const int s = (rows[0][x] + rows[8][x]) + 8 * (rows[1][x] + rows[7][x]) + 28 * (rows[2][x] + rows[6][x]) +
+                        56 * (rows[3][x] + rows[5][x]) + 70 * rows[4][x];
+          so[x] = ko::SmoothFinish(s);
         }
+        std::uint16_t* sco = sc + static_cast<std::size_t>(y) * w;
+        std::fill(sco, sco + w, std::uint16_t{0});
+        if (y < ko::kEdge || y >= h - ko::kEdge) return;
+        FastRow(img, w, y, t, ko::kEdge, w - ko::kEdge, sco);
       });
     }
     // Candidates: NMS survivors with a positive Harris response, per row in row order.

@@ -122,15 +122,13 @@ NRSLAM_HD int FastScore(const std::uint8_t* img, int w, int x, int y, int t) {
   }
   unsigned bright = 0, dark = 0;
   int sb = 0, sd = 0;
-  for (int k = 0; k < 16; ++k) {
+  for (int k = 0; k < 16; ++k) {  // branch-free: v - c - t > 0 exactly when v is brighter
     const int v = img[(y + CircleDy(k)) * w + x + CircleDx(k)];
-    if (v > c + t) {
-      bright |= 1u << k;
-      sb += v - c - t;
-    } else if (v < c - t) {
-      dark |= 1u << k;
-      sd += c - v - t;
-    }
+    const int db = v - c - t, dd = c - v - t;
+    bright |= (db > 0 ? 1u : 0u) << k;
+    dark |= (dd > 0 ? 1u : 0u) << k;
+    sb += db > 0 ? db : 0;
+    sd += dd > 0 ? dd : 0;
   }
   const bool b = HasArc9(bright), d = HasArc9(dark);
   if (!b && !d) return 0;
