@@ -145,7 +145,8 @@ TEST_CASE("CUDA FeatureMatcher runs native ORB on the device and reports it", "[
   REQUIRE(fm.ok());
   const cv::Mat a = Texture(640, 480, 13);
   cv::Mat b;
-  cv::warpAffine(a, b, (cv::Mat_<double>(2, 3) << 1, 0, 12, 0, 1, -7), a.size());
+  const cv::Mat shift = (cv::Mat_<double>(2, 3) << 1, 0, 12, 0, 1, -7);
+  cv::warpAffine(a, b, shift, a.size());
   auto sa = fm->Detect(a);
   REQUIRE(sa.ok());
   CHECK(sa->backend == BackendKind::kCuda);
