@@ -320,7 +320,7 @@ Status Detect(const Context& ctx, const DetectArgs& args, std::unique_ptr<Worksp
                                                                              ko::kWords * sizeof(std::uint32_t)));
     dev->words = std::shared_ptr<std::uint32_t>(p, [](std::uint32_t* q) { cudaFree(q); });
   }
-  dev->owner = &ws;
+  dev->owner = static_cast<const Workspace*>(&ws);  // compared with the base pointer the NativeOrb holds
   const std::size_t nkp = static_cast<std::size_t>(args.max_features);
   const std::size_t kp_bytes = nkp * sizeof(Keypoint), desc_bytes = nkp * ko::kWords * sizeof(std::uint32_t);
   NRSLAM_RETURN_IF_ERROR(ws.HostBytes(16 + kp_bytes + desc_bytes));

@@ -5,6 +5,7 @@
 #include <algorithm>
 #include <cmath>
 #include <numeric>
+#include <optional>
 #include <opencv2/imgproc.hpp>
 #include <string>
 
@@ -144,6 +145,7 @@ struct NativeOrb::State {
   std::vector<ko::Test> tests = MakeRotatedTests();
   std::unique_ptr<bo::Workspace> cpu_ws, cuda_ws;
   std::vector<bo::BestMatch> ab, ba;
+  std::optional<Context> cpu_fallback;  // CUDA object matching host-only sets
 };
 
 std::vector<std::array<int, 4>> NativeOrb::SamplingPattern() { return MakePattern(); }
@@ -231,7 +233,8 @@ Expected<NativeOrbMatches> NativeOrb::Match(const NativeOrbFeatures& a, const Na
   }
 #endif
   if (!done) {
-    const Context cpu = ctx_.is_cuda() ? Context::Cpu() : ctx_;
+    if (ctx_.is_cuda() && !state_->cpu_fallback) state_->cpu_fallback = Context::Cpu();
+    const Context& cpu = ctx_.is_cuda() ? *state_->cpu_fallback : ctx_;
     NRSLAM_RETURN_IF_ERROR(bo::cpu::Match(cpu, a.descriptors.data(), na, b.descriptors.data(), nb, ab.data(),
                                           o.mutual_check ? ba.data() : nullptr));
   }
