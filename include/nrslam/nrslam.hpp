@@ -39,3 +39,4 @@
 #include "nrslam/volumetric/temperature.hpp"
 #include "nrslam/volumetric/tsdf_volume.hpp"
 #include "nrslam/volumetric/volumetric_fusion.hpp"
+#include "nrslam/features/native_orb.hpp"
