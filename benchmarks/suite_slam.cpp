@@ -26,7 +26,11 @@ void Run(const SuiteEnv& env, Reporter& reporter) {
     auto scene = Check(sim::TissueScene::Create(cpu, so), "TissueScene::Create");
     std::vector<io::Frame> seq;
     for (int i = 0; i < frames; ++i) seq.push_back(Check(scene.Render(i), "Render"));
-    auto slam = Check(StereoSlam::Create(ctx, scene.rig(), StereoSlamOptions::Default()), "StereoSlam::Create");
+    // The CUDA run uses the native ORB front end, which runs on the GPU; the CPU run OpenCV's ORB
+    // (the faster of the two on a CPU, docs/features.md).
+    StereoSlamOptions opt = StereoSlamOptions::Default();
+    if (ctx.is_cuda()) opt.features.type = FeatureType::kNativeOrb;
+    auto slam = Check(StereoSlam::Create(ctx, scene.rig(), opt), "StereoSlam::Create");
     std::map<std::string, std::vector<double>> stage;
     std::map<std::string, BackendKind> stage_backend;
     std::vector<double> total;
@@ -58,6 +62,7 @@ void Run(const SuiteEnv& env, Reporter& reporter) {
       r.items = 640.0 * 480.0;
       r.samples_ms = std::move(samples);
       r.Metric("context", std::string(ToString(ctx.backend())));
+      r.Metric("features", std::string(ToString(opt.features.type)));
       r.Metric("frames", static_cast<double>(frames));
       r.Metric("lost", static_cast<double>(lost));
       r.Metric("mosaic_points", static_cast<double>(mosaic_points));
@@ -68,8 +73,11 @@ void Run(const SuiteEnv& env, Reporter& reporter) {
       reporter.Add(std::move(r));
     };
     for (auto& [name, v] : stage) add("stage_" + name, v, stage_backend[name]);
-    // process() is a CPU frame while any stage ran on the host (features always do).
-    add("process_total", total, BackendKind::kCpu);
+    // process() counts as a CUDA frame only when every stage ran on the GPU.
+    BackendKind all = ctx.backend();
+    for (const auto& [name, b] : stage_backend)
+      if (b != BackendKind::kCuda) all = BackendKind::kCpu;
+    add("process_total", total, all);
   }
 }
 

@@ -55,6 +55,8 @@ void Usage() {
                "                          [--variant full|emdq-only|refine-only] [--preset default|paper]\n"
                "                          [--solver ceres-cgnr|ceres-eigen-sparse|ceres-suitesparse|gn-pcg]\n"
                "                          [--refine-prior W]   weight of the displacement prior (default 1e-3)\n"
+               "                          [--features orb|sift|akaze|native-orb]  front end (default orb;\n"
+               "                             native-orb runs on the GPU with --backend cuda)\n"
                "                          [--threads N] [--quiet] [--render-every K]\n"
                "                          [--sim-frames N] [--sim-deformation breathing,heartbeat,tool|none]\n"
                "                          [--sim-trajectory scan|hover|orbit] [--sim-seed S]\n"
@@ -177,7 +179,7 @@ std::string OptionsJson(const StereoSlamOptions& o, const std::string& preset) {
 
 int main(int argc, char** argv) {
   std::string input, format_s = "auto", calibration, out = "out/stereo_slam", backend_s = "auto", variant_s = "full",
-              preset = "default", solver_s, prior_s, sim_def = "breathing", sim_traj = "scan";
+              preset = "default", solver_s, prior_s, features_s, sim_def = "breathing", sim_traj = "scan";
   long long max_frames = -1, threads = 0, sim_frames = 60, sim_seed = 1, render_every = 0;
   bool quiet = false;
   for (int i = 1; i < argc; ++i) {
@@ -206,6 +208,7 @@ int main(int argc, char** argv) {
     else if (a == "--preset") preset = v;
     else if (a == "--solver") solver_s = v;
     else if (a == "--refine-prior") prior_s = v;
+    else if (a == "--features") features_s = v;
     else if (a == "--sim-deformation") sim_def = v;
     else if (a == "--sim-trajectory") sim_traj = v;
     else if (a == "--max-frames") num = &max_frames;
@@ -239,6 +242,11 @@ int main(int argc, char** argv) {
     auto s = ParseRefineSolver(solver_s);
     if (!s.ok()) return Fail("--solver: " + s.status().message());
     base.refine.solver = *s;
+  }
+  if (!features_s.empty()) {
+    auto t = ParseFeatureType(features_s);
+    if (!t.ok()) return Fail("--features: " + t.status().message());
+    base.features.type = *t;
   }
   if (!prior_s.empty()) {
     char* end = nullptr;

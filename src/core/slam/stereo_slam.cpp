@@ -382,7 +382,10 @@ struct StereoSlam::Impl {
     if (!cur_features.ok()) return cur_features.status();
     auto fm = features.Match(ref_features, *cur_features);
     if (!fm.ok()) return fm.status();
-    out.timings.push_back({"features", MsSince(t0)});
+    const BackendKind feature_backend =
+        cur_features->backend == BackendKind::kCuda && fm->backend == BackendKind::kCuda ? BackendKind::kCuda
+                                                                                         : BackendKind::kCpu;
+    out.timings.push_back({"features", MsSince(t0), feature_backend});
     t0 = Clock::now();
     auto lifted = LiftMatchesTo3D(*fm, ref_depth, depth, rig.left, rig.left, 1.0, opt.tracking.min_depth,
                                   opt.tracking.max_depth);
@@ -612,7 +615,7 @@ StereoSlam::~StereoSlam() = default;
 Expected<StereoSlam> StereoSlam::Create(const Context& ctx, const StereoRig& rig, const StereoSlamOptions& options) {
   NRSLAM_RETURN_IF_ERROR(rig.Validate());
   NRSLAM_RETURN_IF_ERROR(options.Validate());
-  auto fm = FeatureMatcher::Create(options.features);
+  auto fm = FeatureMatcher::Create(ctx, options.features);
   if (!fm.ok()) return fm.status();
   auto em = Emdq::Create(ctx, options.emdq);
   if (!em.ok()) return em.status();
