@@ -2,7 +2,7 @@
 //
 //   nrslam_match_eval --image-a A --image-b B (--homography H | --fundamental F) [options]
 //       H: 3x3 text mapping A to B (x_B ~ H x_A, the Oxford convention); F: x_B^T F x_A = 0.
-//       Runs the feature front end (--features orb|sift|akaze, default orb), then the three methods.
+//       Runs the feature front end (--features orb|sift|akaze|native-orb, default orb), then the three methods.
 //   nrslam_match_eval --pts FILE [--model FILE] [--model-type homography|fundamental] [options]
 //       FILE: one match per line "xA yA 1 xB yB 1 label" (magsac_annotated_pairs); the optional GT
 //       model uses that dataset's convention: x_A ~ H x_B, or x_A^T F x_B = 0.
@@ -165,7 +165,7 @@ int main(int argc, char** argv) {
           "       nrslam_match_eval --pts FILE [--model FILE] [--model-type homography|fundamental]\n"
           "       nrslam_match_eval --synthetic OUTLIER_RATIO [--num N] [--dims 2|3]\n"
           "       nrslam_match_eval --sequence DIR --frames I J\n"
-          "  [--scale S] [--features orb|sift|akaze] [--mask-out FILE] [--out-png FILE] [--json FILE] [--seed S]\n");
+          "  [--scale S] [--features orb|sift|akaze|native-orb] [--mask-out FILE] [--out-png FILE] [--json FILE] [--seed S]\n");
       return 0;
     } else Fail("unknown argument '" + k + "' (try --help)");
   }
