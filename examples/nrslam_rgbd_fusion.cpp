@@ -45,6 +45,7 @@
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 
+#include "example_json.hpp"
 #include "nrslam/io/ply.hpp"
 #include "nrslam/io/sequence.hpp"
 #include "nrslam/io/trajectory.hpp"
@@ -71,29 +72,9 @@ int Fail(const std::string& what) {
   return 1;
 }
 
-std::string JsonEscape(const std::string& s) {
-  std::string o;
-  for (char c : s) {
-    if (c == '"' || c == '\\') o += '\\';
-    if (static_cast<unsigned char>(c) < 0x20) continue;
-    o += c;
-  }
-  return o;
-}
-
-std::string Num(double v) {
-  if (!std::isfinite(v)) return "null";
-  std::ostringstream os;
-  os.precision(6);
-  os << v;
-  return os.str();
-}
-
-double Median(std::vector<double> v) {
-  if (v.empty()) return 0;
-  std::sort(v.begin(), v.end());
-  return v.size() % 2 ? v[v.size() / 2] : 0.5 * (v[v.size() / 2 - 1] + v[v.size() / 2]);
-}
+using examples::JsonEscape;
+using examples::Median;
+using examples::Num;
 // CPU time of this process (all threads), ms.
 double ProcessCpuMs() {
   rusage u{};
