@@ -4,7 +4,8 @@
 //   nrslam_rgbd_fusion [--input DIR] [--format auto|nrslam|tum|redwood] [--backend auto|cpu|cuda]
 //                      [--out DIR] [--max-frames N] [--first-frame I] [--voxel-size M]
 //                      [--preset default|fast|rigid] [--solver auto|gn-pcg|ceres]
-//                      [--temperature auto|thermal|model|off] [--max-depth M] [--threads N]
+//                      [--temperature auto|thermal|model|off] [--temperature-memory N]
+//                      [--max-depth M] [--threads N]
 //                      [--compare-rigid] [--quiet]
 //                      [--sim-frames N] [--sim-last F] [--sim-width W] [--sim-height H]
 //
@@ -61,7 +62,8 @@ void Usage() {
   std::cerr << "usage: nrslam_rgbd_fusion [--input DIR] [--format auto|nrslam|tum|redwood] [--backend auto|cpu|cuda]\n"
                "                          [--out DIR] [--max-frames N] [--first-frame I] [--voxel-size M]\n"
                "                          [--preset default|fast|rigid] [--solver auto|gn-pcg|ceres]\n"
-               "                          [--temperature auto|thermal|model|off] [--max-depth M] [--threads N]\n"
+               "                          [--temperature auto|thermal|model|off] [--temperature-memory N]\n"
+               "                          [--max-depth M] [--threads N]\n"
                "                          [--compare-rigid] [--quiet]\n"
                "                          [--sim-frames N] [--sim-last F] [--sim-width W] [--sim-height H]\n"
                "  without --input: renders the casting scene in memory (20 frames ending at frame 150, 640x480)\n";
@@ -231,7 +233,7 @@ int main(int argc, char** argv) {
   std::string input, format_s = "auto", out = "out/rgbd_fusion", backend_s = "auto", preset = "default", solver_s = "auto",
               temp_s = "auto";
   long long max_frames = -1, first_frame = 0, threads = 0, sim_frames = 20, sim_last = 150, sim_w = 640, sim_h = 480;
-  double voxel = 0, max_depth = 0;
+  double voxel = 0, max_depth = 0, temp_memory = 0;
   bool quiet = false, compare_rigid = false;
   for (int i = 1; i < argc; ++i) {
     const std::string a = argv[i];
@@ -271,6 +273,7 @@ int main(int argc, char** argv) {
     else if (a == "--sim-height") num = &sim_h;
     else if (a == "--voxel-size") real = &voxel;
     else if (a == "--max-depth") real = &max_depth;
+    else if (a == "--temperature-memory") real = &temp_memory;
     else {
       std::cerr << "nrslam_rgbd_fusion: unknown option " << a << "\n";
       Usage();
@@ -338,6 +341,8 @@ int main(int argc, char** argv) {
   else if (solver_s == "ceres") opt.solver.method = NonRigidMethod::kCeres;
   else if (solver_s != "auto") return Fail("--solver: unknown solver '" + solver_s + "' (auto, gn-pcg, ceres)");
   if (max_depth > 0) opt.max_depth = max_depth;
+  if (temp_memory < 0 || !std::isfinite(temp_memory)) return Fail("--temperature-memory must be > 0");
+  if (temp_memory != 0) opt.channel_max_weight = static_cast<float>(temp_memory);
   std::string temp_source;
   if (temp_s == "auto") {
     opt.temperature = source->has_thermal() || source->casting();
@@ -478,7 +483,9 @@ int main(int argc, char** argv) {
     << "  \"volume_dims\": [" << fusion->volume().options().dims[0] << ", " << fusion->volume().options().dims[1] << ", "
     << fusion->volume().options().dims[2] << "],\n"
     << "  \"temperature_source\": \"" << temp_source << "\",\n";
-  if (opt.temperature) j << "  \"pouring_temperature_c\": " << Num(fusion->pouring_temperature_c()) << ",\n";
+  if (opt.temperature)
+    j << "  \"pouring_temperature_c\": " << Num(fusion->pouring_temperature_c()) << ",\n"
+      << "  \"temperature_memory\": " << Num(opt.channel_max_weight) << ",\n";
   j << "  \"ms_per_frame\": {\"mean\": " << Num(Mean(ms)) << ", \"median\": " << Num(Median(ms))
     << ", \"mean_after_first\": " << Num(ms.size() > 1 ? Mean(std::vector<double>(ms.begin() + 1, ms.end())) : Mean(ms))
     << "},\n  \"cpu_ms_per_frame\": {\"mean\": " << Num(Mean(cpu_ms)) << ", \"median\": " << Num(Median(cpu_ms))

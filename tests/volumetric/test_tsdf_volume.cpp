@@ -278,6 +278,38 @@ TEST_CASE("volume: new voxels take the channel's initial value; thermal frames a
   for (std::size_t i = 0; i < h.weight.size(); ++i) REQUIRE((h.weight[i] == 0 && h.tsdf[i] == 1));
 }
 
+TEST_CASE("volume: a channel follows a changing measurement with its own weight cap", "[volumetric][cpu]") {
+  // 10 frames at 100 deg C, then 3 at 700 deg C: the geometry keeps averaging (W = 13), the
+  // temperature is an exponential moving average with memory channel_max_weight.
+  for (float cap : {1.0f, 4.0f, 64.0f}) {
+    auto o = TsdfVolumeOptions::FromBounds(Eigen::Vector3d(-0.01, -0.01, 0.095), Eigen::Vector3d(0.01, 0.01, 0.105), kVoxel);
+    o.channel_max_weight = cap;
+    auto vol = TsdfVolume::Create(test::CpuContext(), o).value();
+    test::Scene s = test::PlaneScene(Eigen::Vector3d::UnitZ(), 0.1);
+    const auto k = test::SmallCamera();
+    s.temperature = [](const Eigen::Vector3d&) { return 100.0; };
+    for (int f = 0; f < 10; ++f) REQUIRE(vol.Integrate(test::Render(s, k, SE3::Identity())).ok());
+    s.temperature = [](const Eigen::Vector3d&) { return 700.0; };
+    for (int f = 0; f < 3; ++f) REQUIRE(vol.Integrate(test::Render(s, k, SE3::Identity())).ok());
+    // Expected value of a voxel observed in all 13 frames.
+    double v = 0;
+    for (int f = 0; f < 13; ++f) {
+      const double w = std::min<double>(f, cap);
+      v = (v * w + (f < 10 ? 100.0 : 700.0)) / (w + 1);
+    }
+    const auto h = vol.ToHost().value();
+    std::size_t checked = 0;
+    for (std::size_t i = 0; i < h.weight.size(); ++i) {
+      if (h.weight[i] != 13.0f) continue;
+      REQUIRE(h.channels[0][i] == Approx(v).epsilon(1e-4));
+      ++checked;
+    }
+    REQUIRE(checked > 50);
+    if (cap == 1.0f) CHECK(v > 620);           // 700 - 600 / 8
+    if (cap == 64.0f) CHECK(v < 250);          // the plain average of all 13: 238
+  }
+}
+
 TEST_CASE("volume: mesh PLY export carries a temperature vertex property", "[volumetric][cpu][io]") {
   auto vol = IntegratedSphere(test::CpuContext());
   auto mesh = vol.ExtractMesh().value();
@@ -341,6 +373,11 @@ TEST_CASE("volume: bad options and frames give typed errors naming the problem",
     o = TsdfVolumeOptions();
     o.max_weight = 0;
     expect(o.Validate(), StatusCode::kInvalidArgument, "max_weight");
+    o = TsdfVolumeOptions();
+    o.channel_max_weight = 0;
+    expect(o.Validate(), StatusCode::kInvalidArgument, "channel_max_weight");
+    o.channel_max_weight = std::nan("");
+    expect(o.Validate(), StatusCode::kInvalidArgument, "channel_max_weight");
     o = TsdfVolumeOptions();
     o.channels.push_back({"temperature", {}});
     expect(o.Validate(), StatusCode::kInvalidArgument, "duplicate");

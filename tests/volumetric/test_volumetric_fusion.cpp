@@ -197,6 +197,11 @@ TEST_CASE("fusion: bad options and bad frames are typed errors and change nothin
     e = VolumetricFusion::Create(ctx, K, o);
     CHECK(e.status().message().find("solver") != std::string::npos);
     o = VolumetricFusionOptions::Default();
+    o.channel_max_weight = -2;
+    e = VolumetricFusion::Create(ctx, K, o);
+    CHECK(e.status().code() == StatusCode::kInvalidArgument);
+    CHECK(e.status().message().find("channel_max_weight") != std::string::npos);
+    o = VolumetricFusionOptions::Default();
     o.auto_bounds = false;
     o.bounds_max = o.bounds_min;
     CHECK(!VolumetricFusion::Create(ctx, K, o).ok());

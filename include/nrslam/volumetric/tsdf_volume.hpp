@@ -17,7 +17,8 @@
 // nearest pixel; with depth d there and the point's depth z, sdf = d - z. Only voxels in the ring
 // |sdf| < truncation around the observed surface are updated (no free-space carving): with
 // per-observation weight 1,
-//   D <- (W D + sdf / trunc) / (W + 1),  C and every measured channel likewise,  W <- min(W + 1, max_weight).
+//   D <- (W D + sdf / trunc) / (W + 1),  C likewise,  W <- min(W + 1, max_weight);
+//   every measured channel V <- (w V + v) / (w + 1) with w = min(W, channel_max_weight).
 // The `thermal` image of a frame is the measurement of the channel named thermal_channel; a voxel
 // observed for the first time in a frame that does not measure a channel gets that channel's
 // initial value (temperature: the pouring temperature, so new surface starts hot).
@@ -73,6 +74,13 @@ struct NRSLAM_EXPORT TsdfVolumeOptions {
   double truncation_voxels = 4.0;
   // Weight cap. > 0.
   float max_weight = 64.0f;
+  // Weight cap of the channel averages, in (0, max_weight]: a measured channel value enters as
+  //   V <- (w V + v) / (w + 1),  w = min(W, channel_max_weight),
+  // an exponential moving average with memory ~channel_max_weight observations once W reaches it,
+  // so a channel that changes with time at a fixed canonical point (temperature of cooling melt,
+  // fresh melt over a mould surface seen cold before) follows within a few frames. Values above
+  // max_weight act as max_weight.
+  float channel_max_weight = 1.0f;
   // Extra scalar channels; at most kMaxVolumeChannels. Default: "temperature" starting at
   // DefaultPouringTemperatureC() (the seed's alloy + 250 K superheat).
   std::vector<VolumeChannel> channels;

@@ -65,6 +65,10 @@ struct NRSLAM_EXPORT VolumetricFusionOptions {
   double voxel_size = 0.0015;       // metres, > 0 (the seed: 1-1.5 mm)
   double truncation_voxels = 4;     // >= 1
   float max_weight = 64;            // > 0
+  // Weight cap of the temperature average (TsdfVolumeOptions::channel_max_weight), > 0: the
+  // temperature of a canonical point changes with time (cooling, fresh melt), so it is an
+  // exponential moving average over about this many observations.
+  float channel_max_weight = 1;
   // Bounds of the canonical volume. auto_bounds: the box of the first frame's valid points
   // (world frame, depth in [min_depth, max_depth]) grown by bounds_margin on every side; else
   // [bounds_min, bounds_max] (metres, min < max). The lattice of the field covers the same box.

@@ -65,6 +65,7 @@ struct IntegrateArgs {
   int thermal_channel = -1;
   float trunc = 0;
   float max_weight = 0;
+  float channel_max_weight = 0;  // cap of the weight the channel averages use (<= max_weight)
   float initial[kMaxChannels] = {};
 };
 
@@ -125,6 +126,10 @@ NRSLAM_HD int IntegrateVoxel(const IntegrateArgs& a, std::size_t i) {
     col.z = (col.z * w_old + static_cast<float>(c[0])) * inv;
     a.vol.color[i] = col;
   }
+  // The channels are averaged with their own, lower weight cap: a channel such as temperature
+  // changes with time at a fixed canonical point, so old observations must fade.
+  const float wc = w_old < a.channel_max_weight ? w_old : a.channel_max_weight;
+  const float inv_c = 1.0f / (wc + 1.0f);
   for (int ch = 0; ch < a.vol.num_channels; ++ch) {
     float* val = a.vol.channels + static_cast<std::size_t>(ch) * a.vol.num_voxels + i;
     float meas = 0.0f;
@@ -134,7 +139,7 @@ NRSLAM_HD int IntegrateVoxel(const IntegrateArgs& a, std::size_t i) {
       measured = IsFinite(meas);
     }
     if (measured)
-      *val = (*val * w_old + meas) * inv;
+      *val = (*val * wc + meas) * inv_c;
     else if (w_old == 0.0f)
       *val = a.initial[ch];
   }

@@ -72,6 +72,8 @@ Status TsdfVolumeOptions::Validate() const {
   NRSLAM_OPTION_GE(kOwner, truncation_voxels, 1);
   NRSLAM_OPTION_FINITE(kOwner, max_weight);
   NRSLAM_OPTION_GT(kOwner, max_weight, 0);
+  NRSLAM_OPTION_FINITE(kOwner, channel_max_weight);
+  NRSLAM_OPTION_GT(kOwner, channel_max_weight, 0);
   NRSLAM_OPTION_GT(kOwner, max_memory_bytes, 0);
   if (channels.size() > static_cast<std::size_t>(kMaxVolumeChannels))
     return InvalidArgument(std::string(kOwner) + ".channels has " + std::to_string(channels.size()) +
@@ -243,6 +245,7 @@ Expected<VolumeIntegrationStats> TsdfVolume::Integrate(const RgbdObservation& f,
   a.height = H;
   a.trunc = static_cast<float>(im.options.truncation());
   a.max_weight = im.options.max_weight;
+  a.channel_max_weight = std::min(im.options.channel_max_weight, im.options.max_weight);
   a.thermal_channel = im.options.thermal_channel.empty() ? -1 : channel_index(im.options.thermal_channel);
   for (std::size_t c = 0; c < im.options.channels.size(); ++c)
     a.initial[c] = im.options.channels[c].initial_value.value_or(0.0f);

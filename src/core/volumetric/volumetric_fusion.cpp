@@ -84,6 +84,8 @@ Status VolumetricFusionOptions::Validate() const {
   NRSLAM_OPTION_GE(kOwner, truncation_voxels, 1);
   NRSLAM_OPTION_FINITE(kOwner, max_weight);
   NRSLAM_OPTION_GT(kOwner, max_weight, 0);
+  NRSLAM_OPTION_FINITE(kOwner, channel_max_weight);
+  NRSLAM_OPTION_GT(kOwner, channel_max_weight, 0);
   NRSLAM_OPTION_FINITE(kOwner, bounds_margin);
   NRSLAM_OPTION_GE(kOwner, bounds_margin, 0);
   if (!auto_bounds) {
@@ -190,6 +192,7 @@ struct VolumetricFusion::Impl {
     TsdfVolumeOptions vo = TsdfVolumeOptions::FromBounds(lo, hi, opt.voxel_size);
     vo.truncation_voxels = opt.truncation_voxels;
     vo.max_weight = opt.max_weight;
+    vo.channel_max_weight = opt.channel_max_weight;
     if (opt.temperature) {
       vo.channels = {VolumeChannel{"temperature", static_cast<float>(pouring_c)}};
       vo.thermal_channel = "temperature";
