@@ -14,6 +14,8 @@
 
 #include <algorithm>
 #include <cstring>
+#include <mutex>
+#include <vector>
 #include <cub/device/device_radix_sort.cuh>
 #include <cub/device/device_select.cuh>
 
@@ -72,7 +74,43 @@ struct PinnedDeleter {
   }
 };
 
+// Device buffers for the per-image descriptors. A result keeps its buffer (for matching with a
+// later image); when the last reference goes, the buffer returns here instead of to cudaFree, which
+// would synchronise the device on every frame. The pool lives as long as any buffer it lent.
+struct DescriptorPool {
+  std::mutex mutex;
+  std::size_t bytes = 0;                 // size of every buffer; a larger request empties the pool
+  std::vector<std::uint32_t*> free_list;
+  ~DescriptorPool() {
+    for (std::uint32_t* p : free_list) cudaFree(p);
+  }
+  static Expected<std::shared_ptr<std::uint32_t>> Acquire(const std::shared_ptr<DescriptorPool>& pool,
+                                                          std::size_t bytes) {
+    std::uint32_t* p = nullptr;
+    {
+      std::lock_guard<std::mutex> lock(pool->mutex);
+      if (bytes > pool->bytes) {
+        for (std::uint32_t* q : pool->free_list) cudaFree(q);
+        pool->free_list.clear();
+        pool->bytes = bytes;
+      }
+      bytes = pool->bytes;
+      if (!pool->free_list.empty()) {
+        p = pool->free_list.back();
+        pool->free_list.pop_back();
+      }
+    }
+    if (p == nullptr) NRSLAM_CUDA_RETURN_IF_ERROR(cudaMalloc(reinterpret_cast<void**>(&p), bytes));
+    return std::shared_ptr<std::uint32_t>(p, [pool, bytes](std::uint32_t* q) {
+      std::lock_guard<std::mutex> lock(pool->mutex);
+      if (bytes == pool->bytes) pool->free_list.push_back(q);
+      else cudaFree(q);
+    });
+  }
+};
+
 struct CudaWorkspace : Workspace {
+  std::shared_ptr<DescriptorPool> descriptor_pool = std::make_shared<DescriptorPool>();
   DevArray<std::uint8_t> pyr, smooth, flags, cub_temp;
   DevArray<std::uint16_t> score;
   DevArray<std::uint64_t> keys, sorted, selected;
@@ -315,10 +353,10 @@ Status Detect(const Context& ctx, const DetectArgs& args, std::unique_ptr<Worksp
   // Per-image descriptor buffer (kept by the result for Match).
   auto dev = std::make_shared<DeviceDescriptors>();
   {
-    std::uint32_t* p = nullptr;
-    NRSLAM_CUDA_RETURN_IF_ERROR(cudaMalloc(reinterpret_cast<void**>(&p), static_cast<std::size_t>(args.max_features) *
-                                                                             ko::kWords * sizeof(std::uint32_t)));
-    dev->words = std::shared_ptr<std::uint32_t>(p, [](std::uint32_t* q) { cudaFree(q); });
+    auto words = DescriptorPool::Acquire(
+        ws.descriptor_pool, static_cast<std::size_t>(args.max_features) * ko::kWords * sizeof(std::uint32_t));
+    if (!words.ok()) return words.status();
+    dev->words = std::move(words).value();
   }
   dev->owner = static_cast<const Workspace*>(&ws);  // compared with the base pointer the NativeOrb holds
   const std::size_t nkp = static_cast<std::size_t>(args.max_features);
