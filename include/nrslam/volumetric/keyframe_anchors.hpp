@@ -4,7 +4,8 @@
 // A keyframe keeps its image, depth map, intrinsics and a *canonical map*: for each pixel, the
 // canonical position of the model sample seen there (z-buffered, NaN where no sample lands; see
 // MakeCanonicalMap). Matching the current frame against a keyframe uses nrslam::FeatureMatcher
-// (SIFT by default: ratio test + mutual check) and LiftMatchesTo3D; a match becomes an anchor
+// (SIFT by default: ratio test + mutual check; a keyframe's features are detected once when it is
+// added, the current frame's once per Match call) and LiftMatchesTo3D; a match becomes an anchor
 // (canonical position from the keyframe's map, target = the current frame's 3D point, camera
 // frame) when both pixels have depth and the keyframe pixel has a canonical position. The
 // `max_per_pair` best (smallest descriptor distance) anchors are kept per keyframe pair (seed: 64).
@@ -71,7 +72,8 @@ class NRSLAM_EXPORT KeyframeAnchors {
  private:
   struct Keyframe {
     int id = 0;
-    cv::Mat image, depth;
+    cv::Mat depth;
+    FeatureSet features;  // detected once, when the keyframe is added
     CameraIntrinsics intrinsics;
     std::vector<Eigen::Vector3f> canonical_map;
   };

@@ -78,9 +78,11 @@ Expected<int> KeyframeAnchors::AddKeyframe(const cv::Mat& image, const cv::Mat& 
   if (canonical_map.size() != static_cast<std::size_t>(intrinsics.width) * intrinsics.height)
     return InvalidArgument("KeyframeAnchors::AddKeyframe: the canonical map has " + std::to_string(canonical_map.size()) +
                            " entries, the image " + std::to_string(intrinsics.width * intrinsics.height));
+  auto features = matcher_.Detect(image);
+  if (!features.ok()) return features.status();
   Keyframe k;
   k.id = next_id_++;
-  k.image = image.clone();
+  k.features = std::move(features).value();
   k.depth = depth.clone();
   k.intrinsics = intrinsics;
   k.canonical_map = std::move(canonical_map);
@@ -99,8 +101,11 @@ Expected<std::vector<SparseAnchor>> KeyframeAnchors::Match(const cv::Mat& image,
                                                            const CameraIntrinsics& intrinsics) const {
   NRSLAM_RETURN_IF_ERROR(CheckFrame(image, depth, intrinsics, "KeyframeAnchors::Match"));
   std::vector<SparseAnchor> out;
+  if (ring_.empty()) return out;
+  auto current = matcher_.Detect(image);
+  if (!current.ok()) return current.status();
   for (const Keyframe& kf : ring_) {
-    auto m = matcher_.Match(kf.image, image);
+    auto m = matcher_.Match(kf.features, *current);
     if (!m.ok()) return m.status();
     auto lifted = LiftMatchesTo3D(*m, kf.depth, depth, kf.intrinsics, intrinsics, options_.depth_scale,
                                   options_.min_depth, options_.max_depth);
