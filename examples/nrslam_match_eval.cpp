@@ -16,7 +16,11 @@
 // Options: --scale S (EMDQ 2D scale; default from the image size, else the bounding box),
 //          --emdq-threshold PX (EMDQ's inlier threshold H; default 0 = EMDQ's own 20 px * scale;
 //          negative = the evaluation threshold below), --emdq-decision PX (EMDQ's final decision
-//          threshold Hd; default 0 = H; negative = the evaluation threshold), --mask-out FILE, --out-png FILE, --json FILE, --seed S.
+//          threshold Hd; default 0 = H; negative = the evaluation threshold), --mask-out FILE, --out-png FILE, --json FILE, --seed S,
+//          --emdq-preset default|local-affine|authors-cpp|authors-matlab (EmdqOptions presets),
+//          --emdq-option NAME=VALUE (an EmdqOptions field: r1p_distance_tolerance, r1p_support_radius_px,
+//          r1p_support_radius_rel_3d, r1p_min_local_inliers, refine_iterations, refine_neighbours,
+//          refine_ridge, refine_require_em, refine_confidence, min_inliers, threshold_px, kernel_radius_px).
 // A match is a GT inlier when its transfer error is < 3 px (homography) or its Sampson distance is
 // < 2 px (fundamental). OpenCV's methods use the same threshold, confidence 0.999 and 10000 iterations.
 #include <opencv2/calib3d.hpp>
@@ -60,6 +64,8 @@ struct Args {
   double emdq_threshold = 0;  // px; 0 = EMDQ's own 20 px * scale; < 0 = the evaluation threshold (3 or 2 px)
   double emdq_decision = 0;   // px; 0 = H; < 0 = the evaluation threshold (3 or 2 px)
   std::optional<double> synthetic;
+  std::vector<std::string> emdq_options;  // --emdq-option NAME=VALUE
+  std::string emdq_preset = "default";
   int num = 1000, dims = 2;
   std::uint64_t seed = 0;
 };
@@ -147,6 +153,8 @@ int main(int argc, char** argv) {
     else if (k == "--scale") a.scale = std::atof(next().c_str());
     else if (k == "--emdq-threshold") a.emdq_threshold = std::atof(next().c_str());
     else if (k == "--emdq-decision") a.emdq_decision = std::atof(next().c_str());
+    else if (k == "--emdq-option") a.emdq_options.push_back(next());
+    else if (k == "--emdq-preset") a.emdq_preset = next();
     else if (k == "--mask-out") a.mask_out = next();
     else if (k == "--out-png") a.out_png = next();
     else if (k == "--json") a.json = next();
@@ -165,7 +173,9 @@ int main(int argc, char** argv) {
           "       nrslam_match_eval --pts FILE [--model FILE] [--model-type homography|fundamental]\n"
           "       nrslam_match_eval --synthetic OUTLIER_RATIO [--num N] [--dims 2|3]\n"
           "       nrslam_match_eval --sequence DIR --frames I J\n"
-          "  [--scale S] [--features orb|sift|akaze|native-orb] [--mask-out FILE] [--out-png FILE] [--json FILE] [--seed S]\n");
+          "  [--scale S] [--features orb|sift|akaze|native-orb] [--mask-out FILE] [--out-png FILE] [--json FILE] [--seed S]\n"
+          "  [--emdq-threshold PX] [--emdq-decision PX] [--emdq-preset default|local-affine|authors-cpp|authors-matlab]\n"
+          "  [--emdq-option NAME=VALUE ...]\n");
       return 0;
     } else Fail("unknown argument '" + k + "' (try --help)");
   }
@@ -355,6 +365,11 @@ int main(int argc, char** argv) {
 
   // ---- EMDQ (X1 = image A, X2 = image B; the field maps B into A) ----
   EmdqOptions eo;
+  if (a.emdq_preset == "local-affine") eo = EmdqOptions::LocalAffine();
+  else if (a.emdq_preset == "authors-cpp") eo = EmdqOptions::AuthorsCpp();
+  else if (a.emdq_preset == "authors-matlab") eo = EmdqOptions::AuthorsMatlab();
+  else if (a.emdq_preset != "default")
+    Fail("--emdq-preset must be default, local-affine, authors-cpp or authors-matlab, got '" + a.emdq_preset + "'");
   eo.seed = a.seed;
   eo.scale = a.scale;
   if (!img_a.empty()) {
@@ -399,6 +414,28 @@ int main(int argc, char** argv) {
     const double s = resolved_scale();
     if (s > 0) eo.decision_threshold_px = emdq_hd / s;
   }
+  // --emdq-option NAME=VALUE: EmdqOptions fields of the R1P support window and the decision stage.
+  for (const std::string& kv : a.emdq_options) {
+    const auto eq = kv.find('=');
+    if (eq == std::string::npos) Fail("--emdq-option needs NAME=VALUE, got '" + kv + "'");
+    const std::string name = kv.substr(0, eq);
+    char* end = nullptr;
+    const double v = std::strtod(kv.c_str() + eq + 1, &end);
+    if (end == kv.c_str() + eq + 1 || *end != 0) Fail("--emdq-option " + name + ": '" + kv.substr(eq + 1) + "' is not a number");
+    if (name == "r1p_support_radius_px") eo.r1p_support_radius_px = v;
+    else if (name == "r1p_support_radius_rel_3d") eo.r1p_support_radius_rel_3d = v;
+    else if (name == "r1p_min_local_inliers") eo.r1p_min_local_inliers = static_cast<int>(v);
+    else if (name == "r1p_distance_tolerance") eo.r1p_distance_tolerance = v;
+    else if (name == "refine_iterations") eo.refine_iterations = static_cast<int>(v);
+    else if (name == "refine_neighbours") eo.refine_neighbours = static_cast<int>(v);
+    else if (name == "refine_ridge") eo.refine_ridge = v;
+    else if (name == "refine_require_em") eo.refine_require_em = v != 0;
+    else if (name == "refine_confidence") eo.refine_confidence = v;
+    else if (name == "min_inliers") eo.min_inliers = static_cast<int>(v);
+    else if (name == "threshold_px") eo.threshold_px = v;
+    else if (name == "kernel_radius_px") eo.kernel_radius_px = v;
+    else Fail("--emdq-option: unknown option '" + name + "'");
+  }
   auto emdq = Emdq::Create(nrslam::Context::Cpu(), eo);
   if (!emdq.ok()) Fail(emdq.status().ToString());
   Method me{"emdq", std::vector<std::uint8_t>(n, 0), 0.0, "", ""};
@@ -423,6 +460,9 @@ int main(int argc, char** argv) {
        << ", \"max_iterations\": " << eo.max_iterations << ", \"normaliser\": \"" << nrslam::ToString(eo.normaliser)
        << "\", \"align_signs\": " << (eo.align_signs ? "true" : "false") << ", \"seed\": " << eo.seed
        << ", \"iterations\": " << (er.ok() ? er->iterations : 0) << ", \"r1p_trials\": " << (er.ok() ? er->r1p_trials : 0)
+       << ", \"preset\": \"" << a.emdq_preset << "\", \"r1p_distance_tolerance\": " << eo.r1p_distance_tolerance
+       << ", \"r1p_support_radius_px\": " << eo.r1p_support_radius_px << ", \"refine_iterations\": " << eo.refine_iterations
+       << ", \"refine_iterations_run\": " << (er.ok() ? er->refine_iterations : 0)
        << ", \"threads\": " << emdq->context().num_threads() << (me.error.empty() ? "" : ", \"error\": \"" + me.error + "\"")
        << "}";
     me.params = ps.str();

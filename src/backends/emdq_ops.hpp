@@ -82,7 +82,8 @@ struct FieldArgs {
 
 // R1P-RANSAC trial scoring: for each anchor b = anchors[k], the re-weighted fit of a similarity
 // (irls passes) and the distances d_j kept from the start of the last pass (as the spec). Out per
-// trial: R (9, row-major), mu, count(d < H), score = sum exp(-d^2 / 2H^2), and d (num_trials * n).
+// trial: R (9, row-major), mu, count(d < H), score = sum exp(-d^2 / 2H^2), and d (num_trials * n);
+// d is the (kappa-scaled) residual, 1e8 outside the support window.
 struct R1pArgs {
   int n = 0;
   int dims = 2;
@@ -92,6 +93,12 @@ struct R1pArgs {
   const V3* x2 = nullptr;
   const std::int32_t* anchors = nullptr;
   double H = 1;
+  // Local support window: only matches with |x2_j - x2_b|^2 < support_radius2 are fitted and
+  // counted (the others get d = 1e8); 0 = all. out_local: matches in the window, anchor included.
+  double support_radius2 = 0;
+  int* out_local = nullptr;
+  // Distance-relative tolerance: d_j is scaled by H / (H + kappa |x2_j - x2_b|) (0 = off).
+  double kappa = 0;
   double* out_R = nullptr;
   double* out_mu = nullptr;
   int* out_count = nullptr;

@@ -10,7 +10,9 @@
 //   C. EM: blend neighbours' (sigma, mu) with weights p_j K_ij, leave-one-out residual e_i, posterior
 //      p_i under a Gaussian inlier / uniform outlier mixture, update sigma^2 and gamma, re-anchor each
 //      sigma_i so that it reproduces its own match exactly; stop when mean |p - p_prev| < tolerance.
-//   Inliers: p_i > 0.5 and e_i^2 < H^2.
+//   Inliers: p_i > 0.5 and e_i^2 < H^2 (Hd^2 with EmdqOptions::decision_threshold_px).
+//   Optional D. Local affine refinement of the decision (EmdqOptions::refine_*, host side on both
+//      backends): a second EM on leave-one-out local affine residuals, with a noise-level test.
 // The dense field is evaluated at arbitrary X2 points from the nearest EMDQ inliers (kd-tree), with
 // the uncertainty estimate of the authors' C++ code.
 //
@@ -90,6 +92,21 @@ struct NRSLAM_EXPORT EmdqOptions {
   double min_scale = 0.2;          // > 0
   double max_scale = 5.0;          // > min_scale
   double min_r1p_ratio = 0.05;     // abort (kNotConverged) when the R1P inlier ratio is below. In [0, 1)
+  // Distance-relative R1P tolerance kappa (unit-free; 0 = the authors' rule). A trial's similarity,
+  // fitted at anchor b, is off by about kappa * |x2_j - x2_b| at match j when the true local map is
+  // not a similarity (perspective, anisotropic stretch): with kappa > 0 the trial's residuals are
+  // measured against H + kappa * |x2_j - x2_b| instead of H (IRLS weights, support count, consensus
+  // and the best-fit assignment all use d_j * H / (H + kappa |x2_j - x2_b|)). >= 0
+  double r1p_distance_tolerance = 0.0;
+  // Local R1P support window: a trial's similarity is fitted to, and its support counted over, only
+  // the matches whose X2 point lies within rho of the anchor's (a local similarity judged locally).
+  // rho = r1p_support_radius_px * scale in 2D (pixels at scale 1), r1p_support_radius_rel_3d * s in
+  // 3D; 0 = all matches (authors). A window holding n_b of the N matches needs
+  // max(r1p_min_local_inliers, ceil(min_inliers * n_b / N)) supporters (at most min_inliers; exactly
+  // min_inliers when the window holds every match). >= 0
+  double r1p_support_radius_px = 0.0;
+  double r1p_support_radius_rel_3d = 0.0;
+  int r1p_min_local_inliers = 5;   // >= 2 (MATLAB n_min)
 
   // ---- Neighbour graph and EM ---------------------------------------------------------------------
   int neighbours = 50;             // M per space (X1 and X2): 2M candidates. >= 1 (capped at N)
@@ -104,6 +121,30 @@ struct NRSLAM_EXPORT EmdqOptions {
   // blending (authors: no alignment) and divide the blend by |r| (does not change the transform).
   bool align_signs = true;
 
+  // ---- Final decision: local affine refinement ---------------------------------------------------
+  // refine_iterations > 0 runs, after the EM loop, a second EM on the host (both backends) whose
+  // field model is a leave-one-out local affine fit instead of the blend of similarities: match i is
+  // predicted by the weighted least-squares affine map x1 ~ A x2 + b of its graph neighbours j != i,
+  // weights p_j exp(-d_ij^2 / h_i^2), A shrunk toward the EM similarity mu_i R_i by a ridge
+  // refine_ridge * h_i^2; residual e_i, then sigma^2, gamma and the posterior p_i of the same
+  // Gaussian / uniform mixture (initialised from the EM's p). The affine model is exact to first
+  // order, so on rigid scenes with perspective the residual of a true match is close to its
+  // localisation noise (the similarity blend is off by several px there). Decision: p_i > 0.5,
+  // e_i^2 < Hd^2 and, with refine_confidence > 0, the noise test
+  // e_i^2 < chi2_D(refine_confidence) * s_n^2 * (1 + lev_i), with s_n^2 the robust per-axis noise
+  // variance (median of e^2 / (1 + lev) over the refined inliers, / the chi2_D median) and lev_i =
+  // sum_j l_j^2 the variance factor of the leave-one-out prediction (l: the local linear smoother's
+  // equivalent kernel). 0 = off (the EM decision, the authors' rule).
+  int refine_iterations = 0;       // at most; stops like the EM (mean |p - p_prev| < stop_tolerance). >= 0
+  // Adaptive bandwidth: h_i = distance (in X2) to the refine_neighbours-th nearest current inlier
+  // among i's graph neighbours, at most the EM kernel radius r; 0 = h_i = r. >= 0
+  int refine_neighbours = 10;
+  double refine_ridge = 1e-3;      // >= 0
+  // true: an inlier must also have the EM's p > 0.5; false: the refined posterior alone decides
+  // (it may re-admit a match the similarity blend missed).
+  bool refine_require_em = false;
+  double refine_confidence = 0.999;  // In [0, 1); 0 = no noise test
+
   // ---- Dense field --------------------------------------------------------------------------------
   // Field queries blend the k nearest EMDQ inliers (authors: all N). >= 1
   int field_neighbours = 32;
@@ -117,6 +158,12 @@ struct NRSLAM_EXPORT EmdqOptions {
   static EmdqOptions AuthorsCpp();
   // The authors' MATLAB parameters: 800 x 600 scale reference, n_min 5, no mu check, R1P mask in the kernel.
   static EmdqOptions AuthorsMatlab();
+  // For rigid or near-rigid scenes scored against a tight (few px) ground truth: the defaults plus the
+  // distance-relative R1P tolerance (kappa = 0.05) and the local affine refinement of the decision
+  // (10 iterations, refine_neighbours 10, confidence 0.999). Measured in docs/emdq.md: better F1 than
+  // the defaults on the graf / MAGSAC pairs and the deformable tissue pairs, lower recall than the
+  // defaults on sparse non-rigid synthetic sets (>= 85 % outliers at N = 500).
+  static EmdqOptions LocalAffine();
 
   // Names the first bad field, e.g. "EmdqOptions.threshold_px = -1: must be > 0".
   Status Validate() const;
@@ -124,7 +171,7 @@ struct NRSLAM_EXPORT EmdqOptions {
 
 struct NRSLAM_EXPORT EmdqResult {
   int dims = 2;                            // 2 or 3
-  std::vector<std::uint8_t> inlier;        // mask_EMDQ: p > 0.5 and e^2 < H^2
+  std::vector<std::uint8_t> inlier;        // mask_EMDQ: p > 0.5 and e^2 < Hd^2 (or the refined decision)
   std::vector<std::uint8_t> r1p_inlier;    // mask after R1P-RANSAC
   std::vector<double> p;                   // posterior inlier probability
   std::vector<double> error2;              // e_m^2: squared leave-one-out residual (px^2 or m^2)
@@ -132,6 +179,14 @@ struct NRSLAM_EXPORT EmdqResult {
   std::vector<EmdqDualQuaternion> dq;      // per match, anchored (mu W(dq, x2) = x1)
   std::vector<double> mu;                  // per-match scale
   int num_inliers = 0;
+  // Local affine refinement (EmdqOptions::refine_iterations > 0; empty otherwise): its posterior,
+  // squared leave-one-out residual, final sigma^2 and iterations run. `inlier` is then its decision.
+  std::vector<double> refined_p;
+  std::vector<double> refined_error2;
+  double refined_sigma2 = 0;
+  double refined_noise_sigma2 = 0;        // robust per-axis noise variance of the refined residuals
+  std::vector<double> refined_leverage;   // sum_j l_j^2 of each leave-one-out prediction
+  int refine_iterations = 0;
   int num_r1p_inliers = 0;
   double r1p_ratio = 0;
   int r1p_trials = 0;                      // trials actually scored

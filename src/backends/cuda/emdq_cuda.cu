@@ -150,8 +150,11 @@ struct R1pDevice {
   const V3* x2;
   const std::int32_t* anchors;
   double H;
+  double kappa;            // distance-relative tolerance (0 = off)
+  double support_radius2;  // local support window (0 = all matches)
   double* R;
   double* mu;
+  int* local;
   int* count;
   double* score;
   double* dist;
@@ -177,10 +180,15 @@ __global__ void __launch_bounds__(kR1pThreads) R1pTrialsKernel(R1pDevice a) {
     double acc[11] = {0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0};  // A (9), num, den
     for (int j = threadIdx.x; j < a.n; j += blockDim.x) {
       const V3 s1 = ke::Sub(a.x1[j], xb1), s2 = ke::Sub(a.x2[j], xb2);
+      if (a.support_radius2 > 0 && !(ke::Norm2(s2) < a.support_radius2)) {
+        dist[j] = 1e8;  // outside the support window: neither fitted nor counted (as the CPU)
+        continue;
+      }
       const V3 rs{R[0] * s2.x + R[1] * s2.y + R[2] * s2.z, R[3] * s2.x + R[4] * s2.y + R[5] * s2.z,
                   R[6] * s2.x + R[7] * s2.y + R[8] * s2.z};
       const V3 e{s1.x - m * rs.x, s1.y - m * rs.y, s1.z - m * rs.z};
-      const double d = sqrt(ke::Norm2(e));
+      double d = sqrt(ke::Norm2(e));
+      if (a.kappa > 0) d *= a.H / (a.H + a.kappa * sqrt(ke::Norm2(s2)));
       dist[j] = d;
       const double w = d > 0 ? fmin(fmax(a.H / d, 1e-8), 1.0) : 1.0;
       const double w2 = w * w;
@@ -202,19 +210,21 @@ __global__ void __launch_bounds__(kR1pThreads) R1pTrialsKernel(R1pDevice a) {
     }
     __syncthreads();
   }
-  double cs[2] = {0, 0};
+  double cs[3] = {0, 0, 0};
   const double H2 = a.H * a.H;
   for (int j = threadIdx.x; j < a.n; j += blockDim.x) {
     const double d = dist[j];
     cs[0] += d < a.H ? 1.0 : 0.0;
     cs[1] += exp(-d * d / (2 * H2));
+    if (a.support_radius2 > 0) cs[2] += ke::Norm2(ke::Sub(a.x2[j], xb2)) < a.support_radius2 ? 1.0 : 0.0;
   }
-  BlockSumK<2>(cs, scratch);
+  BlockSumK<3>(cs, scratch);
   if (threadIdx.x == 0) {
     for (int i = 0; i < 9; ++i) a.R[k * 9 + i] = Rs[i];
     a.mu[k] = ms;
     a.count[k] = static_cast<int>(cs[0] + 0.5);
     a.score[k] = cs[1];
+    a.local[k] = a.support_radius2 > 0 ? static_cast<int>(cs[2] + 0.5) : a.n;
   }
 }
 
@@ -353,21 +363,25 @@ Status ScoreR1pTrials(const Context& ctx, const R1pArgs& a) {
     V3 *x1 = nullptr, *x2 = nullptr;
     std::int32_t* anchors = nullptr;
     double *R = nullptr, *mu = nullptr, *score = nullptr, *dist = nullptr;
-    int* count = nullptr;
+    int *count = nullptr, *local = nullptr;
     NRSLAM_CUDA_RETURN_IF_ERROR(sc.Upload(&x1, a.x1, n));
     NRSLAM_CUDA_RETURN_IF_ERROR(sc.Upload(&x2, a.x2, n));
     NRSLAM_CUDA_RETURN_IF_ERROR(sc.Upload(&anchors, a.anchors, t));
     NRSLAM_CUDA_RETURN_IF_ERROR(sc.Alloc(&R, t * 9));
     NRSLAM_CUDA_RETURN_IF_ERROR(sc.Alloc(&mu, t));
     NRSLAM_CUDA_RETURN_IF_ERROR(sc.Alloc(&count, t));
+    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Alloc(&local, t));
     NRSLAM_CUDA_RETURN_IF_ERROR(sc.Alloc(&score, t));
     NRSLAM_CUDA_RETURN_IF_ERROR(sc.Alloc(&dist, t * n));
-    const R1pDevice d{a.n, a.dims, a.irls_iterations, x1, x2, anchors, a.H, R, mu, count, score, dist};
+    const R1pDevice d{a.n, a.dims, a.irls_iterations, x1, x2, anchors, a.H, a.kappa, a.support_radius2,
+                      R, mu, local, count, score, dist};
     R1pTrialsKernel<<<static_cast<unsigned>(t), kR1pThreads, 0, s>>>(d);
     NRSLAM_CUDA_CHECK_LAUNCH();
     NRSLAM_CUDA_RETURN_IF_ERROR(cudaMemcpyAsync(a.out_R, R, t * 9 * sizeof(double), cudaMemcpyDeviceToHost, s));
     NRSLAM_CUDA_RETURN_IF_ERROR(cudaMemcpyAsync(a.out_mu, mu, t * sizeof(double), cudaMemcpyDeviceToHost, s));
     NRSLAM_CUDA_RETURN_IF_ERROR(cudaMemcpyAsync(a.out_count, count, t * sizeof(int), cudaMemcpyDeviceToHost, s));
+    if (a.out_local)
+      NRSLAM_CUDA_RETURN_IF_ERROR(cudaMemcpyAsync(a.out_local, local, t * sizeof(int), cudaMemcpyDeviceToHost, s));
     NRSLAM_CUDA_RETURN_IF_ERROR(cudaMemcpyAsync(a.out_score, score, t * sizeof(double), cudaMemcpyDeviceToHost, s));
     NRSLAM_CUDA_RETURN_IF_ERROR(cudaMemcpyAsync(a.out_dist, dist, t * n * sizeof(double), cudaMemcpyDeviceToHost, s));
   }

@@ -37,6 +37,17 @@ EmdqOptions EmdqOptions::AuthorsCpp() {
   return o;
 }
 
+EmdqOptions EmdqOptions::LocalAffine() {
+  EmdqOptions o;
+  o.r1p_distance_tolerance = 0.05;
+  o.refine_iterations = 10;
+  o.refine_neighbours = 10;
+  o.refine_ridge = 1e-3;
+  o.refine_require_em = false;
+  o.refine_confidence = 0.999;
+  return o;
+}
+
 EmdqOptions EmdqOptions::AuthorsMatlab() {
   EmdqOptions o;
   o.scale_ref_width = 800;
@@ -82,6 +93,19 @@ Status EmdqOptions::Validate() const {
   NRSLAM_OPTION_GT(kOwner, min_scale, 0);
   NRSLAM_CHECK_OPTION(kOwner, max_scale, max_scale > min_scale, "> min_scale");
   NRSLAM_OPTION_GE(kOwner, min_r1p_ratio, 0);
+  NRSLAM_OPTION_FINITE(kOwner, r1p_distance_tolerance);
+  NRSLAM_OPTION_GE(kOwner, r1p_distance_tolerance, 0);
+  NRSLAM_OPTION_FINITE(kOwner, r1p_support_radius_px);
+  NRSLAM_OPTION_GE(kOwner, r1p_support_radius_px, 0);
+  NRSLAM_OPTION_FINITE(kOwner, r1p_support_radius_rel_3d);
+  NRSLAM_OPTION_GE(kOwner, r1p_support_radius_rel_3d, 0);
+  NRSLAM_OPTION_GE(kOwner, r1p_min_local_inliers, 2);
+  NRSLAM_OPTION_GE(kOwner, refine_iterations, 0);
+  NRSLAM_OPTION_GE(kOwner, refine_neighbours, 0);
+  NRSLAM_OPTION_FINITE(kOwner, refine_ridge);
+  NRSLAM_OPTION_GE(kOwner, refine_ridge, 0);
+  NRSLAM_OPTION_GE(kOwner, refine_confidence, 0);
+  NRSLAM_OPTION_LT(kOwner, refine_confidence, 1);
   NRSLAM_OPTION_LT(kOwner, min_r1p_ratio, 1);
   NRSLAM_OPTION_GE(kOwner, neighbours, 1);
   NRSLAM_OPTION_GE(kOwner, max_iterations, 1);
@@ -159,6 +183,166 @@ ke::V3 Rot(const double* R, ke::V3 v) {
           R[6] * v.x + R[7] * v.y + R[8] * v.z};
 }
 
+// Quantile of the chi-square distribution with 2 or 3 degrees of freedom.
+double ChiSquareQuantile(int dof, double c) {
+  if (dof == 2) return -2.0 * std::log(1.0 - c);
+  auto cdf = [](double x) { return std::erf(std::sqrt(x / 2)) - std::sqrt(2 * x / M_PI) * std::exp(-x / 2); };
+  double lo = 0, hi = 200;
+  for (int k = 0; k < 100; ++k) {
+    const double m = 0.5 * (lo + hi);
+    (cdf(m) < c ? lo : hi) = m;
+  }
+  return 0.5 * (lo + hi);
+}
+
+struct RefineArgs {
+  int n = 0, m2 = 0, m_nb = 0, dims = 2;
+  const ke::V3* x1 = nullptr;
+  const ke::V3* x2 = nullptr;
+  const std::int32_t* nb_ids = nullptr;
+  const double* nb_d2 = nullptr;
+  const double* p_em = nullptr;
+  const double* e2_em = nullptr;
+  const ke::Dq* dq = nullptr;
+  const double* mu = nullptr;
+  double H2 = 1, r2 = 1, outlier_density = 1e-5, sigma2 = 1, gamma = 0.5;
+  bool authors = false;
+};
+
+// Host-side local affine refinement (EmdqOptions::refine_*): a second EM whose field model is the
+// leave-one-out weighted least-squares affine map of each match's graph neighbours. Same code for
+// both backends (it runs after the EM loop, on its downloaded results).
+void RefineAffine(const Context& ctx, const EmdqOptions& opt, const RefineArgs& a, EmdqResult* res) {
+  const int n = a.n;
+  std::vector<double> p(a.p_em, a.p_em + n), p_prev(n), e2(n, 0.0), lev(n, 0.0);
+  // The EM similarity mu_i R_i of each match (the ridge target), computed once.
+  std::vector<Eigen::Matrix3d> A0(n);
+  for (int i = 0; i < n; ++i) {
+    double R[9];
+    ke::RotationOf(a.dq[i].v, R);
+    A0[i] << R[0], R[1], R[2], R[3], R[4], R[5], R[6], R[7], R[8];
+    A0[i] *= a.mu[i];
+  }
+  double sigma2 = a.sigma2, gamma = a.gamma;
+  const int k_bw = opt.refine_neighbours;
+  int it = 0;
+  for (it = 1; it <= opt.refine_iterations; ++it) {
+    std::copy(p.begin(), p.end(), p_prev.begin());
+    ctx.impl().Run([&] {
+      tbb::parallel_for(tbb::blocked_range<int>(0, n, 64), [&](const tbb::blocked_range<int>& rg) {
+        std::vector<double> cand, w(a.m2);
+        for (int i = rg.begin(); i < rg.end(); ++i) {
+          const std::size_t off = static_cast<std::size_t>(i) * a.m2;
+          const std::int32_t* ids = a.nb_ids + off;
+          const double* d2 = a.nb_d2 + off;
+          double h2 = a.r2;
+          if (k_bw > 0) {
+            // Adaptive bandwidth: the k-th nearest current inlier in X2 (at most r).
+            cand.clear();
+            for (int t = a.m_nb; t < a.m2; ++t)
+              if (ids[t] >= 0 && ids[t] != i && p_prev[ids[t]] > 0.5) cand.push_back(d2[t]);
+            if (static_cast<int>(cand.size()) >= k_bw) {
+              std::nth_element(cand.begin(), cand.begin() + (k_bw - 1), cand.end());
+              h2 = std::min(a.r2, std::max(cand[k_bw - 1], 1e-12 * a.r2));
+            }
+          }
+          const ke::V3 x1i = a.x1[i], x2i = a.x2[i];
+          double W = 0;
+          Eigen::Vector3d su = Eigen::Vector3d::Zero(), sv = Eigen::Vector3d::Zero();
+          Eigen::Matrix3d suu = Eigen::Matrix3d::Zero(), svu = Eigen::Matrix3d::Zero();
+          for (int t = 0; t < a.m2; ++t) {
+            const int j = ids[t];
+            w[t] = 0;
+            if (j < 0 || j == i) continue;  // leave-one-out
+            const double wt = p_prev[j] * std::exp(-d2[t] / h2);
+            if (!(wt > 0)) continue;
+            w[t] = wt;
+            const ke::V3 du = ke::Sub(a.x2[j], x2i), dv = ke::Sub(a.x1[j], x1i);
+            const Eigen::Vector3d u(du.x, du.y, du.z), v(dv.x, dv.y, dv.z);
+            W += wt;
+            su += wt * u;
+            sv += wt * v;
+            suu.noalias() += wt * u * u.transpose();
+            svu.noalias() += wt * v * u.transpose();
+          }
+          if (!(W > 1e-300)) {  // no neighbour with weight: keep the EM residual
+            e2[i] = a.e2_em[i];
+            lev[i] = 0;
+            continue;
+          }
+          const Eigen::Vector3d ub = su / W, vb = sv / W;
+          Eigen::Matrix3d cuu = suu / W - ub * ub.transpose();
+          Eigen::Matrix3d cvu = svu / W - vb * ub.transpose();
+          // Ridge toward the EM similarity (degenerate or one-sided neighbourhoods).
+          const double lam = opt.refine_ridge * h2 + 1e-12 * a.r2;
+          cuu += lam * Eigen::Matrix3d::Identity();
+          cvu += lam * A0[i];
+          if (a.dims == 2) {  // z = 0 everywhere: the 2x2 block only
+            cuu.row(2).setZero();
+            cuu.col(2).setZero();
+            cuu(2, 2) = 1;
+            cvu.row(2).setZero();
+            cvu.col(2).setZero();
+          }
+          const Eigen::Matrix3d ci = cuu.inverse();
+          const Eigen::Matrix3d A = cvu * ci;
+          const Eigen::Vector3d pred = vb - A * ub;  // the fit at u = 0 (x2_i), relative to x1_i
+          e2[i] = pred.squaredNorm();
+          // Variance factor of the prediction: sum_j l_j^2 with the local linear smoother's
+          // equivalent kernel l_j = (w_j / W) (1 - ub^T C^-1 (u_j - ub)).
+          const Eigen::Vector3d g = ci * ub;
+          double sl = 0;
+          for (int t = 0; t < a.m2; ++t) {
+            if (!(w[t] > 0)) continue;
+            const ke::V3 du = ke::Sub(a.x2[ids[t]], x2i);
+            const double l = w[t] / W * (1 - g.dot(Eigen::Vector3d(du.x, du.y, du.z) - ub));
+            sl += l * l;
+          }
+          lev[i] = sl;
+          if (!std::isfinite(e2[i]) || !std::isfinite(lev[i])) {
+            e2[i] = a.e2_em[i];
+            lev[i] = 0;
+          }
+        }
+      });
+    });
+    // M-step on the previous posterior (floored values carry no weight), then the E-step.
+    double sp = 0, spe = 0;
+    int good = 0;
+    for (int i = 0; i < n; ++i) {
+      const double wi = p_prev[i] > opt.p_floor ? p_prev[i] : 0.0;
+      sp += wi;
+      spe += wi * e2[i];
+      if (p_prev[i] > 0.5 && e2[i] < a.H2) ++good;
+    }
+    sigma2 = std::max(spe / std::max(sp, 1e-300), 1e-12 * a.H2);
+    gamma = std::clamp(static_cast<double>(good) / n, opt.gamma_min, opt.gamma_max);
+    const double c = backends::emdq::OutlierTerm(a.outlier_density, sigma2, gamma, a.dims, a.authors);
+    double dp = 0;
+    for (int i = 0; i < n; ++i) {
+      p[i] = ke::Posterior(e2[i], sigma2, c, opt.p_floor);
+      dp += std::abs(p[i] - p_prev[i]);
+    }
+    if (it >= 2 && dp / n < opt.stop_tolerance) break;
+  }
+  // Robust per-axis noise variance of the refined residuals: the median of e^2 / (1 + lev) over
+  // the refined inliers divided by the chi^2_D median (1.386 in 2D, 2.366 in 3D).
+  std::vector<double> z;
+  for (int i = 0; i < n; ++i)
+    if (p[i] > 0.5 && e2[i] < a.H2 && (!opt.refine_require_em || a.p_em[i] > 0.5)) z.push_back(e2[i] / (1 + lev[i]));
+  double s2 = a.H2;
+  if (!z.empty()) {
+    std::nth_element(z.begin(), z.begin() + z.size() / 2, z.end());
+    s2 = std::max(z[z.size() / 2], 1e-12 * a.H2) / (a.dims == 2 ? 1.3862943611198906 : 2.3659738843753377);
+  }
+  res->refined_noise_sigma2 = s2;
+  res->refined_leverage = std::move(lev);
+  res->refined_p = std::move(p);
+  res->refined_error2 = std::move(e2);
+  res->refined_sigma2 = sigma2;
+  res->refine_iterations = std::min(it, opt.refine_iterations);
+}
+
 }  // namespace
 
 Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3> p2, int d) {
@@ -228,6 +412,9 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
   const double Hd_opt = d == 2 ? opt.decision_threshold_px * scale : opt.decision_threshold_rel_3d * scale;
   const double Hd2 = Hd_opt > 0 ? Hd_opt * Hd_opt : H2;
   const double beta = 1.0 / (r_kernel * r_kernel);
+  // Local R1P support window (0 = all matches).
+  const double rho = d == 2 ? opt.r1p_support_radius_px * scale : opt.r1p_support_radius_rel_3d * scale;
+  const double rho2 = rho > 0 ? rho * rho : 0.0;
 
   EmdqResult res;
   res.dims = d;
@@ -253,17 +440,20 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
   int scored = 0, rejected_scale = 0, rejected_count = 0;
   std::vector<ke::V3> s1(n), s2(n);
   std::vector<double> dist(n);
+  std::vector<std::uint8_t> local(rho2 > 0 ? n : 0);
+  const double kappa = opt.r1p_distance_tolerance;
   const double log_fail = std::log(1.0 - opt.r1p_confidence);
   // On CUDA all T trials are scored at once on the device; the accept/stop logic below replays them
   // in order, exactly as the CPU path that scores each trial on demand.
   std::vector<double> g_R, g_mu, g_score, g_dist;
-  std::vector<int> g_count;
+  std::vector<int> g_count, g_local;
 #if NRSLAM_WITH_CUDA
   if (ctx.is_cuda()) {
     g_R.resize(static_cast<std::size_t>(trials) * 9);
     g_mu.resize(trials);
     g_score.resize(trials);
     g_count.resize(trials);
+    g_local.resize(trials);
     g_dist.resize(static_cast<std::size_t>(trials) * n);
     backends::emdq::R1pArgs ra;
     ra.n = n;
@@ -274,6 +464,9 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
     ra.x2 = p2.data();
     ra.anchors = order.data();
     ra.H = H;
+    ra.support_radius2 = rho2;
+    ra.kappa = opt.r1p_distance_tolerance;
+    ra.out_local = g_local.data();
     ra.out_R = g_R.data();
     ra.out_mu = g_mu.data();
     ra.out_count = g_count.data();
@@ -289,7 +482,7 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
     ++scored;
     double R[9] = {1, 0, 0, 0, 1, 0, 0, 0, 1};
     double m = 1;
-    int count = 0;
+    int count = 0, n_local = n;
     double score = 0;
     const double* dk = dist.data();
     if (!g_mu.empty()) {
@@ -297,11 +490,19 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
       m = g_mu[k];
       count = g_count[k];
       score = g_score[k];
+      n_local = g_local[k];
       dk = g_dist.data() + static_cast<std::size_t>(k) * n;
     } else {
       for (int j = 0; j < n; ++j) {
         s1[j] = ke::Sub(p1[j], p1[b]);
         s2[j] = ke::Sub(p2[j], p2[b]);
+      }
+      if (rho2 > 0) {
+        n_local = 0;
+        for (int j = 0; j < n; ++j) {
+          local[j] = ke::Norm2(s2[j]) < rho2;
+          n_local += local[j];
+        }
       }
       for (int it = 0; it < opt.irls_iterations; ++it) {
         // One pass: residual, IRLS weight and the weighted cross-covariance (same summation order
@@ -309,9 +510,14 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
         double num = 0, den = 0;
         double A[9] = {0, 0, 0, 0, 0, 0, 0, 0, 0};
         for (int j = 0; j < n; ++j) {
+          if (rho2 > 0 && !local[j]) {
+            dist[j] = kBigDistance;  // outside the support window: neither fitted nor counted
+            continue;
+          }
           const ke::V3 rs = Rot(R, s2[j]);
           const ke::V3 e{s1[j].x - m * rs.x, s1[j].y - m * rs.y, s1[j].z - m * rs.z};
           dist[j] = std::sqrt(ke::Norm2(e));
+          if (kappa > 0) dist[j] *= H / (H + kappa * std::sqrt(ke::Norm2(s2[j])));
           const double w = dist[j] > 0 ? std::clamp(H / dist[j], 1e-8, 1.0) : 1.0;
           const double ww = w * w;
           num += ww * ke::Norm2(s1[j]);
@@ -331,6 +537,13 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
         score += std::exp(-dist[j] * dist[j] / (2 * H2));
       }
     }
+    // Support needed: n_min scaled to the window's share of the matches, at least r1p_min_local_inliers
+    // (equal to n_min when the window holds every match).
+    const int n_req =
+        rho2 > 0 ? std::min(opt.min_inliers,
+                            std::max(opt.r1p_min_local_inliers,
+                                     static_cast<int>(std::ceil(static_cast<double>(opt.min_inliers) * n_local / n - 1e-9))))
+                 : opt.min_inliers;
     if (opt.check_scale && (m < opt.min_scale || m > opt.max_scale)) {
       ++rejected_scale;
       continue;
@@ -339,7 +552,7 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
       ++rejected_scale;
       continue;
     }
-    if (count < opt.min_inliers) {
+    if (count < n_req) {
       ++rejected_count;
       continue;
     }
@@ -383,6 +596,8 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
   const int m2 = 2 * m_nb;
   std::vector<std::int32_t> nb_ids(static_cast<std::size_t>(n) * m2, -1);
   std::vector<double> nb_w(static_cast<std::size_t>(n) * m2, 0.0);
+  // Squared neighbour distances (in the slot's space), kept for the local affine refinement.
+  std::vector<double> nb_d2(opt.refine_iterations > 0 ? static_cast<std::size_t>(n) * m2 : 0, 0.0);
   // All-points kNN on uniform bucket grids (same neighbour sets as the kd-tree's, fewer operations).
   emdq_detail::GridKnn grid1, grid2;
   grid1.Build(p1.data(), n, d, m_nb);
@@ -405,6 +620,7 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
             if (j == i && opt.leave_one_out) w = 0.0;
             nb_ids[slot] = j;
             nb_w[slot] = w;
+            if (!nb_d2.empty()) nb_d2[slot] = dd[t];
           }
         }
       }
@@ -473,8 +689,35 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
   res.error2_normalised.resize(n);
   res.dq.resize(n);
   res.mu = mu_v;
+  if (opt.refine_iterations > 0) {
+    RefineArgs ra;
+    ra.n = n;
+    ra.m2 = m2;
+    ra.m_nb = m_nb;
+    ra.dims = d;
+    ra.x1 = p1.data();
+    ra.x2 = p2.data();
+    ra.nb_ids = nb_ids.data();
+    ra.nb_d2 = nb_d2.data();
+    ra.p_em = p.data();
+    ra.e2_em = e2.data();
+    ra.dq = dq_v.data();
+    ra.mu = mu_v.data();
+    ra.H2 = H2;
+    ra.r2 = r_kernel * r_kernel;
+    ra.outlier_density = a_density;
+    ra.sigma2 = sigma2;
+    ra.gamma = gamma;
+    ra.authors = authors;
+    RefineAffine(ctx, opt, ra, &res);
+  }
+  const double chi2 = opt.refine_confidence > 0 ? ChiSquareQuantile(d, opt.refine_confidence) : 0.0;
   for (int i = 0; i < n; ++i) {
-    res.inlier[i] = p[i] > 0.5 && e2[i] < Hd2;
+    if (opt.refine_iterations > 0)
+      res.inlier[i] = res.refined_p[i] > 0.5 && res.refined_error2[i] < Hd2 && (!opt.refine_require_em || p[i] > 0.5) &&
+                      (chi2 <= 0 || res.refined_error2[i] < chi2 * res.refined_noise_sigma2 * (1 + res.refined_leverage[i]));
+    else
+      res.inlier[i] = p[i] > 0.5 && e2[i] < Hd2;
     res.num_inliers += res.inlier[i];
     res.error2_normalised[i] = e2[i] / H2;
     std::copy(dq_v[i].v, dq_v[i].v + 8, res.dq[i].begin());
