@@ -20,7 +20,8 @@
 //          --emdq-preset default|local-affine|authors-cpp|authors-matlab (EmdqOptions presets),
 //          --emdq-option NAME=VALUE (an EmdqOptions field: r1p_distance_tolerance, r1p_support_radius_px,
 //          r1p_support_radius_rel_3d, r1p_min_local_inliers, refine_iterations, refine_neighbours,
-//          refine_ridge, refine_require_em, refine_confidence, min_inliers, threshold_px, kernel_radius_px).
+//          refine_ridge, refine_require_em, refine_confidence, refine_robust_noise, min_inliers, threshold_px,
+//          kernel_radius_px).
 // A match is a GT inlier when its transfer error is < 3 px (homography) or its Sampson distance is
 // < 2 px (fundamental). OpenCV's methods use the same threshold, confidence 0.999 and 10000 iterations.
 #include <opencv2/calib3d.hpp>
@@ -431,6 +432,7 @@ int main(int argc, char** argv) {
     else if (name == "refine_ridge") eo.refine_ridge = v;
     else if (name == "refine_require_em") eo.refine_require_em = v != 0;
     else if (name == "refine_confidence") eo.refine_confidence = v;
+    else if (name == "refine_robust_noise") eo.refine_robust_noise = v != 0;
     else if (name == "min_inliers") eo.min_inliers = static_cast<int>(v);
     else if (name == "threshold_px") eo.threshold_px = v;
     else if (name == "kernel_radius_px") eo.kernel_radius_px = v;

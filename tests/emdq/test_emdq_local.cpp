@@ -333,7 +333,8 @@ std::optional<Pair> ReadMagsacHomography(const std::string& dir, const std::stri
 
 }  // namespace
 
-TEST_CASE("emdq on the MAGSAC homography pairs: LocalAffine rescues adam and beats the default on boat", "[emdq][data]") {
+TEST_CASE("emdq on the MAGSAC homography pairs: LocalAffine rescues adam and beats the default on boat",
+          "[emdq][data]") {
   auto dir = test::DataPath("magsac_annotated_pairs/homography", "EMDQ MAGSAC homography pairs");
   if (!dir) return;
   for (const std::string name : {"adam", "city", "boat"}) {

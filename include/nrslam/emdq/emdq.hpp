@@ -131,10 +131,13 @@ struct NRSLAM_EXPORT EmdqOptions {
   // order, so on rigid scenes with perspective the residual of a true match is close to its
   // localisation noise (the similarity blend is off by several px there). Decision: p_i > 0.5,
   // e_i^2 < Hd^2 and, with refine_confidence > 0, the noise test
-  // e_i^2 < chi2_D(refine_confidence) * s_n^2 * (1 + lev_i), with s_n^2 the robust per-axis noise
-  // variance (median of e^2 / (1 + lev) over the refined inliers, / the chi2_D median) and lev_i =
-  // sum_j l_j^2 the variance factor of the leave-one-out prediction (l: the local linear smoother's
-  // equivalent kernel). 0 = off (the EM decision, the authors' rule).
+  // e_i^2 < chi2_D(refine_confidence) * s_n^2 * (1 + lev_i), where lev_i = sum_j l_j^2 is the
+  // variance factor of the leave-one-out prediction (l: the local linear smoother's equivalent
+  // kernel; an isolated match, predicted from few or far neighbours, is allowed a larger residual)
+  // and s_n^2 the per-axis noise variance: with refine_robust_noise the median of e^2 / (1 + lev)
+  // over the refined inliers / the chi2_D median (robust to mislocalised matches a few px off,
+  // which the uniform outlier term keeps at p > 0.5), else the mixture's sigma^2 / D.
+  // 0 = off (the EM decision, the authors' rule).
   int refine_iterations = 0;       // at most; stops like the EM (mean |p - p_prev| < stop_tolerance). >= 0
   // Adaptive bandwidth: h_i = distance (in X2) to the refine_neighbours-th nearest current inlier
   // among i's graph neighbours, at most the EM kernel radius r; 0 = h_i = r. >= 0
@@ -143,7 +146,8 @@ struct NRSLAM_EXPORT EmdqOptions {
   // true: an inlier must also have the EM's p > 0.5; false: the refined posterior alone decides
   // (it may re-admit a match the similarity blend missed).
   bool refine_require_em = false;
-  double refine_confidence = 0.999;  // In [0, 1); 0 = no noise test
+  double refine_confidence = 0.999;  // In [0, 1); 0 = no noise test (chi2_2(0.999) = 13.8)
+  bool refine_robust_noise = true;
 
   // ---- Dense field --------------------------------------------------------------------------------
   // Field queries blend the k nearest EMDQ inliers (authors: all N). >= 1
@@ -158,11 +162,12 @@ struct NRSLAM_EXPORT EmdqOptions {
   static EmdqOptions AuthorsCpp();
   // The authors' MATLAB parameters: 800 x 600 scale reference, n_min 5, no mu check, R1P mask in the kernel.
   static EmdqOptions AuthorsMatlab();
-  // For rigid or near-rigid scenes scored against a tight (few px) ground truth: the defaults plus the
-  // distance-relative R1P tolerance (kappa = 0.05) and the local affine refinement of the decision
-  // (10 iterations, refine_neighbours 10, confidence 0.999). Measured in docs/emdq.md: better F1 than
-  // the defaults on the graf / MAGSAC pairs and the deformable tissue pairs, lower recall than the
-  // defaults on sparse non-rigid synthetic sets (>= 85 % outliers at N = 500).
+  // For rigid or near-rigid scenes scored against a tight (few px) ground truth: the defaults plus
+  // the distance-relative R1P tolerance (kappa = 0.05) and the local affine refinement of the
+  // decision (10 iterations, refine_neighbours 10, confidence 0.999, robust noise). Measured in
+  // docs/emdq.md: better F1 than the defaults on the graf / MAGSAC pairs and the deformable tissue
+  // pairs, lower recall than the defaults on sparse non-rigid synthetic sets (>= 85 % outliers,
+  // N = 500).
   static EmdqOptions LocalAffine();
 
   // Names the first bad field, e.g. "EmdqOptions.threshold_px = -1: must be > 0".
@@ -184,7 +189,7 @@ struct NRSLAM_EXPORT EmdqResult {
   std::vector<double> refined_p;
   std::vector<double> refined_error2;
   double refined_sigma2 = 0;
-  double refined_noise_sigma2 = 0;        // robust per-axis noise variance of the refined residuals
+  double refined_noise_sigma2 = 0;        // per-axis noise variance s_n^2 of the noise test
   std::vector<double> refined_leverage;   // sum_j l_j^2 of each leave-one-out prediction
   int refine_iterations = 0;
   int num_r1p_inliers = 0;

@@ -45,6 +45,7 @@ EmdqOptions EmdqOptions::LocalAffine() {
   o.refine_ridge = 1e-3;
   o.refine_require_em = false;
   o.refine_confidence = 0.999;
+  o.refine_robust_noise = true;
   return o;
 }
 
@@ -325,15 +326,19 @@ void RefineAffine(const Context& ctx, const EmdqOptions& opt, const RefineArgs& 
     }
     if (it >= 2 && dp / n < opt.stop_tolerance) break;
   }
-  // Robust per-axis noise variance of the refined residuals: the median of e^2 / (1 + lev) over
-  // the refined inliers divided by the chi^2_D median (1.386 in 2D, 2.366 in 3D).
-  std::vector<double> z;
-  for (int i = 0; i < n; ++i)
-    if (p[i] > 0.5 && e2[i] < a.H2 && (!opt.refine_require_em || a.p_em[i] > 0.5)) z.push_back(e2[i] / (1 + lev[i]));
-  double s2 = a.H2;
-  if (!z.empty()) {
-    std::nth_element(z.begin(), z.begin() + z.size() / 2, z.end());
-    s2 = std::max(z[z.size() / 2], 1e-12 * a.H2) / (a.dims == 2 ? 1.3862943611198906 : 2.3659738843753377);
+  // Per-axis noise variance of the test. Robust: the median of e^2 / (1 + lev) over the refined
+  // inliers divided by the chi^2_D median (1.386 in 2D, 2.366 in 3D), insensitive to mislocalised
+  // matches a few noise levels off (which the loose uniform outlier term keeps at p > 0.5 and
+  // which inflate the mixture's sigma^2). Otherwise the mixture's own sigma^2 / D.
+  double s2 = sigma2 / a.dims;
+  if (opt.refine_robust_noise) {
+    std::vector<double> z;
+    for (int i = 0; i < n; ++i)
+      if (p[i] > 0.5 && e2[i] < a.H2 && (!opt.refine_require_em || a.p_em[i] > 0.5)) z.push_back(e2[i] / (1 + lev[i]));
+    if (!z.empty()) {
+      std::nth_element(z.begin(), z.begin() + z.size() / 2, z.end());
+      s2 = std::max(z[z.size() / 2], 1e-12 * a.H2) / (a.dims == 2 ? 1.3862943611198906 : 2.3659738843753377);
+    }
   }
   res->refined_noise_sigma2 = s2;
   res->refined_leverage = std::move(lev);
@@ -542,7 +547,7 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
     const int n_req =
         rho2 > 0 ? std::min(opt.min_inliers,
                             std::max(opt.r1p_min_local_inliers,
-                                     static_cast<int>(std::ceil(static_cast<double>(opt.min_inliers) * n_local / n - 1e-9))))
+                                     static_cast<int>(std::ceil(double(opt.min_inliers) * n_local / n - 1e-9))))
                  : opt.min_inliers;
     if (opt.check_scale && (m < opt.min_scale || m > opt.max_scale)) {
       ++rejected_scale;
@@ -713,10 +718,11 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
   }
   const double chi2 = opt.refine_confidence > 0 ? ChiSquareQuantile(d, opt.refine_confidence) : 0.0;
   for (int i = 0; i < n; ++i) {
-    if (opt.refine_iterations > 0)
-      res.inlier[i] = res.refined_p[i] > 0.5 && res.refined_error2[i] < Hd2 && (!opt.refine_require_em || p[i] > 0.5) &&
-                      (chi2 <= 0 || res.refined_error2[i] < chi2 * res.refined_noise_sigma2 * (1 + res.refined_leverage[i]));
-    else
+    if (opt.refine_iterations > 0) {
+      const double re2 = res.refined_error2[i];
+      res.inlier[i] = res.refined_p[i] > 0.5 && re2 < Hd2 && (!opt.refine_require_em || p[i] > 0.5) &&
+                      (chi2 <= 0 || re2 < chi2 * res.refined_noise_sigma2 * (1 + res.refined_leverage[i]));
+    } else
       res.inlier[i] = p[i] > 0.5 && e2[i] < Hd2;
     res.num_inliers += res.inlier[i];
     res.error2_normalised[i] = e2[i] / H2;
