@@ -94,6 +94,7 @@ Status EmdqOptions::Validate() const {
   NRSLAM_OPTION_GT(kOwner, min_scale, 0);
   NRSLAM_CHECK_OPTION(kOwner, max_scale, max_scale > min_scale, "> min_scale");
   NRSLAM_OPTION_GE(kOwner, min_r1p_ratio, 0);
+  NRSLAM_OPTION_LT(kOwner, min_r1p_ratio, 1);
   NRSLAM_OPTION_FINITE(kOwner, r1p_distance_tolerance);
   NRSLAM_OPTION_GE(kOwner, r1p_distance_tolerance, 0);
   NRSLAM_OPTION_FINITE(kOwner, r1p_support_radius_px);
@@ -107,7 +108,6 @@ Status EmdqOptions::Validate() const {
   NRSLAM_OPTION_GE(kOwner, refine_ridge, 0);
   NRSLAM_OPTION_GE(kOwner, refine_confidence, 0);
   NRSLAM_OPTION_LT(kOwner, refine_confidence, 1);
-  NRSLAM_OPTION_LT(kOwner, min_r1p_ratio, 1);
   NRSLAM_OPTION_GE(kOwner, neighbours, 1);
   NRSLAM_OPTION_GE(kOwner, max_iterations, 1);
   NRSLAM_OPTION_GE(kOwner, stop_tolerance, 0);
