@@ -359,3 +359,38 @@ TEST_CASE("emdq on the MAGSAC homography pairs: LocalAffine rescues adam and bea
   }
 }
 
+
+TEST_CASE("emdq on the MAGSAC fundamental pair kampa: LocalAffine beats the default", "[emdq][data]") {
+  auto dir = test::DataPath("magsac_annotated_pairs/fundamental", "EMDQ MAGSAC fundamental pair");
+  if (!dir) return;
+  std::ifstream f(*dir + "/kampa_pts.txt"), fm(*dir + "/kampa_model.txt");
+  REQUIRE(f);
+  REQUIRE(fm);
+  Eigen::Matrix3d F;
+  for (int i = 0; i < 9; ++i) fm >> F(i / 3, i % 3);
+  Pair p;
+  std::string line;
+  while (std::getline(f, line)) {
+    std::istringstream is(line);
+    double v[7];
+    bool ok = true;
+    for (double& x : v) ok = ok && static_cast<bool>(is >> x);
+    if (!ok) continue;
+    p.x1.emplace_back(v[0] / v[2], v[1] / v[2]);
+    p.x2.emplace_back(v[3] / v[5], v[4] / v[5]);
+    // GT: Sampson distance < 2 px for x_A^T F x_B = 0.
+    const Eigen::Vector3d a = p.x1.back().homogeneous(), b = p.x2.back().homogeneous();
+    const Eigen::Vector3d Fb = F * b, Fta = F.transpose() * a;
+    const double e = a.dot(Fb);
+    const double den = Fb.head<2>().squaredNorm() + Fta.head<2>().squaredNorm();
+    p.gt.push_back(den > 0 && std::abs(e) / std::sqrt(den) < 2.0);
+  }
+  REQUIRE(p.x1.size() >= 50);
+  auto r0 = Run(EmdqOptions{}, p);
+  auto rl = Run(EmdqOptions::LocalAffine(), p);
+  REQUIRE(r0.ok());
+  REQUIRE(rl.ok());
+  const double f0 = Score(p.gt, r0->inlier).f1, fl = Score(p.gt, rl->inlier).f1;
+  INFO("kampa F1: default " << f0 << ", LocalAffine " << fl);
+  CHECK(fl > f0 + 0.03);  // measured 0.947 vs 0.898 (MAGSAC 0.987)
+}
