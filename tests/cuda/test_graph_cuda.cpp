@@ -3,7 +3,9 @@
 // near-equal distances: nvcc contracts to FMA, the host compiler does not); weights within 1e-5;
 // warped positions within 1e-6 m; dual-quaternion warps within 2e-6 m, normals within 1e-5.
 #include <catch2/catch.hpp>
+#include <limits>
 #include <random>
+#include <sstream>
 
 #include "nrslam/nrslam.hpp"
 #include "support/test_support.hpp"
@@ -87,19 +89,54 @@ TEST_CASE("CUDA skinning and warps match the CPU backend", "[cuda][graph][warp]"
                                    opg, ong).ok());
       const auto a = DownloadPoints(opc).value(), b = DownloadPoints(opg).value();
       const auto an = DownloadPoints(onc).value(), bn = DownloadPoints(ong).value();
+      REQUIRE(a.size() == pts.size());
+      REQUIRE(b.size() == pts.size());
+      REQUIRE(an.size() == pts.size());
+      REQUIRE(bn.size() == pts.size());
+      {
+        // The same warp with named input buffers (no temporaries alive only during the call).
+        auto ng = UploadPoints(gpu, normals).value();
+        auto tg = Buffer<DualQuaternion>::FromHost(gpu, dq).value();
+        REQUIRE(ng.size() == pts.size());
+        const auto back = DownloadPoints(ng).value();
+        CHECK((back[0] - normals[0]).norm() == 0.0f);
+        Buffer<Float3> p2, n2;
+        REQUIRE(WarpPointsAndNormals(sg, pg, ng, tg, p2, n2).ok());
+        const auto bn2 = DownloadPoints(n2).value();
+        REQUIRE(bn2.size() == pts.size());
+        float e = 0;
+        for (std::size_t i = 0; i < bn2.size(); ++i) e = std::max(e, (bn2[i] - bn[i]).norm());
+        INFO("named buffers: normal 0 " << bn2[0].transpose() << " vs " << bn[0].transpose() << ", cpu " << an[0].transpose());
+        CHECK(e < 1e-6f);
+      }
       float e1 = 0, e2 = 0;
-      std::size_t counted = 0;
+      std::size_t counted = 0, worst = 0, bad_normals = 0;
+      const int k = sc.k;
       for (std::size_t i = 0; i < a.size(); ++i) {
         bool same_nodes = true;
-        for (int j = 0; j < 8; ++j) same_nodes &= ic[i * 8 + j] == ig[i * 8 + j];
+        for (int j = 0; j < k; ++j) same_nodes &= ic[i * k + j] == ig[i * k + j];
         if (!same_nodes) continue;
         ++counted;
         e1 = std::max(e1, (a[i] - b[i]).norm());
-        e2 = std::max(e2, (an[i] - bn[i]).norm());
+        const float en = (an[i] - bn[i]).norm();
+        bad_normals += en >= 1e-5f || !std::isfinite(en);
+        if (en > e2 || !std::isfinite(en)) {
+          e2 = std::isfinite(en) ? en : std::numeric_limits<float>::infinity();
+          worst = i;
+        }
+      }
+      {
+        std::ostringstream os;
+        os << "worst normal at point " << worst << ": input " << normals[worst].transpose() << ", cpu "
+           << an[worst].transpose() << ", cuda " << bn[worst].transpose() << ", position cpu " << a[worst].transpose()
+           << ", cuda " << b[worst].transpose() << "; slots";
+        for (int j = 0; j < k; ++j) os << " " << ic[worst * k + j] << ":" << wc[worst * k + j] << "/" << wg[worst * k + j];
+        os << "; " << bad_normals << " normals differ by >= 1e-5";
+        INFO(os.str());
+        CHECK(e2 < 1e-5f);
       }
       CHECK(counted > a.size() * 99 / 100);
       CHECK(e1 < 2e-6f);
-      CHECK(e2 < 1e-5f);
     }
   }
 }

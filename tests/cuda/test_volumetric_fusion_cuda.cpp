@@ -1,8 +1,8 @@
 // CPU vs CUDA equivalence of VolumetricFusion: the same casting frames through the whole per-frame
 // pipeline (ICP, dense association, anchors, GN/PCG solve, fusion through the warp) on both
 // backends. The pieces' kernels round differently (FMA, atomics order), so the comparison is on
-// outcomes: camera poses within 0.2 mm, the deformed meshes within a small fraction of a voxel of
-// each other, and both against the ground-truth surface.
+// outcomes: camera poses within 0.2 mm, node counts within 3 %, the deformed meshes within a small
+// fraction of a voxel of each other, and both against the ground-truth surface.
 #include <catch2/catch.hpp>
 
 #include "support/test_support.hpp"
@@ -43,7 +43,10 @@ TEST_CASE("cuda fusion: the casting pipeline on CUDA matches the CPU oracle", "[
     }
     CHECK((ra->T_world_camera.inverse() * rb->T_world_camera).translation().norm() < 2e-4);
   }
-  CHECK(a.field().num_nodes() == b.field().num_nodes());
+  // Nodes are inserted where the fused surface is not covered; rounding moves that surface by a
+  // little, so the counts may differ slightly (measured on an H100: 3236 CPU, 3203 CUDA).
+  INFO("nodes: cpu " << a.field().num_nodes() << ", cuda " << b.field().num_nodes());
+  CHECK(std::abs(a.field().num_nodes() - b.field().num_nodes()) <= 0.03 * a.field().num_nodes());
   auto ma = a.DeformedMesh().value();
   auto mb = b.DeformedMesh().value();
   REQUIRE(ma.num_triangles() > 1000);

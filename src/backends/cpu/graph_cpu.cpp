@@ -68,11 +68,10 @@ Status WarpDualQuaternion(const Context& ctx, const WarpArgs& a) {
   ctx.impl().Run([&] {
     tbb::parallel_for(tbb::blocked_range<std::size_t>(0, a.num_points, 4096), [&](const auto& range) {
       const int k = a.k;
-      for (std::size_t i = range.begin(); i < range.end(); ++i) {
-        Float3 dummy;
-        kernels::WarpByDualQuaternions(a.points[i], a.normals ? a.normals + i : nullptr, a.ids + i * k, a.w + i * k,
-                                       k, a.transforms, a.out_points + i, a.out_normals ? a.out_normals + i : &dummy);
-      }
+      const bool normals = a.normals != nullptr && a.out_normals != nullptr;
+      for (std::size_t i = range.begin(); i < range.end(); ++i)
+        kernels::WarpByDualQuaternions(a.points[i], normals ? a.normals + i : nullptr, a.ids + i * k, a.w + i * k, k,
+                                       a.transforms, a.out_points + i, normals ? a.out_normals + i : nullptr);
     });
   });
   return Status::Ok();

@@ -81,9 +81,16 @@ __global__ void WarpDisplacementKernel(WarpArgs a) {
 __global__ void WarpDualQuaternionKernel(WarpArgs a) {
   const std::size_t i = blockIdx.x * static_cast<std::size_t>(blockDim.x) + threadIdx.x;
   if (i >= a.num_points) return;
-  Float3 dummy;
-  kernels::WarpByDualQuaternions(a.points[i], a.normals ? a.normals + i : nullptr, a.ids + i * a.k, a.w + i * a.k,
-                                 a.k, a.transforms, a.out_points + i, a.out_normals ? a.out_normals + i : &dummy);
+  // Two calls rather than a pointer to a local for the normal-less case: nvcc 13 (-O3) dropped the
+  // normal path of the inlined warp when its output could be a local (a `Float3 dummy`), so the
+  // normals were never written (found by the CPU-vs-CUDA test on an H100).
+  if (a.normals != nullptr && a.out_normals != nullptr) {
+    kernels::WarpByDualQuaternions(a.points[i], a.normals + i, a.ids + i * a.k, a.w + i * a.k, a.k, a.transforms,
+                                   a.out_points + i, a.out_normals + i);
+  } else {
+    kernels::WarpByDualQuaternions(a.points[i], nullptr, a.ids + i * a.k, a.w + i * a.k, a.k, a.transforms,
+                                   a.out_points + i, nullptr);
+  }
 }
 
 cudaStream_t StreamOf(const Context& ctx) { return static_cast<cudaStream_t>(ctx.impl().stream); }

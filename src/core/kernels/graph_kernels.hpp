@@ -176,7 +176,8 @@ NRSLAM_HD Float3 WarpByDisplacement(const Float3& p, const std::int32_t* ids, co
 
 // Blends the nodes' dual quaternions (sign-aligned to the first used slot), normalises, and
 // applies the result to p and to the normal n (rotation only, renormalised).
-// Returns false (outputs = inputs) when the point has no node.
+// Returns false (outputs = inputs) when the point has no node. n and out_n are both null (positions
+// only) or both set.
 NRSLAM_HD bool WarpByDualQuaternions(const Float3& p, const Float3* n, const std::int32_t* ids,
                                      const float* w, int k, const DualQuaternion* dq, Float3* out_p,
                                      Float3* out_n) {
