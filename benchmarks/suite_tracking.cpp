@@ -51,7 +51,7 @@ void Run(const SuiteEnv& env, Reporter& reporter) {
         }
         total.push_back(t);
       }
-      const std::string sname(ToString(solver));
+      const std::string sname(ToString(ResolveRefineSolver(solver, ctx)));
       auto add = [&](const std::string& name, std::vector<double> samples, BackendKind b) {
         Record r;
         r.suite = "tracking";

@@ -4,7 +4,7 @@
 //   nrslam_stereo_slam [--input DIR|VIDEO] [--format auto|nrslam|scared|image_folders|side_by_side]
 //                      [--calibration FILE] [--out DIR] [--backend auto|cpu|cuda] [--max-frames N]
 //                      [--variant full|emdq-only|refine-only] [--preset default|paper]
-//                      [--solver ceres-cgnr|ceres-eigen-sparse|ceres-suitesparse|gn-pcg]
+//                      [--solver auto|ceres-cgnr|ceres-eigen-sparse|ceres-suitesparse|gn-pcg]
 //                      [--threads N] [--quiet] [--render-every K]
 //                      [--sim-frames N] [--sim-deformation breathing,heartbeat,tool|none]
 //                      [--sim-trajectory scan|hover|orbit] [--sim-seed S]
@@ -54,7 +54,7 @@ void Usage() {
   std::cerr << "usage: nrslam_stereo_slam [--input DIR|VIDEO] [--format F] [--calibration FILE] [--out DIR]\n"
                "                          [--backend auto|cpu|cuda] [--max-frames N]\n"
                "                          [--variant full|emdq-only|refine-only] [--preset default|paper]\n"
-               "                          [--solver ceres-cgnr|ceres-eigen-sparse|ceres-suitesparse|gn-pcg]\n"
+               "                          [--solver auto|ceres-cgnr|ceres-eigen-sparse|ceres-suitesparse|gn-pcg]\n"
                "                          [--refine-prior W]   weight of the displacement prior (default 1e-3)\n"
                "                          [--features orb|sift|akaze|native-orb]  front end (default orb;\n"
                "                             native-orb runs on the GPU with --backend cuda)\n"
@@ -129,7 +129,7 @@ using examples::JsonEscape;
 using examples::Median;
 using examples::Num;
 
-std::string OptionsJson(const StereoSlamOptions& o, const std::string& preset) {
+std::string OptionsJson(const StereoSlamOptions& o, const std::string& preset, const Context& ctx) {
   std::ostringstream j;
   j << "{\"preset\": \"" << preset << "\", \"variant\": \"" << ToString(o.variant()) << "\""
     << ", \"emdq_tracking\": " << (o.emdq_tracking ? "true" : "false")
@@ -147,7 +147,8 @@ std::string OptionsJson(const StereoSlamOptions& o, const std::string& preset) {
     << ", \"uncertainty_gate\": " << Num(o.tracking.uncertainty_gate) << ", \"min_depth_m\": " << Num(o.tracking.min_depth)
     << ", \"max_depth_m\": " << Num(o.tracking.max_depth) << ", \"rigid_fit_robust_scale_m\": "
     << Num(o.tracking.rigid_fit_robust_scale) << ", \"anchored_split\": " << (o.tracking.anchored_split ? "true" : "false") << "}"
-    << ", \"refine\": {\"solver\": \"" << ToString(o.refine.solver) << "\", \"max_iterations\": " << o.refine.max_iterations
+    << ", \"refine\": {\"solver\": \"" << ToString(ResolveRefineSolver(o.refine.solver, ctx)) << "\", \"solver_option\": \""
+    << ToString(o.refine.solver) << "\", \"max_iterations\": " << o.refine.max_iterations
     << ", \"arap_weight\": " << Num(o.refine.arap_weight) << ", \"huber_delta_m\": " << Num(o.refine.huber_delta)
     << ", \"prior_weight\": " << Num(o.refine.prior_weight) << "}"
     << ", \"template\": {\"stride\": " << o.templ.stride << ", \"cell_px\": " << o.templ.cell_px << "}"
@@ -388,7 +389,7 @@ int main(int argc, char** argv) {
     << "  \"template_points\": " << slam->template_points().size() << ",\n"
     << "  \"mosaic_points\": " << mosaic_points << ",\n"
     << "  \"nodes\": " << (slam->initialised() ? slam->graph().num_nodes() : 0) << ",\n"
-    << "  \"options\": " << OptionsJson(opt, preset);
+    << "  \"options\": " << OptionsJson(opt, preset, *ctx);
   if (any_gt) {
     const SlamErrorStats e = evaluator->PointErrors();
     j << ",\n  \"tracking_error_mm\": {\"mean\": " << Num(e.mean_mm) << ", \"median\": " << Num(e.median_mm)

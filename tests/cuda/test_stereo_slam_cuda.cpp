@@ -19,6 +19,9 @@ TEST_CASE("stereo slam cuda matches cpu on a rendered sequence", "[cuda][slam]")
   sim::TissueScene scene = sim::TissueScene::Create(cpu, so).value();
   StereoSlamOptions o = StereoSlamOptions::Default();
   o.stereo.max_disparity = 64;
+  // The same refinement solver on both (kAuto would pick Ceres on the CPU and GN/PCG on CUDA; the
+  // two solvers are compared on equal problems in test_gn_solver_cuda.cpp).
+  o.refine.solver = RefineSolver::kCeresEigenSparse;
   StereoSlam a = StereoSlam::Create(cpu, scene.rig(), o).value();
   StereoSlam b = StereoSlam::Create(gpu, scene.rig(), o).value();
   for (int i = 0; i < 8; ++i) {

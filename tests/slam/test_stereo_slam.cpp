@@ -243,6 +243,16 @@ TEST_CASE("StereoSlamOptions validation names the field; variants differ by one 
   CHECK(ParseSlamVariant("emdq-only").value() == SlamVariant::kEmdqOnly);
   CHECK(!ParseSlamVariant("fast").ok());
   auto ctx = test::CpuContext();
+  // The refinement solver: auto by default, Ceres on the CPU backend; explicit choices are kept.
+  CHECK(full.refine.solver == RefineSolver::kAuto);
+  CHECK(ResolveRefineSolver(RefineSolver::kAuto, ctx) == RefineSolver::kCeresEigenSparse);
+  CHECK(ResolveRefineSolver(RefineSolver::kGaussNewtonPcg, ctx) == RefineSolver::kGaussNewtonPcg);
+  CHECK(ResolveRefineSolver(RefineSolver::kCeresCgnr, ctx) == RefineSolver::kCeresCgnr);
+  CHECK(ParseRefineSolver("auto").value() == RefineSolver::kAuto);
+  CHECK(ParseRefineSolver(ToString(RefineSolver::kCeresSuiteSparse)).value() == RefineSolver::kCeresSuiteSparse);
+  const auto bad_solver = ParseRefineSolver("lu");
+  CHECK(bad_solver.status().code() == StatusCode::kInvalidArgument);
+  CHECK(bad_solver.status().message().find("gn-pcg") != std::string::npos);
   StereoRig bad;
   CHECK(!StereoSlam::Create(ctx, bad).ok());
 }

@@ -65,6 +65,8 @@ NRSLAM_EXPORT Expected<SlamVariant> ParseSlamVariant(std::string_view text);
 
 // Linear solver of the refinement.
 enum class RefineSolver {
+  kAuto,                   // by the context: Ceres (Eigen sparse Cholesky) on the CPU backend,
+                           // kGaussNewtonPcg on CUDA so that the refinement stays on the GPU
   kCeresCgnr,              // Ceres, CGNR with Jacobi preconditioner
   kCeresEigenSparse,       // Ceres, SPARSE_NORMAL_CHOLESKY with Eigen's sparse Cholesky
   kCeresSuiteSparse,       // Ceres, SPARSE_NORMAL_CHOLESKY with SuiteSparse (CHOLMOD)
@@ -72,6 +74,8 @@ enum class RefineSolver {
 };
 NRSLAM_EXPORT std::string_view ToString(RefineSolver s);
 NRSLAM_EXPORT Expected<RefineSolver> ParseRefineSolver(std::string_view text);
+// The solver kAuto stands for on ctx (others are returned unchanged).
+NRSLAM_EXPORT RefineSolver ResolveRefineSolver(RefineSolver s, const Context& ctx);
 
 struct NRSLAM_EXPORT SlamTrackingOptions {
   // Depths outside (min_depth, max_depth) are no depth, metres. 0 <= min < max.
@@ -110,11 +114,12 @@ struct NRSLAM_EXPORT SlamTrackingOptions {
 };
 
 struct NRSLAM_EXPORT SlamRefineOptions {
-  // Default by measurement (nrslam_bench --suite tracking, docs/stereo_slam.md): of Ceres' linear
-  // solvers, Eigen's sparse Cholesky is the fastest here (exact steps: 1-2 LM iterations where CGNR
-  // takes 5-6). kGaussNewtonPcg (nrslam's solver, the one the CUDA backend runs) reaches the same
-  // cost (within 1 %) several times faster.
-  RefineSolver solver = RefineSolver::kCeresEigenSparse;
+  // Default by measurement (nrslam_bench --suite tracking, docs/stereo_slam.md): kAuto. Of Ceres'
+  // linear solvers, Eigen's sparse Cholesky is the fastest here (exact steps: 1-2 LM iterations
+  // where CGNR takes 5-6), and it is what kAuto runs on the CPU backend. kGaussNewtonPcg (nrslam's
+  // solver) reaches the same cost (within 1 %) several times faster; on a CUDA context kAuto runs it
+  // on the GPU (H100: 1.7 ms, against 8.8 ms for Ceres on the host).
+  RefineSolver solver = RefineSolver::kAuto;
   int max_iterations = 6;        // >= 1
   double max_time_ms = 0;        // Ceres time budget per frame, ms; 0 = none. >= 0
   double arap_weight = 1.0;      // lambda, > 0

@@ -42,6 +42,7 @@ Expected<SlamVariant> ParseSlamVariant(std::string_view text) {
 
 std::string_view ToString(RefineSolver s) {
   switch (s) {
+    case RefineSolver::kAuto: return "auto";
     case RefineSolver::kCeresCgnr: return "ceres-cgnr";
     case RefineSolver::kCeresEigenSparse: return "ceres-eigen-sparse";
     case RefineSolver::kCeresSuiteSparse: return "ceres-suitesparse";
@@ -51,11 +52,16 @@ std::string_view ToString(RefineSolver s) {
 }
 
 Expected<RefineSolver> ParseRefineSolver(std::string_view text) {
-  for (RefineSolver s : {RefineSolver::kCeresCgnr, RefineSolver::kCeresEigenSparse, RefineSolver::kCeresSuiteSparse,
-                         RefineSolver::kGaussNewtonPcg})
+  for (RefineSolver s : {RefineSolver::kAuto, RefineSolver::kCeresCgnr, RefineSolver::kCeresEigenSparse,
+                         RefineSolver::kCeresSuiteSparse, RefineSolver::kGaussNewtonPcg})
     if (text == ToString(s)) return s;
   return InvalidArgument("unknown refinement solver '" + std::string(text) +
-                         "' (ceres-cgnr, ceres-eigen-sparse, ceres-suitesparse, gn-pcg)");
+                         "' (auto, ceres-cgnr, ceres-eigen-sparse, ceres-suitesparse, gn-pcg)");
+}
+
+RefineSolver ResolveRefineSolver(RefineSolver s, const Context& ctx) {
+  if (s != RefineSolver::kAuto) return s;
+  return ctx.backend() == BackendKind::kCuda ? RefineSolver::kGaussNewtonPcg : RefineSolver::kCeresEigenSparse;
 }
 
 StereoSlamOptions StereoSlamOptions::Default() {
@@ -620,7 +626,7 @@ Expected<StereoSlam> StereoSlam::Create(const Context& ctx, const StereoRig& rig
   auto em = Emdq::Create(ctx, options.emdq);
   if (!em.ok()) return em.status();
   slam::SlamSolverOptions so;
-  so.solver = options.refine.solver;
+  so.solver = ResolveRefineSolver(options.refine.solver, ctx);
   so.max_iterations = options.refine.max_iterations;
   so.max_time_ms = options.refine.max_time_ms;
   so.threads = options.refine.threads > 0 ? options.refine.threads : ctx.num_threads();
