@@ -5,6 +5,8 @@
 #include <catch2/catch.hpp>
 #include <cmath>
 #include <fstream>
+#include <functional>
+#include <optional>
 #include <limits>
 #include <random>
 #include <sstream>
@@ -310,12 +312,15 @@ TEST_CASE("emdq refinement never crashes or returns NaN on small, duplicated and
 
 namespace {
 
-// magsac_annotated_pairs: "xA yA 1 xB yB 1 label" per line, GT model x_A ~ H x_B; GT inlier: < 3 px.
-std::optional<Pair> ReadMagsacHomography(const std::string& dir, const std::string& name) {
+// magsac_annotated_pairs: "<name>_pts.txt" with "xA yA 1 xB yB 1 label" per line and the GT model
+// "<name>_model.txt" (3 x 3, row-major); gt_inlier(model, x1, x2) labels each match.
+std::optional<Pair> ReadMagsacPair(
+    const std::string& dir, const std::string& name,
+    const std::function<bool(const Eigen::Matrix3d&, const Eigen::Vector2d&, const Eigen::Vector2d&)>& gt_inlier) {
   std::ifstream f(dir + "/" + name + "_pts.txt"), fm(dir + "/" + name + "_model.txt");
   if (!f || !fm) return std::nullopt;
-  Eigen::Matrix3d H;
-  for (int i = 0; i < 9; ++i) fm >> H(i / 3, i % 3);
+  Eigen::Matrix3d M;
+  for (int i = 0; i < 9; ++i) fm >> M(i / 3, i % 3);
   Pair p;
   std::string line;
   while (std::getline(f, line)) {
@@ -326,9 +331,27 @@ std::optional<Pair> ReadMagsacHomography(const std::string& dir, const std::stri
     if (!ok) continue;
     p.x1.emplace_back(v[0] / v[2], v[1] / v[2]);
     p.x2.emplace_back(v[3] / v[5], v[4] / v[5]);
-    p.gt.push_back((Apply(H, p.x2.back()) - p.x1.back()).norm() < 3.0);
+    p.gt.push_back(gt_inlier(M, p.x1.back(), p.x2.back()));
   }
   return p;
+}
+
+// Homography pairs: x_A ~ H x_B; GT inlier: transfer error < 3 px.
+std::optional<Pair> ReadMagsacHomography(const std::string& dir, const std::string& name) {
+  return ReadMagsacPair(dir, name, [](const Eigen::Matrix3d& H, const Eigen::Vector2d& a, const Eigen::Vector2d& b) {
+    return (Apply(H, b) - a).norm() < 3.0;
+  });
+}
+
+// Fundamental pairs: x_A^T F x_B = 0; GT inlier: Sampson distance < 2 px.
+std::optional<Pair> ReadMagsacFundamental(const std::string& dir, const std::string& name) {
+  return ReadMagsacPair(dir, name, [](const Eigen::Matrix3d& F, const Eigen::Vector2d& xa, const Eigen::Vector2d& xb) {
+    const Eigen::Vector3d a = xa.homogeneous(), b = xb.homogeneous();
+    const Eigen::Vector3d Fb = F * b, Fta = F.transpose() * a;
+    const double e = a.dot(Fb);
+    const double den = Fb.head<2>().squaredNorm() + Fta.head<2>().squaredNorm();
+    return den > 0 && std::abs(e) / std::sqrt(den) < 2.0;
+  });
 }
 
 }  // namespace
@@ -363,28 +386,9 @@ TEST_CASE("emdq on the MAGSAC homography pairs: LocalAffine rescues adam and bea
 TEST_CASE("emdq on the MAGSAC fundamental pair kampa: LocalAffine beats the default", "[emdq][data]") {
   auto dir = test::DataPath("magsac_annotated_pairs/fundamental", "EMDQ MAGSAC fundamental pair");
   if (!dir) return;
-  std::ifstream f(*dir + "/kampa_pts.txt"), fm(*dir + "/kampa_model.txt");
-  REQUIRE(f);
-  REQUIRE(fm);
-  Eigen::Matrix3d F;
-  for (int i = 0; i < 9; ++i) fm >> F(i / 3, i % 3);
-  Pair p;
-  std::string line;
-  while (std::getline(f, line)) {
-    std::istringstream is(line);
-    double v[7];
-    bool ok = true;
-    for (double& x : v) ok = ok && static_cast<bool>(is >> x);
-    if (!ok) continue;
-    p.x1.emplace_back(v[0] / v[2], v[1] / v[2]);
-    p.x2.emplace_back(v[3] / v[5], v[4] / v[5]);
-    // GT: Sampson distance < 2 px for x_A^T F x_B = 0.
-    const Eigen::Vector3d a = p.x1.back().homogeneous(), b = p.x2.back().homogeneous();
-    const Eigen::Vector3d Fb = F * b, Fta = F.transpose() * a;
-    const double e = a.dot(Fb);
-    const double den = Fb.head<2>().squaredNorm() + Fta.head<2>().squaredNorm();
-    p.gt.push_back(den > 0 && std::abs(e) / std::sqrt(den) < 2.0);
-  }
+  auto pair = ReadMagsacFundamental(*dir, "kampa");
+  REQUIRE(pair);
+  const Pair& p = *pair;
   REQUIRE(p.x1.size() >= 50);
   auto r0 = Run(EmdqOptions{}, p);
   auto rl = Run(EmdqOptions::LocalAffine(), p);
