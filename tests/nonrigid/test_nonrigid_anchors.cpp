@@ -65,6 +65,31 @@ TEST_CASE("keyframe anchors carry canonical positions to the current frame", "[n
   REQUIRE(k5.AddKeyframe(kf, depth, K, cmap).ok());
   CHECK(k5.Match(cur, depth, K)->size() <= 5);
 
+  // Features detected once (Detect + the FeatureSet overloads) give the same anchors.
+  {
+    KeyframeAnchorOptions od = o;
+    od.max_per_pair = KeyframeAnchorOptions().max_per_pair;  // as for `ka`
+    auto kd = KeyframeAnchors::Create(od).value();
+    auto fk = kd.Detect(kf, K);
+    REQUIRE(fk.ok());
+    for (int i = 0; i < 4; ++i) REQUIRE(kd.AddKeyframe(*fk, depth, K, cmap).ok());
+    CHECK(kd.keyframe_ids() == ka.keyframe_ids());
+    auto fc = kd.Detect(cur, K);
+    REQUIRE(fc.ok());
+    auto same = kd.Match(*fc, depth, K);
+    REQUIRE(same.ok());
+    REQUIRE(same->size() == anchors->size());
+    for (std::size_t i = 0; i < same->size(); ++i) {
+      CHECK((*same)[i].keyframe == (*anchors)[i].keyframe);
+      CHECK((*same)[i].canonical == (*anchors)[i].canonical);
+      CHECK((*same)[i].target == (*anchors)[i].target);
+    }
+    CHECK(kd.Detect(cv::Mat(), K).status().code() == StatusCode::kInvalidArgument);
+    CHECK(kd.Detect(cv::Mat(10, 10, CV_8UC1, cv::Scalar(0)), K).status().message().find("intrinsics") !=
+          std::string::npos);
+    CHECK(kd.AddKeyframe(*fk, cv::Mat(), K, cmap).status().code() == StatusCode::kInvalidArgument);
+  }
+
   // Errors.
   CHECK(ka.AddKeyframe(cv::Mat(), depth, K, cmap).status().code() == StatusCode::kInvalidArgument);
   CHECK(ka.AddKeyframe(kf, depth, K, std::vector<Eigen::Vector3f>(3)).status().code() == StatusCode::kInvalidArgument);

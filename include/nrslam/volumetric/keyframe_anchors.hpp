@@ -56,13 +56,24 @@ class NRSLAM_EXPORT KeyframeAnchors {
  public:
   static Expected<KeyframeAnchors> Create(const KeyframeAnchorOptions& options = {});
 
+  // Features of an image (8-bit gray or BGR, the intrinsics' size) with the ring's matcher, for the
+  // FeatureSet overloads below: a caller that matches a frame and then adds it as a keyframe
+  // detects it once. Errors: empty/mistyped image, size not matching the intrinsics.
+  Expected<FeatureSet> Detect(const cv::Mat& image, const CameraIntrinsics& intrinsics) const;
+
   // Adds a keyframe (the oldest leaves the ring when K are held). Returns its id (0, 1, ...).
   // Errors: empty/mistyped image or depth, sizes not matching the intrinsics or the canonical map.
   Expected<int> AddKeyframe(const cv::Mat& image, const cv::Mat& depth, const CameraIntrinsics& intrinsics,
                             std::vector<Eigen::Vector3f> canonical_map);
+  // The same with the image's features from Detect().
+  Expected<int> AddKeyframe(FeatureSet features, const cv::Mat& depth, const CameraIntrinsics& intrinsics,
+                            std::vector<Eigen::Vector3f> canonical_map);
 
   // Anchors of the current frame against every keyframe in the ring.
   Expected<std::vector<SparseAnchor>> Match(const cv::Mat& image, const cv::Mat& depth,
+                                            const CameraIntrinsics& intrinsics) const;
+  // The same with the current frame's features from Detect().
+  Expected<std::vector<SparseAnchor>> Match(const FeatureSet& current, const cv::Mat& depth,
                                             const CameraIntrinsics& intrinsics) const;
 
   int num_keyframes() const { return static_cast<int>(ring_.size()); }

@@ -56,33 +56,51 @@ Expected<KeyframeAnchors> KeyframeAnchors::Create(const KeyframeAnchorOptions& o
 }
 
 namespace {
-Status CheckFrame(const cv::Mat& image, const cv::Mat& depth, const CameraIntrinsics& K, const char* where) {
+Status CheckImage(const cv::Mat& image, const CameraIntrinsics& K, const char* where) {
   NRSLAM_RETURN_IF_ERROR(K.Validate());
   if (image.empty()) return InvalidArgument(std::string(where) + ": the image is empty");
   if (image.type() != CV_8UC1 && image.type() != CV_8UC3)
     return InvalidArgument(std::string(where) + ": the image must be 8-bit gray or BGR");
+  if (image.cols != K.width || image.rows != K.height)
+    return InvalidArgument(std::string(where) + ": image " + std::to_string(image.cols) + "x" + std::to_string(image.rows) +
+                           " does not match the intrinsics " + std::to_string(K.width) + "x" + std::to_string(K.height));
+  return Status::Ok();
+}
+Status CheckDepth(const cv::Mat& depth, const CameraIntrinsics& K, const char* where) {
+  NRSLAM_RETURN_IF_ERROR(K.Validate());
   if (depth.empty()) return InvalidArgument(std::string(where) + ": the depth map is empty");
   if (depth.type() != CV_32FC1 && depth.type() != CV_16UC1)
     return InvalidArgument(std::string(where) + ": the depth map must be CV_32F (metres) or CV_16U");
-  if (image.cols != K.width || image.rows != K.height || depth.cols != K.width || depth.rows != K.height)
-    return InvalidArgument(std::string(where) + ": image " + std::to_string(image.cols) + "x" + std::to_string(image.rows) +
-                           " / depth " + std::to_string(depth.cols) + "x" + std::to_string(depth.rows) +
-                           " do not match the intrinsics " + std::to_string(K.width) + "x" + std::to_string(K.height));
+  if (depth.cols != K.width || depth.rows != K.height)
+    return InvalidArgument(std::string(where) + ": depth " + std::to_string(depth.cols) + "x" + std::to_string(depth.rows) +
+                           " does not match the intrinsics " + std::to_string(K.width) + "x" + std::to_string(K.height));
   return Status::Ok();
 }
 }  // namespace
 
+Expected<FeatureSet> KeyframeAnchors::Detect(const cv::Mat& image, const CameraIntrinsics& intrinsics) const {
+  NRSLAM_RETURN_IF_ERROR(CheckImage(image, intrinsics, "KeyframeAnchors::Detect"));
+  return matcher_.Detect(image);
+}
+
 Expected<int> KeyframeAnchors::AddKeyframe(const cv::Mat& image, const cv::Mat& depth, const CameraIntrinsics& intrinsics,
                                            std::vector<Eigen::Vector3f> canonical_map) {
-  NRSLAM_RETURN_IF_ERROR(CheckFrame(image, depth, intrinsics, "KeyframeAnchors::AddKeyframe"));
+  NRSLAM_RETURN_IF_ERROR(CheckImage(image, intrinsics, "KeyframeAnchors::AddKeyframe"));
+  NRSLAM_RETURN_IF_ERROR(CheckDepth(depth, intrinsics, "KeyframeAnchors::AddKeyframe"));
+  auto features = matcher_.Detect(image);
+  if (!features.ok()) return features.status();
+  return AddKeyframe(std::move(features).value(), depth, intrinsics, std::move(canonical_map));
+}
+
+Expected<int> KeyframeAnchors::AddKeyframe(FeatureSet features, const cv::Mat& depth, const CameraIntrinsics& intrinsics,
+                                           std::vector<Eigen::Vector3f> canonical_map) {
+  NRSLAM_RETURN_IF_ERROR(CheckDepth(depth, intrinsics, "KeyframeAnchors::AddKeyframe"));
   if (canonical_map.size() != static_cast<std::size_t>(intrinsics.width) * intrinsics.height)
     return InvalidArgument("KeyframeAnchors::AddKeyframe: the canonical map has " + std::to_string(canonical_map.size()) +
                            " entries, the image " + std::to_string(intrinsics.width * intrinsics.height));
-  auto features = matcher_.Detect(image);
-  if (!features.ok()) return features.status();
   Keyframe k;
   k.id = next_id_++;
-  k.features = std::move(features).value();
+  k.features = std::move(features);
   k.depth = depth.clone();
   k.intrinsics = intrinsics;
   k.canonical_map = std::move(canonical_map);
@@ -99,13 +117,20 @@ std::vector<int> KeyframeAnchors::keyframe_ids() const {
 
 Expected<std::vector<SparseAnchor>> KeyframeAnchors::Match(const cv::Mat& image, const cv::Mat& depth,
                                                            const CameraIntrinsics& intrinsics) const {
-  NRSLAM_RETURN_IF_ERROR(CheckFrame(image, depth, intrinsics, "KeyframeAnchors::Match"));
-  std::vector<SparseAnchor> out;
-  if (ring_.empty()) return out;
+  NRSLAM_RETURN_IF_ERROR(CheckImage(image, intrinsics, "KeyframeAnchors::Match"));
+  NRSLAM_RETURN_IF_ERROR(CheckDepth(depth, intrinsics, "KeyframeAnchors::Match"));
+  if (ring_.empty()) return std::vector<SparseAnchor>{};
   auto current = matcher_.Detect(image);
   if (!current.ok()) return current.status();
+  return Match(*current, depth, intrinsics);
+}
+
+Expected<std::vector<SparseAnchor>> KeyframeAnchors::Match(const FeatureSet& current, const cv::Mat& depth,
+                                                           const CameraIntrinsics& intrinsics) const {
+  NRSLAM_RETURN_IF_ERROR(CheckDepth(depth, intrinsics, "KeyframeAnchors::Match"));
+  std::vector<SparseAnchor> out;
   for (const Keyframe& kf : ring_) {
-    auto m = matcher_.Match(kf.features, *current);
+    auto m = matcher_.Match(kf.features, current);
     if (!m.ok()) return m.status();
     auto lifted = LiftMatchesTo3D(*m, kf.depth, depth, kf.intrinsics, intrinsics, options_.depth_scale,
                                   options_.min_depth, options_.max_depth);

@@ -6,6 +6,7 @@
 #include <cmath>
 #include <cstdint>
 #include <limits>
+#include <optional>
 #include <sstream>
 #include <unordered_map>
 
@@ -253,7 +254,8 @@ struct VolumetricFusion::Impl {
     return Status();
   }
 
-  Status AddKeyframe(const FusionFrame& frame, const cv::Mat& depth) {
+  // features: the frame's, when the anchors stage already detected them (else detected here).
+  Status AddKeyframe(const FusionFrame& frame, const cv::Mat& depth, std::optional<FeatureSet> features) {
     NRSLAM_RETURN_IF_ERROR(field->Apply(X, W));
     auto w = W.ToHost();
     if (!w.ok()) return w.status();
@@ -261,7 +263,12 @@ struct VolumetricFusion::Impl {
     for (std::size_t i = 0; i < w->size(); ++i) cam[i] = ToEigen((*w)[i]);
     auto map = MakeCanonicalMap(sample_points, cam, K);
     if (!map.ok()) return Prefix(map.status(), "VolumetricFusion: canonical map");
-    auto id = keyframes->AddKeyframe(frame.color, depth, K, std::move(map).value());
+    if (!features) {
+      auto f = keyframes->Detect(frame.color, K);
+      if (!f.ok()) return Prefix(f.status(), "VolumetricFusion: keyframe features");
+      features = std::move(f).value();
+    }
+    auto id = keyframes->AddKeyframe(std::move(*features), depth, K, std::move(map).value());
     return Prefix(id.status(), "VolumetricFusion: keyframe");
   }
 };
@@ -381,6 +388,7 @@ Expected<FusionFrameResult> VolumetricFusion::Process(const FusionFrame& frame) 
   obs.intrinsics = m.K;
   obs.T_world_camera = SE3();  // S maps canonical -> current camera
 
+  std::optional<FeatureSet> frame_features;  // detected by the anchors stage, reused by a keyframe
   if (!m.initialised) {
     NRSLAM_RETURN_IF_ERROR(m.CreateModel(depth));
     auto t0 = Clock::now();
@@ -426,7 +434,10 @@ Expected<FusionFrameResult> VolumetricFusion::Process(const FusionFrame& frame) 
       std::vector<SparseAnchor> anchors;
       if (m.opt.anchors && has_color && m.keyframes->num_keyframes() > 0) {
         auto t0 = Clock::now();
-        auto a = m.keyframes->Match(frame.color, depth, m.K);
+        auto f = m.keyframes->Detect(frame.color, m.K);
+        if (!f.ok()) return Prefix(f.status(), "VolumetricFusion::Process: anchors");
+        frame_features = std::move(f).value();
+        auto a = m.keyframes->Match(*frame_features, depth, m.K);
         stage("anchors", t0, BackendKind::kCpu);
         if (!a.ok()) return Prefix(a.status(), "VolumetricFusion::Process: anchors");
         anchors = std::move(a).value();
@@ -485,7 +496,7 @@ Expected<FusionFrameResult> VolumetricFusion::Process(const FusionFrame& frame) 
     if (m.opt.nonrigid && m.opt.anchors && has_color && !m.sample_points.empty() &&
         m.frames % m.opt.keyframe_interval == 0) {
       t0 = Clock::now();
-      NRSLAM_RETURN_IF_ERROR(m.AddKeyframe(frame, depth));
+      NRSLAM_RETURN_IF_ERROR(m.AddKeyframe(frame, depth, std::move(frame_features)));
       r.keyframe = true;
       stage("keyframe", t0, BackendKind::kCpu);
     }
