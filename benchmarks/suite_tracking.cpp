@@ -27,7 +27,7 @@ void Run(const SuiteEnv& env, Reporter& reporter) {
     if (!env.quick)
       for (RefineSolver s : {RefineSolver::kCeresCgnr, RefineSolver::kCeresEigenSparse, RefineSolver::kCeresSuiteSparse,
                              RefineSolver::kGaussNewtonPcg})
-        if (s != def) solvers.push_back(s);
+        if (s != ResolveRefineSolver(def, ctx)) solvers.push_back(s);  // the default ran already
     for (RefineSolver solver : solvers) {
       StereoSlamOptions o = StereoSlamOptions::Default();
       o.refine.solver = solver;
