@@ -234,6 +234,7 @@ int main(int argc, char** argv) {
               temp_s = "auto";
   long long max_frames = -1, first_frame = 0, threads = 0, sim_frames = 20, sim_last = 150, sim_w = 640, sim_h = 480;
   double voxel = 0, max_depth = 0, temp_memory = 0;
+  bool temp_memory_given = false;
   bool quiet = false, compare_rigid = false;
   for (int i = 1; i < argc; ++i) {
     const std::string a = argv[i];
@@ -273,7 +274,10 @@ int main(int argc, char** argv) {
     else if (a == "--sim-height") num = &sim_h;
     else if (a == "--voxel-size") real = &voxel;
     else if (a == "--max-depth") real = &max_depth;
-    else if (a == "--temperature-memory") real = &temp_memory;
+    else if (a == "--temperature-memory") {
+      real = &temp_memory;
+      temp_memory_given = true;
+    }
     else {
       std::cerr << "nrslam_rgbd_fusion: unknown option " << a << "\n";
       Usage();
@@ -341,8 +345,10 @@ int main(int argc, char** argv) {
   else if (solver_s == "ceres") opt.solver.method = NonRigidMethod::kCeres;
   else if (solver_s != "auto") return Fail("--solver: unknown solver '" + solver_s + "' (auto, gn-pcg, ceres)");
   if (max_depth > 0) opt.max_depth = max_depth;
-  if (temp_memory < 0 || !std::isfinite(temp_memory)) return Fail("--temperature-memory must be > 0");
-  if (temp_memory != 0) opt.channel_max_weight = static_cast<float>(temp_memory);
+  if (temp_memory_given) {
+    if (!(temp_memory > 0) || !std::isfinite(temp_memory)) return Fail("--temperature-memory must be > 0 and finite");
+    opt.channel_max_weight = static_cast<float>(temp_memory);
+  }
   std::string temp_source;
   if (temp_s == "auto") {
     opt.temperature = source->has_thermal() || source->casting();
