@@ -56,8 +56,8 @@ void Usage() {
                "                          [--variant full|emdq-only|refine-only] [--preset default|paper]\n"
                "                          [--solver auto|ceres-cgnr|ceres-eigen-sparse|ceres-suitesparse|gn-pcg]\n"
                "                          [--refine-prior W]   weight of the displacement prior (default 1e-3)\n"
-               "                          [--features orb|sift|akaze|native-orb]  front end (default orb;\n"
-               "                             native-orb runs on the GPU with --backend cuda)\n"
+               "                          [--features orb|sift|akaze|native-orb]  front end on every backend\n"
+               "                             (default: orb on the CPU, native-orb on the GPU with a CUDA backend)\n"
                "                          [--threads N] [--quiet] [--render-every K]\n"
                "                          [--sim-frames N] [--sim-deformation breathing,heartbeat,tool|none]\n"
                "                          [--sim-trajectory scan|hover|orbit] [--sim-seed S]\n"
@@ -134,7 +134,10 @@ std::string OptionsJson(const StereoSlamOptions& o, const std::string& preset, c
   j << "{\"preset\": \"" << preset << "\", \"variant\": \"" << ToString(o.variant()) << "\""
     << ", \"emdq_tracking\": " << (o.emdq_tracking ? "true" : "false")
     << ", \"refinement\": " << (o.refinement ? "true" : "false")
-    << ", \"features\": {\"type\": \"" << ToString(o.features.type) << "\", \"max_features\": " << o.features.max_features
+    << ", \"features\": {\"type\": \"" << ToString(ResolveFeatureType(o.features, ctx)) << "\", \"cpu_type\": \""
+    << ToString(o.features.type) << "\", \"cuda_type\": \""
+    << (o.features.cuda_type ? std::string(ToString(*o.features.cuda_type)) : std::string("same as cpu_type"))
+    << "\", \"max_features\": " << o.features.max_features
     << ", \"max_matches\": " << o.features.max_matches << ", \"ratio\": " << Num(o.features.ratio)
     << ", \"mutual_check\": " << (o.features.mutual_check ? "true" : "false") << ", \"grid_cols\": " << o.features.grid_cols
     << ", \"grid_rows\": " << o.features.grid_rows << "}"
@@ -229,6 +232,7 @@ int main(int argc, char** argv) {
     auto t = ParseFeatureType(features_s);
     if (!t.ok()) return Fail("--features: " + t.status().message());
     base.features.type = *t;
+    base.features.cuda_type = *t;  // an explicit choice holds on every backend
   }
   if (!prior_s.empty()) {
     char* end = nullptr;

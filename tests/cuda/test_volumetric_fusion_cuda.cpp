@@ -24,6 +24,7 @@ TEST_CASE("cuda fusion: the casting pipeline on CUDA matches the CPU oracle", "[
   REQUIRE(gt.size() > 1000);
   VolumetricFusionOptions o = VolumetricFusionOptions::Fast();  // GN/PCG on both backends
   o.max_samples = 20000;
+  o.keyframes.matcher.cuda_type.reset();  // the same (host SIFT) anchors on both; native ORB: below
   auto a = VolumetricFusion::Create(cpu, scene.intrinsics(), o, *frames[0].gt_T_world_camera).value();
   auto b = VolumetricFusion::Create(gpu, scene.intrinsics(), o, *frames[0].gt_T_world_camera).value();
   for (const auto& f : frames) {
@@ -62,4 +63,60 @@ TEST_CASE("cuda fusion: the casting pipeline on CUDA matches the CPU oracle", "[
   CHECK(gb.accuracy.rms_mm < 0.5 * o.voxel_size * 1e3);
   CHECK(std::abs(gb.accuracy.rms_mm - ga.accuracy.rms_mm) < 0.05);
   CHECK(gb.temperature_error_pct < 1.0);
+}
+
+// The CUDA defaults (anchors from native ORB on the device) on the case and bounds of the CPU run
+// of both anchor front ends in tests/volumetric/test_volumetric_fusion.cpp.
+TEST_CASE("cuda fusion: native ORB anchors on the device, casting scene against GT", "[cuda][volumetric]") {
+  const Context cpu = test::CpuContext();
+  const Context gpu = test::CudaContext();
+  sim::CastingSceneOptions so;
+  so.width = 160;
+  so.height = 120;
+  so.focal_px = 131.25;
+  const int last = 150, first = 146;
+  auto scene = sim::CastingScene::Create(cpu, so, last).value();
+  std::vector<io::Frame> frames;
+  for (int k = first; k <= last; ++k) frames.push_back(scene.Render(k).value());
+  const PointCloud gt = scene.CanonicalSurface();
+  REQUIRE(gt.size() > 1000);
+  Eigen::Vector3f lo = gt.positions[0], hi = gt.positions[0];
+  for (const auto& p : gt.positions) {
+    lo = lo.cwiseMin(p);
+    hi = hi.cwiseMax(p);
+  }
+  VolumetricFusionOptions o = VolumetricFusionOptions::Fast();
+  o.auto_bounds = false;
+  o.bounds_min = lo.cast<double>().array() - 0.006;
+  o.bounds_max = hi.cast<double>().array() + 0.006;
+  o.max_samples = 6000;
+  auto fusion = VolumetricFusion::Create(gpu, scene.intrinsics(), o, *frames[0].gt_T_world_camera).value();
+  int fused = 0, anchors = 0;
+  bool anchors_on_device = false;
+  for (std::size_t k = 0; k < frames.size(); ++k) {
+    FusionFrame ff;
+    ff.depth = frames[k].depth;
+    ff.color = frames[k].color;
+    ff.thermal = frames[k].thermal;
+    auto r = fusion.Process(ff);
+    REQUIRE(r.ok());
+    fused += r->fused;
+    anchors += static_cast<int>(r->anchors);
+    for (const auto& t : r->timings)
+      anchors_on_device = anchors_on_device || (t.stage == "anchors" && t.backend == BackendKind::kCuda);
+    const SE3 e = frames[k].gt_T_world_camera->inverse() * r->T_world_camera;
+    CHECK(e.translation().norm() < 1e-3);
+  }
+  CHECK(fused == last - first + 1);
+  CHECK(anchors > 0);
+  CHECK(anchors_on_device);
+  auto mesh = fusion.DeformedMesh().value();
+  REQUIRE(mesh.num_triangles() > 500);
+  SurfaceComparisonOptions co;
+  co.max_distance = 0.003;
+  auto cmp = CompareSurfaces(mesh, gt, co).value();
+  INFO("accuracy RMS " << cmp.accuracy.rms_mm << " mm; temperature " << cmp.temperature_error_pct << " %");
+  CHECK(cmp.accuracy.rms_mm * 1e-3 < 0.5 * o.voxel_size);
+  CHECK(cmp.accuracy.beyond < mesh.num_vertices() / 20);
+  CHECK(cmp.temperature_error_pct < 1.5);
 }

@@ -82,6 +82,28 @@ TEST_CASE("StereoSlam: rigid motion gives ~zero displacements and the camera pos
   CHECK(run.frames.back().T_world_camera.DistanceTo(run.frames.front().T_world_camera) > 0.004);  // it did move
 }
 
+// The configuration a CUDA context picks by default (native ORB front end, GN/PCG refinement),
+// here on the CPU: the oracle of the CUDA run of the same case in tests/cuda.
+TEST_CASE("StereoSlam: native ORB and GN/PCG (the CUDA defaults) recover a rigid scan on the CPU", "[slam]") {
+  auto ctx = test::CpuContext();
+  auto so = SmallScene();
+  so.trajectory = sim::Trajectory::kScan;
+  so.camera_speed_m_per_frame = 0.0006;
+  StereoSlamOptions o = SmallOptions();
+  o.features.type = FeatureType::kNativeOrb;
+  o.refine.solver = RefineSolver::kGaussNewtonPcg;
+  auto run = RunScene(ctx, so, o, 10);
+  for (std::size_t i = 0; i < run.frames.size(); ++i) {
+    const auto& f = run.frames[i];
+    INFO("frame " << i << " " << ToString(f.status) << " " << f.reason);
+    CHECK(f.status == TrackingStatus::kOk);
+    CHECK(MaxDisplacement(f) < 4e-4);
+    const SE3& gt = *run.gt[i].gt_T_world_camera;
+    CHECK(f.T_world_camera.DistanceTo(gt) < 3e-4);
+    CHECK(f.T_world_camera.AngleTo(gt) < 0.3 * M_PI / 180);
+  }
+}
+
 // Largest error of the predicted camera-frame node positions R_t (x_i0 + d_i) + t_t against the
 // truth, over nodes that project well inside the view.
 double NodeCameraError(const sim::TissueScene& scene, const StereoSlam& slam, const StereoSlamFrame& r,

@@ -47,64 +47,72 @@ test::Scene TexturedSphere(const Eigen::Vector3d& c, double r) {
 
 }  // namespace
 
+// The anchors with SIFT (the CPU default) and with native ORB (what a CUDA context runs by
+// default; the CUDA run of this case is in tests/cuda/test_volumetric_fusion_cuda.cpp).
 TEST_CASE("fusion: casting scene, non-rigid fusion matches the GT surface and temperature",
           "[volumetric][fusion]") {
-  const Context ctx = test::CpuContext();
-  sim::CastingSceneOptions so;
-  so.width = 160;
-  so.height = 120;
-  so.focal_px = 131.25;
-  const int last = 150, first = 146;
-  auto scene = sim::CastingScene::Create(ctx, so, last).value();
-  std::vector<io::Frame> frames;
-  for (int k = first; k <= last; ++k) frames.push_back(scene.Render(k).value());
-  const PointCloud gt = scene.CanonicalSurface();  // the cells the rendered frames saw
-  REQUIRE(gt.size() > 1000);
-  Eigen::Vector3f lo = gt.positions[0], hi = gt.positions[0];
-  for (const auto& p : gt.positions) {
-    lo = lo.cwiseMin(p);
-    hi = hi.cwiseMax(p);
-  }
-  VolumetricFusionOptions o = VolumetricFusionOptions::Fast();
-  o.auto_bounds = false;
-  o.bounds_min = lo.cast<double>().array() - 0.006;
-  o.bounds_max = hi.cast<double>().array() + 0.006;
-  o.max_samples = 6000;
-  auto fusion = VolumetricFusion::Create(ctx, scene.intrinsics(), o, *frames[0].gt_T_world_camera).value();
-  int fused = 0;
-  for (std::size_t k = 0; k < frames.size(); ++k) {
-    const auto& fr = frames[k];
-    auto r = fusion.Process(ToFusionFrame(fr));
-    REQUIRE(r.ok());
-    fused += r->fused;
-    if (k > 0) {
-      CHECK(r->icp_ran);
-      CHECK(r->solved);
-      CHECK(r->optimisation_steps >= o.min_optimisation_steps);
-      CHECK(r->solve.final_cost <= r->solve.initial_cost);
+  for (const FeatureType anchor_features : {FeatureType::kSift, FeatureType::kNativeOrb}) {
+    INFO("anchor features " << ToString(anchor_features));
+    const Context ctx = test::CpuContext();
+    sim::CastingSceneOptions so;
+    so.width = 160;
+    so.height = 120;
+    so.focal_px = 131.25;
+    const int last = 150, first = 146;
+    auto scene = sim::CastingScene::Create(ctx, so, last).value();
+    std::vector<io::Frame> frames;
+    for (int k = first; k <= last; ++k) frames.push_back(scene.Render(k).value());
+    const PointCloud gt = scene.CanonicalSurface();  // the cells the rendered frames saw
+    REQUIRE(gt.size() > 1000);
+    Eigen::Vector3f lo = gt.positions[0], hi = gt.positions[0];
+    for (const auto& p : gt.positions) {
+      lo = lo.cwiseMin(p);
+      hi = hi.cwiseMax(p);
     }
-    // Camera tracking: the estimated pose follows the GT pose.
-    const SE3 e = fr.gt_T_world_camera->inverse() * r->T_world_camera;
-    CHECK(e.translation().norm() < 1e-3);
+    VolumetricFusionOptions o = VolumetricFusionOptions::Fast();
+    o.auto_bounds = false;
+    o.bounds_min = lo.cast<double>().array() - 0.006;
+    o.bounds_max = hi.cast<double>().array() + 0.006;
+    o.max_samples = 6000;
+    o.keyframes.matcher.type = anchor_features;
+    auto fusion = VolumetricFusion::Create(ctx, scene.intrinsics(), o, *frames[0].gt_T_world_camera).value();
+    int fused = 0, anchors = 0;
+    for (std::size_t k = 0; k < frames.size(); ++k) {
+      const auto& fr = frames[k];
+      auto r = fusion.Process(ToFusionFrame(fr));
+      REQUIRE(r.ok());
+      fused += r->fused;
+      anchors += static_cast<int>(r->anchors);
+      if (k > 0) {
+        CHECK(r->icp_ran);
+        CHECK(r->solved);
+        CHECK(r->optimisation_steps >= o.min_optimisation_steps);
+        CHECK(r->solve.final_cost <= r->solve.initial_cost);
+      }
+      // Camera tracking: the estimated pose follows the GT pose.
+      const SE3 e = fr.gt_T_world_camera->inverse() * r->T_world_camera;
+      CHECK(e.translation().norm() < 1e-3);
+    }
+    CHECK(fused == last - first + 1);
+    CHECK(fusion.field().num_nodes() > 50);
+    auto mesh = fusion.DeformedMesh().value();
+    REQUIRE(mesh.num_triangles() > 500);
+    REQUIRE(mesh.scalars.count("temperature") == 1);
+    SurfaceComparisonOptions co;
+    co.max_distance = 0.003;
+    auto cmp = CompareSurfaces(mesh, gt, co).value();
+    const double voxel = o.voxel_size;
+    INFO("accuracy RMS " << cmp.accuracy.rms_mm << " mm = " << cmp.accuracy.rms_mm * 1e-3 / voxel << " voxel ("
+                         << cmp.accuracy.points << " vertices, " << cmp.accuracy.beyond << " beyond 3 mm); completeness RMS "
+                         << cmp.completeness.rms_mm << " mm, fraction within 2 mm " << cmp.completeness_fraction
+                         << "; temperature mean |error| " << cmp.temperature_mean_abs_c << " C = "
+                         << cmp.temperature_error_pct << " % of " << cmp.temperature_range_c << " C");
+    CHECK(cmp.accuracy.rms_mm * 1e-3 < 0.5 * voxel);
+    CHECK(cmp.accuracy.beyond < mesh.num_vertices() / 20);
+    CHECK(cmp.has_temperature);
+    CHECK(cmp.temperature_error_pct < 1.5);
+    CHECK(anchors > 0);
   }
-  CHECK(fused == last - first + 1);
-  CHECK(fusion.field().num_nodes() > 50);
-  auto mesh = fusion.DeformedMesh().value();
-  REQUIRE(mesh.num_triangles() > 500);
-  REQUIRE(mesh.scalars.count("temperature") == 1);
-  SurfaceComparisonOptions co;
-  co.max_distance = 0.003;
-  auto cmp = CompareSurfaces(mesh, gt, co).value();
-  const double voxel = o.voxel_size;
-  INFO("accuracy RMS " << cmp.accuracy.rms_mm << " mm = " << cmp.accuracy.rms_mm * 1e-3 / voxel << " voxel ("
-                       << cmp.accuracy.points << " vertices, " << cmp.accuracy.beyond << " beyond 3 mm); completeness RMS "
-                       << cmp.completeness.rms_mm << " mm, fraction within 2 mm " << cmp.completeness_fraction
-                       << "; temperature mean |error| " << cmp.temperature_mean_abs_c << " C = "
-                       << cmp.temperature_error_pct << " % of " << cmp.temperature_range_c << " C");
-  CHECK(cmp.accuracy.rms_mm * 1e-3 < 0.5 * voxel);
-  CHECK(cmp.accuracy.beyond < mesh.num_vertices() / 20);
-  CHECK(cmp.has_temperature);
-  CHECK(cmp.temperature_error_pct < 1.5);
 }
 
 TEST_CASE("fusion: on a rigid scene the non-rigid result equals rigid fusion", "[volumetric][fusion]") {

@@ -6,6 +6,7 @@
 #include <Eigen/Core>
 #include <opencv2/core.hpp>
 #include <opencv2/core/types.hpp>
+#include <optional>
 #include <string_view>
 #include <vector>
 
@@ -24,7 +25,12 @@ NRSLAM_EXPORT std::string_view ToString(FeatureType t);  // "orb", "sift", "akaz
 NRSLAM_EXPORT Expected<FeatureType> ParseFeatureType(std::string_view text);
 
 struct NRSLAM_EXPORT FeatureMatcherOptions {
+  // The detector on a CPU context (and on a CUDA context when cuda_type is empty).
   FeatureType type = FeatureType::kOrb;
+  // The detector on a CUDA context. kNativeOrb by default: detection, description and matching
+  // stay on the GPU instead of returning each frame to the host for OpenCV's detectors. Empty =
+  // `type` on every backend (e.g. to compare the backends on the same host features).
+  std::optional<FeatureType> cuda_type = FeatureType::kNativeOrb;
   int max_features = 1500;      // per image (strongest kept). >= 1
   int max_matches = 500;        // best (smallest descriptor distance) kept. >= 1
   // Lowe ratio test: best / second-best distance must be below this. In (0, 1]; 1 = off.
@@ -62,11 +68,16 @@ struct FeatureSet {
   std::shared_ptr<const NativeOrbFeatures> native;
 };
 
+// The detector that `o` selects on `ctx`: o.cuda_type on a CUDA context when set, else o.type.
+NRSLAM_EXPORT FeatureType ResolveFeatureType(const FeatureMatcherOptions& o, const Context& ctx);
+
 class NRSLAM_EXPORT FeatureMatcher {
  public:
-  // A matcher on the CPU; kNativeOrb then runs on a CPU context with the default thread count.
+  // A matcher on the CPU (options.type); kNativeOrb then runs on a CPU context with the default
+  // thread count.
   static Expected<FeatureMatcher> Create(const FeatureMatcherOptions& options = {});
-  // kNativeOrb runs on ctx's backend (CUDA when ctx is CUDA); OpenCV's types ignore ctx.
+  // The detector ResolveFeatureType(options, ctx); kNativeOrb runs on ctx's backend (CUDA when
+  // ctx is CUDA), OpenCV's types on the host.
   static Expected<FeatureMatcher> Create(const Context& ctx, const FeatureMatcherOptions& options = {});
 
   // Detects, describes and matches two images (8-bit gray or BGR). Errors: empty image, wrong type
@@ -77,6 +88,8 @@ class NRSLAM_EXPORT FeatureMatcher {
   Expected<FeatureSet> Detect(const cv::Mat& image) const;
   Expected<FeatureMatches> Match(const FeatureSet& a, const FeatureSet& b) const;
 
+  // The options as created; options().type is the detector that runs (resolved for the
+  // context, see ResolveFeatureType).
   const FeatureMatcherOptions& options() const { return options_; }
 
  private:

@@ -4,8 +4,9 @@
 // A keyframe keeps its image, depth map, intrinsics and a *canonical map*: for each pixel, the
 // canonical position of the model sample seen there (z-buffered, NaN where no sample lands; see
 // MakeCanonicalMap). Matching the current frame against a keyframe uses nrslam::FeatureMatcher
-// (SIFT by default: ratio test + mutual check; a keyframe's features are detected once when it is
-// added, the current frame's once per Match call) and LiftMatchesTo3D; a match becomes an anchor
+// (SIFT by default on the CPU, native ORB on the GPU of a CUDA context; ratio test + mutual
+// check; a keyframe's features are detected once when it is added, the current frame's once per
+// Match call) and LiftMatchesTo3D; a match becomes an anchor
 // (canonical position from the keyframe's map, target = the current frame's 3D point, camera
 // frame) when both pixels have depth and the keyframe pixel has a canonical position. The
 // `max_per_pair` best (smallest descriptor distance) anchors are kept per keyframe pair (seed: 64).
@@ -54,7 +55,11 @@ NRSLAM_EXPORT Expected<std::vector<Eigen::Vector3f>> MakeCanonicalMap(std::span<
 
 class NRSLAM_EXPORT KeyframeAnchors {
  public:
+  // Features on the CPU (options.matcher.type).
   static Expected<KeyframeAnchors> Create(const KeyframeAnchorOptions& options = {});
+  // Features as FeatureMatcher::Create(ctx, options.matcher) picks them: on a CUDA context
+  // options.matcher.cuda_type (native ORB on the GPU by default) unless it is empty.
+  static Expected<KeyframeAnchors> Create(const Context& ctx, const KeyframeAnchorOptions& options);
 
   // Features of an image (8-bit gray or BGR, the intrinsics' size) with the ring's matcher, for the
   // FeatureSet overloads below: a caller that matches a frame and then adds it as a keyframe

@@ -43,7 +43,7 @@ Status FeatureMatcherOptions::Validate() const {
   NRSLAM_CHECK_OPTION(kOwner, grid_cols, grid_cols >= 0 && (grid_cols == 0) == (grid_rows == 0),
                       ">= 0, and 0 exactly when grid_rows is 0");
   NRSLAM_CHECK_OPTION(kOwner, grid_rows, grid_rows >= 0 && grid_rows <= 64 && grid_cols <= 64, "in [0, 64]");
-  if (type == FeatureType::kNativeOrb) {
+  if (type == FeatureType::kNativeOrb || cuda_type == FeatureType::kNativeOrb) {
     NativeOrbOptions n = native;
     n.max_features = max_features;
     n.grid_cols = grid_cols;
@@ -52,6 +52,10 @@ Status FeatureMatcherOptions::Validate() const {
     if (!s.ok()) return s.Prepend("FeatureMatcherOptions.native");
   }
   return Status::Ok();
+}
+
+FeatureType ResolveFeatureType(const FeatureMatcherOptions& o, const Context& ctx) {
+  return ctx.is_cuda() && o.cuda_type ? *o.cuda_type : o.type;
 }
 
 Expected<FeatureMatcher> FeatureMatcher::Create(const FeatureMatcherOptions& options) {
@@ -66,7 +70,8 @@ Expected<FeatureMatcher> FeatureMatcher::Create(const Context& ctx, const Featur
   NRSLAM_RETURN_IF_ERROR(options.Validate());
   FeatureMatcher m;
   m.options_ = options;
-  if (options.type == FeatureType::kNativeOrb) {
+  m.options_.type = ResolveFeatureType(options, ctx);
+  if (m.options_.type == FeatureType::kNativeOrb) {
     NativeOrbOptions n = options.native;
     n.max_features = options.max_features;
     n.grid_cols = options.grid_cols;

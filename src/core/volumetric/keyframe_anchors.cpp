@@ -55,6 +55,14 @@ Expected<KeyframeAnchors> KeyframeAnchors::Create(const KeyframeAnchorOptions& o
   return KeyframeAnchors(options, std::move(m).value());
 }
 
+Expected<KeyframeAnchors> KeyframeAnchors::Create(const Context& ctx, const KeyframeAnchorOptions& options) {
+  NRSLAM_RETURN_IF_ERROR(options.Validate());
+  if (!ctx.valid()) return InvalidArgument("KeyframeAnchors::Create: the Context is empty (use Context::Create)");
+  auto m = FeatureMatcher::Create(ctx, options.matcher);
+  if (!m.ok()) return m.status();
+  return KeyframeAnchors(options, std::move(m).value());
+}
+
 namespace {
 Status CheckImage(const cv::Mat& image, const CameraIntrinsics& K, const char* where) {
   NRSLAM_RETURN_IF_ERROR(K.Validate());

@@ -310,7 +310,7 @@ Expected<VolumetricFusion> VolumetricFusion::Create(const Context& ctx, const Ca
   auto sv = NonRigidSolver::Create(so);
   if (!sv.ok()) return sv.status();
   m.solver.emplace(std::move(sv).value());
-  auto ka = KeyframeAnchors::Create(options.keyframes);
+  auto ka = KeyframeAnchors::Create(ctx, options.keyframes);
   if (!ka.ok()) return ka.status();
   m.keyframes.emplace(std::move(ka).value());
   auto mk = [&](auto& b) -> Status {
@@ -438,7 +438,7 @@ Expected<FusionFrameResult> VolumetricFusion::Process(const FusionFrame& frame) 
         if (!f.ok()) return Prefix(f.status(), "VolumetricFusion::Process: anchors");
         frame_features = std::move(f).value();
         auto a = m.keyframes->Match(*frame_features, depth, m.K);
-        stage("anchors", t0, BackendKind::kCpu);
+        stage("anchors", t0, frame_features->backend);
         if (!a.ok()) return Prefix(a.status(), "VolumetricFusion::Process: anchors");
         anchors = std::move(a).value();
       }
