@@ -72,7 +72,7 @@ void Run(const SuiteEnv& env, Reporter& reporter) {
     const Pair pair = MakePair(w, h);
     const std::string size = std::to_string(w) + "x" + std::to_string(h) + "x" + std::to_string(kDisp);
     for (const Context& ctx : env.contexts) {
-      // On CUDA also without the host speckle filter, to separate the device pipeline from it.
+      // On CUDA also without the speckle filter (which runs on the device there), to show its cost.
       std::vector<std::pair<int, bool>> configs = {{4, true}, {8, true}};
       if (ctx.is_cuda()) configs.insert(configs.end(), {{4, false}, {8, false}});
       for (const auto& [paths, speckle] : configs) {
@@ -99,7 +99,9 @@ void Run(const SuiteEnv& env, Reporter& reporter) {
         r.Metric("speckle_filter", speckle);
         r.Metric("bad1_pct", bad1);
         r.Metric("density_pct", density);
-        r.Metric("includes", std::string("grey conversion, upload, all stages, download, host speckle filter"));
+        r.Metric("includes", std::string(ctx.is_cuda() ? "grey conversion, upload, all stages (speckle filter on the device), "
+                                                          "download into page-locked result images"
+                                                        : "grey conversion, all stages, speckle filter"));
         reporter.Add(std::move(r));
       }
       if (ctx.is_cuda()) continue;

@@ -65,6 +65,10 @@ void DestroyStream(int device, void* stream) noexcept;
 Status Synchronize(int device, void* stream);
 Status Allocate(int device, std::size_t bytes, void** ptr);
 void Free(int device, void* ptr) noexcept;
+// Page-locked host memory (fast, asynchronous transfers); FreePinned ignores errors (it may run
+// at process exit, after the runtime has gone).
+Status AllocatePinned(std::size_t bytes, void** ptr);
+void FreePinned(void* ptr) noexcept;
 Status CopyHostToDevice(int device, void* stream, void* dst, const void* src, std::size_t bytes);
 Status CopyDeviceToHost(int device, void* stream, void* dst, const void* src, std::size_t bytes);
 Status CopyDeviceToDevice(int device, void* stream, void* dst, const void* src, std::size_t bytes);

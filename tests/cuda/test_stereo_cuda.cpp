@@ -1,6 +1,8 @@
 // CUDA stereo matcher against the CPU oracle: >= 99 % of the pixels valid on both backends agree
-// within 1 px, and the validity masks agree on >= 99 % of the pixels; synthetic random-texture
-// pairs and the shared real pairs (skipped when the data is absent).
+// within 1 px, and the validity masks agree on >= 99 % of the pixels (the issue's contract); the
+// backends run the same integer algorithm, so in fact >= 99.9 % of the masks and disparities must
+// be identical. Synthetic random-texture pairs (8- and 16-bit path costs, speckle filter on and
+// off) and the shared real pairs (skipped when the data is absent).
 #include <catch2/catch.hpp>
 #include <cmath>
 
@@ -26,7 +28,7 @@ void CompareBackends(const cv::Mat& l, const cv::Mat& r, const StereoOptions& o,
   REQUIRE(b.ok());
   CHECK(a->backend == BackendKind::kCpu);
   CHECK(b->backend == BackendKind::kCuda);
-  long both = 0, agree = 0, same_mask = 0;
+  long both = 0, agree = 0, same_mask = 0, identical = 0;
   const long n = static_cast<long>(l.rows) * l.cols;
   for (int y = 0; y < l.rows; ++y)
     for (int x = 0; x < l.cols; ++x) {
@@ -34,12 +36,17 @@ void CompareBackends(const cv::Mat& l, const cv::Mat& r, const StereoOptions& o,
       same_mask += va == vb;
       if (!va || !vb) continue;
       ++both;
-      agree += std::fabs(a->disparity.at<float>(y, x) - b->disparity.at<float>(y, x)) <= 1.0f;
+      const float d = std::fabs(a->disparity.at<float>(y, x) - b->disparity.at<float>(y, x));
+      agree += d <= 1.0f;
+      identical += d == 0.0f && a->confidence.at<float>(y, x) == b->confidence.at<float>(y, x);
     }
-  INFO(what << ": valid on both " << both << ", agree " << agree << ", same mask " << same_mask << " / " << n);
+  INFO(what << ": valid on both " << both << ", agree " << agree << ", identical " << identical << ", same mask "
+            << same_mask << " / " << n << "; valid fraction cpu " << a->valid_fraction << ", cuda " << b->valid_fraction);
   REQUIRE(both > 0);
   CHECK(static_cast<double>(agree) / both >= 0.99);
   CHECK(static_cast<double>(same_mask) / n >= 0.99);
+  CHECK(static_cast<double>(identical) / both >= 0.999);
+  CHECK(static_cast<double>(same_mask) / n >= 0.999);
 }
 
 }  // namespace
@@ -52,6 +59,21 @@ TEST_CASE("CUDA stereo matches the CPU on random-texture pairs", "[cuda][stereo]
     o.num_paths = paths;
     CompareBackends(pair.left, pair.right, o, "plane, " + std::to_string(paths) + " paths");
   }
+  StereoOptions wide_p2;
+  wide_p2.max_disparity = 64;
+  wide_p2.p2 = 400;  // path costs beyond 8 bits: the 16-bit path volumes
+  CompareBackends(pair.left, pair.right, wide_p2, "p2 = 400");
+  wide_p2.num_paths = 8;
+  CompareBackends(pair.left, pair.right, wide_p2, "p2 = 400, 8 paths");
+  StereoOptions no_speckle = StereoOptions::Fast();
+  no_speckle.max_disparity = 64;
+  CompareBackends(pair.left, pair.right, no_speckle, "no speckle filter");
+  StereoOptions big_speckle;
+  big_speckle.max_disparity = 64;
+  big_speckle.speckle_window = 2000;
+  big_speckle.speckle_range = 0.5f;
+  big_speckle.p2_edge_gamma = 0;
+  CompareBackends(pair.left, pair.right, big_speckle, "speckle window 2000, range 0.5");
   StereoOptions odd;
   odd.min_disparity = -7;
   odd.max_disparity = 50;  // 57 disparities: two per lane, partly padded

@@ -76,6 +76,20 @@ void Free(int device, void* ptr) noexcept {
   if (cudaSetDevice(device) == cudaSuccess) cudaFree(ptr);
 }
 
+Status AllocatePinned(std::size_t bytes, void** ptr) {
+  const cudaError_t e = cudaMallocHost(ptr, bytes);
+  if (e != cudaSuccess) {
+    cudaGetLastError();
+    *ptr = nullptr;
+    return CudaStatus(e, ("cudaMallocHost(" + std::to_string(bytes) + " bytes)").c_str(), __FILE__, __LINE__);
+  }
+  return Status::Ok();
+}
+
+void FreePinned(void* ptr) noexcept {
+  if (ptr && cudaFreeHost(ptr) != cudaSuccess) cudaGetLastError();
+}
+
 Status CopyHostToDevice(int device, void* stream, void* dst, const void* src, std::size_t bytes) {
   NRSLAM_CUDA_RETURN_IF_ERROR(cudaSetDevice(device));
   auto s = static_cast<cudaStream_t>(stream);

@@ -165,9 +165,10 @@ struct WtaResult {
   bool unique;
 };
 
-// The decision from the best index, its cost c1 and the best cost c2 more than one index away
-// (0x7FFFFFFF when there is none).
-NRSLAM_HD WtaResult WtaFromBest(const std::uint16_t* s, int best, int c1, int c2, const StereoParams& p) {
+// The decision from the best index, its cost c1, the best cost c2 more than one index away
+// (0x7FFFFFFF when there is none) and the costs cm, cp at best - 1 and best + 1 (read only when
+// both exist).
+NRSLAM_HD WtaResult WtaFromValues(int best, int c1, int c2, int cm, int cp, const StereoParams& p) {
   WtaResult r;
   r.best = best;
   r.unique = c2 == 0x7FFFFFFF || static_cast<long long>(c2) * (100 - p.uniqueness) >= static_cast<long long>(c1) * 100;
@@ -176,9 +177,15 @@ NRSLAM_HD WtaResult WtaFromBest(const std::uint16_t* s, int best, int c1, int c2
   else
     r.confidence = c2 > 0 ? static_cast<float>(c2 - c1) / static_cast<float>(c2) : 0.0f;
   float off = 0.0f;
-  if (best > 0 && best + 1 < p.num_disp) off = SubpixelOffset(s[best - 1], c1, s[best + 1], p.subpixel);
+  if (best > 0 && best + 1 < p.num_disp) off = SubpixelOffset(cm, c1, cp, p.subpixel);
   r.disparity = static_cast<float>(p.min_disp + best) + off;
   return r;
+}
+
+// The same with the costs read from the aggregated costs s of the pixel.
+NRSLAM_HD WtaResult WtaFromBest(const std::uint16_t* s, int best, int c1, int c2, const StereoParams& p) {
+  const bool inner = best > 0 && best + 1 < p.num_disp;
+  return WtaFromValues(best, c1, c2, inner ? s[best - 1] : 0, inner ? s[best + 1] : 0, p);
 }
 
 // Winner-take-all over the aggregated costs s[0..num_disp) of one left pixel: the first index
@@ -221,10 +228,11 @@ NRSLAM_HD int WtaRight(const std::uint16_t* srow, int xr, const StereoParams& p)
 }
 
 // Final decision for one left pixel: true = valid (unique, not flagged, its match not
-// saturated, left-right consistent). `flags_row` are the flags of the row, `right_row` the
-// right-view disparity indices of the row (-1 = none).
-NRSLAM_HD bool FinalizePixel(const WtaResult& w, int x, const std::uint8_t* flags_row, const std::int16_t* right_row,
-                             const StereoParams& p) {
+// saturated, left-right consistent). `flags_row` are the flags of the row; `right_at(xr)` gives
+// the right-view disparity index of pixel xr of the row (-1 = none).
+template <typename RightAt>
+NRSLAM_HD bool FinalizePixelWith(const WtaResult& w, int x, const std::uint8_t* flags_row, const RightAt& right_at,
+                                 const StereoParams& p) {
   bool ok = w.unique && (flags_row[x] & kFlagLeftMask) == 0;
   const float xrf = static_cast<float>(x) - w.disparity;
   const int xr = static_cast<int>(xrf + 0.5f + 2048.0f) - 2048;  // round half up, also for negatives
@@ -233,7 +241,7 @@ NRSLAM_HD bool FinalizePixel(const WtaResult& w, int x, const std::uint8_t* flag
     if (xr < 0 || xr >= p.width) {
       ok = false;
     } else {
-      const int kr = right_row[xr];
+      const int kr = right_at(xr);
       if (kr < 0) {
         ok = false;
       } else {
@@ -244,6 +252,24 @@ NRSLAM_HD bool FinalizePixel(const WtaResult& w, int x, const std::uint8_t* flag
     }
   }
   return ok;
+}
+
+struct RightRowArray {
+  const std::int16_t* row;
+  NRSLAM_HD int operator()(int xr) const { return row[xr]; }
+};
+
+// The same with the right-view disparity indices of the row in an array (-1 = none).
+NRSLAM_HD bool FinalizePixel(const WtaResult& w, int x, const std::uint8_t* flags_row, const std::int16_t* right_row,
+                             const StereoParams& p) {
+  return FinalizePixelWith(w, x, flags_row, RightRowArray{right_row}, p);
+}
+
+// Speckle relation of two 4-neighbours (both valid): disparities within `range` px. Symmetric,
+// so the speckle regions are the connected components of this relation on either backend.
+NRSLAM_HD bool SpeckleLinked(float da, float db, float range) {
+  const float d = da - db;
+  return (d < 0 ? -d : d) <= range;
 }
 
 }  // namespace nrslam::kernels

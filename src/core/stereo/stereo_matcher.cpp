@@ -1,5 +1,6 @@
-// Stereo matcher front end: option and input validation, grey conversion and padding, backend
-// dispatch, the host speckle filter, depth and point-cloud conversion.
+// Stereo matcher front end: option and input validation, grey conversion (and padding for the
+// CPU backend), backend dispatch, the host speckle filter of the CPU backend, depth and
+// point-cloud conversion.
 #include "nrslam/stereo/stereo_matcher.hpp"
 
 #include <algorithm>
@@ -13,6 +14,7 @@
 #include <opencv2/imgproc.hpp>
 
 #include "backends/stereo_ops.hpp"
+#include "pinned_mat.hpp"
 #include "validate.hpp"
 
 namespace nrslam {
@@ -93,7 +95,7 @@ void SpeckleFilter(float* disp, float* conf, std::uint8_t* valid, int w, int h, 
       const int x = i % w, y = i / w;
       const float d = disp[i];
       auto visit = [&](int j) {
-        if (valid[j] && label[j] == 0 && std::fabs(disp[j] - d) <= range) {
+        if (valid[j] && label[j] == 0 && kernels::SpeckleLinked(d, disp[j], range)) {
           label[j] = next;
           stack.push_back(j);
         }
@@ -136,21 +138,26 @@ Status CheckInputs(const ImageView& left, const ImageView& right, const StereoOp
   return Status::Ok();
 }
 
-// Grey, border-replicated copy of `v` in `padded` (re-used when the size is unchanged).
-void PaddedGrey(const ImageView& v, cv::Mat* grey_buf, cv::Mat* padded) {
+// Grey image of `v`: converted into `grey_buf`, or `v` itself when it is grey already and
+// `copy_grey` is false (else copied into `grey_buf`, which keeps its allocator).
+cv::Mat Grey(const ImageView& v, cv::Mat* grey_buf, bool copy_grey) {
   cv::Mat src = v.AsMat();
-  cv::Mat grey;
   if (v.format == PixelFormat::kBgr8) {
     cv::cvtColor(src, *grey_buf, cv::COLOR_BGR2GRAY);
-    grey = *grey_buf;
   } else if (v.format == PixelFormat::kRgb8) {
     cv::cvtColor(src, *grey_buf, cv::COLOR_RGB2GRAY);
-    grey = *grey_buf;
+  } else if (copy_grey) {
+    src.copyTo(*grey_buf);
   } else {
-    grey = src;
+    return src;
   }
-  cv::copyMakeBorder(grey, *padded, kernels::kPadY, kernels::kPadY, kernels::kPadX, kernels::kPadX,
-                     cv::BORDER_REPLICATE);  // continuous
+  return *grey_buf;
+}
+
+// Grey, border-replicated copy of `v` in `padded` (re-used when the size is unchanged).
+void PaddedGrey(const ImageView& v, cv::Mat* grey_buf, cv::Mat* padded) {
+  cv::copyMakeBorder(Grey(v, grey_buf, false), *padded, kernels::kPadY, kernels::kPadY, kernels::kPadX,
+                     kernels::kPadX, cv::BORDER_REPLICATE);  // continuous
 }
 
 // True when nobody but the matcher holds `m` (so that it can be written again).
@@ -162,8 +169,10 @@ struct StereoMatcher::Impl {
   Context ctx;
   StereoOptions options;
   backends::StereoWorkspace ws;
-  // Host buffers kept between frames (fresh allocations cost page faults every frame).
+  // Host buffers kept between frames (fresh allocations cost page faults every frame). On the
+  // CUDA backend the grey images and the result images are page-locked (PinnedMatAllocator).
   cv::Mat grey[2], padded[2];
+  cv::MatAllocator* transfer_allocator = nullptr;
   SpeckleBuffers speckle;
   // Two sets of result images: a set is written again only when the caller no longer holds it
   // (its cv::Mat reference count is back to 1), else a new set is allocated.
@@ -188,14 +197,23 @@ Expected<StereoMatcher> StereoMatcher::Create(const Context& ctx, const StereoOp
   auto impl = std::make_unique<Impl>();
   impl->ctx = ctx;
   impl->options = options;
+  if (ctx.is_cuda()) {
+    impl->transfer_allocator = PinnedMatAllocator();
+    for (cv::Mat& g : impl->grey) g.allocator = impl->transfer_allocator;
+  }
   auto& ws = impl->ws;
-  for (auto* b : {&ws.left, &ws.right, &ws.flags, &ws.cost, &ws.valid}) {
+  for (auto* b : {&ws.left, &ws.right, &ws.flags, &ws.cost, &ws.valid, &ws.path_costs}) {
     auto e = Buffer<std::uint8_t>::Create(ctx, 0);
     if (!e.ok()) return e.status();
     *b = std::move(e).value();
   }
   for (auto* b : {&ws.census_left, &ws.census_right}) {
     auto e = Buffer<std::uint64_t>::Create(ctx, 0);
+    if (!e.ok()) return e.status();
+    *b = std::move(e).value();
+  }
+  for (auto* b : {&ws.labels, &ws.region_size}) {
+    auto e = Buffer<std::int32_t>::Create(ctx, 0);
     if (!e.ok()) return e.status();
     *b = std::move(e).value();
   }
@@ -218,15 +236,22 @@ Expected<StereoMatcher> StereoMatcher::Create(const Context& ctx, const StereoOp
 Expected<StereoResult> StereoMatcher::Compute(const ImageView& left, const ImageView& right) {
   const StereoOptions& o = impl_->options;
   NRSLAM_RETURN_IF_ERROR(CheckInputs(left, right, o));
-  PaddedGrey(left, &impl_->grey[0], &impl_->padded[0]);
-  PaddedGrey(right, &impl_->grey[1], &impl_->padded[1]);
-  const cv::Mat& lp = impl_->padded[0];
-  const cv::Mat& rp = impl_->padded[1];
+  const bool cuda = impl_->ctx.is_cuda();
+  backends::StereoFrame frame;
+  if (cuda) {  // dense grey images, uploaded as they are (the census kernel replicates borders)
+    frame.left_grey = Grey(left, &impl_->grey[0], true).ptr<std::uint8_t>();
+    frame.right_grey = Grey(right, &impl_->grey[1], true).ptr<std::uint8_t>();
+  } else {
+    PaddedGrey(left, &impl_->grey[0], &impl_->padded[0]);
+    PaddedGrey(right, &impl_->grey[1], &impl_->padded[1]);
+    frame.left_padded = impl_->padded[0].ptr<std::uint8_t>();
+    frame.right_padded = impl_->padded[1].ptr<std::uint8_t>();
+  }
 
   kernels::StereoParams p;
   p.width = left.width;
   p.height = left.height;
-  p.pitch = lp.cols;
+  p.pitch = left.width + 2 * kernels::kPadX;
   p.min_disp = o.min_disparity;
   p.num_disp = o.max_disparity - o.min_disparity;
   p.dstride = kernels::RoundUp8(p.num_disp);
@@ -252,6 +277,8 @@ Expected<StereoResult> StereoMatcher::Compute(const ImageView& left, const Image
       impl_->next_replaced ^= 1;
       *set = Impl::ResultSet{};
     }
+    for (cv::Mat* m : {&set->disparity, &set->confidence, &set->valid})
+      if (m->empty()) m->allocator = impl_->transfer_allocator;
     set->disparity.create(p.height, p.width, CV_32FC1);
     set->confidence.create(p.height, p.width, CV_32FC1);
     set->valid.create(p.height, p.width, CV_8UC1);
@@ -259,26 +286,27 @@ Expected<StereoResult> StereoMatcher::Compute(const ImageView& left, const Image
     result.confidence = set->confidence;
     result.valid = set->valid;
   }
-  backends::StereoFrame frame;
-  frame.left_padded = lp.ptr<std::uint8_t>();
-  frame.right_padded = rp.ptr<std::uint8_t>();
   frame.out_disparity = result.disparity.ptr<float>();
   frame.out_confidence = result.confidence.ptr<float>();
   frame.out_valid = result.valid.ptr<std::uint8_t>();
 
   Status s;
-  if (impl_->ctx.is_cuda()) {
+  if (cuda) {
 #if NRSLAM_WITH_CUDA
-    s = backends::cuda::ComputeStereo(impl_->ctx, p, o.num_paths, frame, &impl_->ws);
+    backends::SpeckleParams sp;
+    sp.window = o.speckle_window;
+    sp.range = o.speckle_range;
+    s = backends::cuda::ComputeStereo(impl_->ctx, p, o.num_paths, sp, frame, &impl_->ws);
 #else
     s = Unavailable("StereoMatcher: built without CUDA");
 #endif
+    if (!s.ok()) return s.Prepend("StereoMatcher::Compute");
   } else {
     s = backends::cpu::ComputeStereo(impl_->ctx, p, o.num_paths, frame, &impl_->ws);
+    if (!s.ok()) return s.Prepend("StereoMatcher::Compute");
+    SpeckleFilter(frame.out_disparity, frame.out_confidence, frame.out_valid, p.width, p.height, o.speckle_window,
+                  o.speckle_range, &impl_->speckle);
   }
-  if (!s.ok()) return s.Prepend("StereoMatcher::Compute");
-  SpeckleFilter(frame.out_disparity, frame.out_confidence, frame.out_valid, p.width, p.height, o.speckle_window,
-                o.speckle_range, &impl_->speckle);
   result.backend = impl_->ctx.backend();
   result.valid_fraction = static_cast<double>(cv::countNonZero(result.valid)) / (static_cast<double>(p.width) * p.height);
   return result;
