@@ -287,6 +287,12 @@ TEST_CASE("StereoMatcher: depth and coloured point cloud from a rig", "[stereo]"
       }
     }
   CHECK(checked > 0);
+  // The parallel overload gives the same image, bit for bit; an empty context is an error.
+  auto depth_par = DisparityToDepth(test::CpuContext(), r, rig);
+  REQUIRE(depth_par.ok());
+  CHECK(cv::norm(*depth, *depth_par, cv::NORM_INF) == 0.0);
+  CHECK(DisparityToDepth(Context(), r, rig).status().code() == StatusCode::kInvalidArgument);
+  CHECK(DisparityToDepth(test::CpuContext(), r, StereoRig{}).status().code() == StatusCode::kInvalidArgument);
   cv::Mat colour;
   cv::cvtColor(pair.left, colour, cv::COLOR_GRAY2BGR);
   colour.setTo(cv::Scalar(10, 20, 30));

@@ -129,6 +129,8 @@ class NRSLAM_EXPORT StereoMatcher {
 // Depth in metres (CV_32FC1) along the optical axis: z = fx * baseline / d; 0 where invalid or
 // d <= 0. Errors: a bad rig, or a rig whose image size differs from the disparity's.
 NRSLAM_EXPORT Expected<cv::Mat> DisparityToDepth(const StereoResult& result, const StereoRig& rig);
+// The same with the rows in parallel on ctx's host threads.
+NRSLAM_EXPORT Expected<cv::Mat> DisparityToDepth(const Context& ctx, const StereoResult& result, const StereoRig& rig);
 
 // One point per valid pixel with d > 0, in the left camera frame (metres), coloured from
 // `left_image` (kBgr8 or kGray8, same size); scalars "confidence" and "disparity_px".

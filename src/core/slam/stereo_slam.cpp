@@ -6,12 +6,16 @@
 #include <cmath>
 #include <opencv2/imgproc.hpp>
 #include <optional>
+#include <tbb/blocked_range.h>
+#include <tbb/parallel_for.h>
+#include <tbb/parallel_reduce.h>
 
 #include "slam/ceres_refine.hpp"
 #include "slam/refine_problem.hpp"
 #include "slam/rigid_fit.hpp"
 #include "slam/slam_solver.hpp"
 #include "slam/tracking_update.hpp"
+#include "context_impl.hpp"
 #include "validate.hpp"
 
 namespace nrslam {
@@ -223,6 +227,7 @@ struct StereoSlam::Impl {
   // Reference frame: the last frame that was tracked.
   cv::Mat ref_depth;
   FeatureSet ref_features;
+  std::vector<std::int32_t> cell_of;  // GrowTemplate's work buffer
   Pose ref_pose;
   std::vector<Float3> ref_disp;
 
@@ -295,16 +300,26 @@ struct StereoSlam::Impl {
     const int cell = opt.templ.cell_px;
     cv::Mat occupied = cv::Mat::zeros((depth.rows + cell - 1) / cell, (depth.cols + cell - 1) / cell, CV_8UC1);
     const CameraIntrinsics& K = rig.left;
-    for (std::size_t p = 0; p < tmpl.size(); ++p) {
-      const Eigen::Vector3d xw = tmpl[p].cast<double>() + Displacement(tmpl_skin, p, disp);
-      const Eigen::Vector3d xc = pose.Apply(xw);
-      if (xc.z() <= 0) continue;
-      const Eigen::Vector2d uv = K.Project(xc);
-      if (!K.Contains(uv.x(), uv.y())) continue;
-      const int u = static_cast<int>(std::lround(uv.x())), v = static_cast<int>(std::lround(uv.y()));
-      if (u < 0 || v < 0 || u >= depth.cols || v >= depth.rows) continue;
-      occupied.at<std::uint8_t>(v / cell, u / cell) = 1;
-    }
+    // The cell each template point lands in (-1: none), in parallel; then marked serially.
+    cell_of.resize(tmpl.size());
+    ctx.impl().Run([&] {
+      tbb::parallel_for(tbb::blocked_range<std::size_t>(0, tmpl.size(), 1024), [&](const auto& r) {
+        for (std::size_t p = r.begin(); p < r.end(); ++p) {
+          cell_of[p] = -1;
+          const Eigen::Vector3d xw = tmpl[p].cast<double>() + Displacement(tmpl_skin, p, disp);
+          const Eigen::Vector3d xc = pose.Apply(xw);
+          if (xc.z() <= 0) continue;
+          const Eigen::Vector2d uv = K.Project(xc);
+          if (!K.Contains(uv.x(), uv.y())) continue;
+          const int u = static_cast<int>(std::lround(uv.x())), v = static_cast<int>(std::lround(uv.y()));
+          if (u < 0 || v < 0 || u >= depth.cols || v >= depth.rows) continue;
+          cell_of[p] = (v / cell) * occupied.cols + u / cell;
+        }
+      });
+    });
+    std::uint8_t* occ = occupied.ptr<std::uint8_t>();
+    for (const std::int32_t c : cell_of)
+      if (c >= 0) occ[c] = 1;
     std::vector<Eigen::Vector3f> cam;
     std::vector<SlamNewPoint> pix;
     SamplePixels(depth, opt.templ.stride, &cam, &pix, &occupied, cell);
@@ -658,7 +673,7 @@ Expected<StereoSlamFrame> StereoSlam::Process(const cv::Mat& left, const cv::Mat
   }
   auto sr = im.stereo->Compute(left, right);
   if (!sr.ok()) return sr.status();
-  auto depth = DisparityToDepth(*sr, im.rig);
+  auto depth = DisparityToDepth(im.ctx, *sr, im.rig);
   if (!depth.ok()) return depth.status();
   const double stereo_ms = MsSince(t0);
   auto out = ProcessDepth(left, *depth, timestamp);
@@ -690,17 +705,26 @@ Expected<StereoSlamFrame> StereoSlam::ProcessDepth(const cv::Mat& left, const cv
   out.backend = im.ctx.backend();
   // Depth outside the range, NaN or inf is no depth.
   cv::Mat depth(H, W, CV_32FC1);
-  int valid = 0;
-  for (int v = 0; v < H; ++v) {
-    const float* s = depth_in.ptr<float>(v);
-    float* d = depth.ptr<float>(v);
-    for (int u = 0; u < W; ++u) {
-      const float z = s[u];
-      const bool ok = std::isfinite(z) && z > im.opt.tracking.min_depth && z < im.opt.tracking.max_depth;
-      d[u] = ok ? z : 0.f;
-      valid += ok;
-    }
-  }
+  const double zmin = im.opt.tracking.min_depth, zmax = im.opt.tracking.max_depth;
+  long valid = 0;
+  im.ctx.impl().Run([&] {
+    valid = tbb::parallel_reduce(
+        tbb::blocked_range<int>(0, H, 16), 0L,
+        [&](const tbb::blocked_range<int>& r, long acc) {
+          for (int v = r.begin(); v < r.end(); ++v) {
+            const float* s = depth_in.ptr<float>(v);
+            float* d = depth.ptr<float>(v);
+            for (int u = 0; u < W; ++u) {
+              const float z = s[u];
+              const bool ok = std::isfinite(z) && z > zmin && z < zmax;
+              d[u] = ok ? z : 0.f;
+              acc += ok;
+            }
+          }
+          return acc;
+        },
+        [](long a, long b) { return a + b; });
+  });
   const double valid_fraction = static_cast<double>(valid) / (static_cast<double>(W) * H);
   cv::Mat grey;
   if (left.type() == CV_8UC3)

@@ -13,7 +13,11 @@
 #include <opencv2/core.hpp>
 #include <opencv2/imgproc.hpp>
 
+#include <tbb/blocked_range.h>
+#include <tbb/parallel_for.h>
+
 #include "backends/stereo_ops.hpp"
+#include "context_impl.hpp"
 #include "pinned_mat.hpp"
 #include "validate.hpp"
 
@@ -328,16 +332,33 @@ Status CheckResultAndRig(const StereoResult& r, const StereoRig& rig, const char
 }
 }  // namespace
 
+namespace {
+void DepthRows(const StereoResult& r, double fb, int y0, int y1, cv::Mat* depth) {
+  for (int y = y0; y < y1; ++y) {
+    const float* d = r.disparity.ptr<float>(y);
+    const std::uint8_t* v = r.valid.ptr<std::uint8_t>(y);
+    float* z = depth->ptr<float>(y);
+    for (int x = 0; x < depth->cols; ++x) z[x] = v[x] && d[x] > 0 ? static_cast<float>(fb / d[x]) : 0.0f;
+  }
+}
+}  // namespace
+
 Expected<cv::Mat> DisparityToDepth(const StereoResult& r, const StereoRig& rig) {
   NRSLAM_RETURN_IF_ERROR(CheckResultAndRig(r, rig, "DisparityToDepth"));
   cv::Mat depth(r.disparity.size(), CV_32FC1);
+  DepthRows(r, rig.left.fx * rig.baseline, 0, depth.rows, &depth);
+  return depth;
+}
+
+Expected<cv::Mat> DisparityToDepth(const Context& ctx, const StereoResult& r, const StereoRig& rig) {
+  if (!ctx.valid()) return InvalidArgument("DisparityToDepth: the Context is empty (use Context::Create)");
+  NRSLAM_RETURN_IF_ERROR(CheckResultAndRig(r, rig, "DisparityToDepth"));
+  cv::Mat depth(r.disparity.size(), CV_32FC1);
   const double fb = rig.left.fx * rig.baseline;
-  for (int y = 0; y < depth.rows; ++y) {
-    const float* d = r.disparity.ptr<float>(y);
-    const std::uint8_t* v = r.valid.ptr<std::uint8_t>(y);
-    float* z = depth.ptr<float>(y);
-    for (int x = 0; x < depth.cols; ++x) z[x] = v[x] && d[x] > 0 ? static_cast<float>(fb / d[x]) : 0.0f;
-  }
+  ctx.impl().Run([&] {
+    tbb::parallel_for(tbb::blocked_range<int>(0, depth.rows, 16),
+                      [&](const tbb::blocked_range<int>& b) { DepthRows(r, fb, b.begin(), b.end(), &depth); });
+  });
   return depth;
 }
 
