@@ -11,6 +11,9 @@
 #include <cstring>
 #include <limits>
 #include <vector>
+#if defined(__SSE2__)
+#include <emmintrin.h>
+#endif
 
 #include "emdq_kernels.hpp"
 
@@ -70,50 +73,115 @@ class GridKnn {
 
   // The k nearest points to q (unordered; ties within float rounding broken by index): ids and exact
   // double squared distances. Returns min(k, n). `keys` is per caller scratch.
+  // Candidates are gathered ring by ring; once the block holds k points provably closer than anything
+  // outside it, the k smallest keys are found with a histogram of their distances over [0, bound)
+  // (the bins below the k-th key's bin are taken whole, only its bin is ordered by key) and written
+  // in scan order (rings outward, cells row by row, ids ascending within a cell): deterministic.
   int KnnUnordered(const kernels::emdq::V3& q, int k, std::int32_t* ids, double* d2, std::vector<std::uint64_t>& keys) const {
     if (n_ == 0 || k <= 0) return 0;
     k = std::min(k, static_cast<int>(n_));
-    keys.clear();
+    // keys: n_ candidate keys, then n_ bytes of bin numbers.
+    const std::size_t need_words = static_cast<std::size_t>(n_) + (static_cast<std::size_t>(n_) + 7) / 8;
+    if (keys.size() < need_words) keys.resize(need_words);
+    std::uint64_t* kb = keys.data();
+    std::uint8_t* bn = reinterpret_cast<std::uint8_t*>(kb + n_);
+    int nk = 0;
     const double q0 = Axis(q, a0_), q1 = Axis(q, a1_);
     const int cx = std::clamp(static_cast<int>(std::floor((q0 - lo0_) * inv_cell_)), 0, nx_ - 1);
     const int cy = std::clamp(static_cast<int>(std::floor((q1 - lo1_) * inv_cell_)), 0, ny_ - 1);
     const int rmax = std::max({cx, nx_ - 1 - cx, cy, ny_ - 1 - cy});
+    // Bins of [0, top) over the keys, top = the proven bound (or above every key once the block
+    // covers the grid). A key is "in" when its bin is < kBins: then f < top (inv_w is inflated by
+    // 1e-9, so rounding never puts a key >= top in a bin), i.e. it is closer than any point outside
+    // the block, and the k smallest in-keys are the k nearest.
+    int hist[kBins + 1];
     for (int r = 0;; ++r) {
       // Cells of ring r (Chebyshev distance r from the query's cell), clipped to the grid.
       const int x0 = cx - r, x1 = cx + r, y0 = cy - r, y1 = cy + r;
       for (int y = std::max(y0, 0); y <= std::min(y1, ny_ - 1); ++y) {
+        const std::size_t row = static_cast<std::size_t>(y) * nx_;
         if (y == y0 || y == y1) {
-          for (int x = std::max(x0, 0); x <= std::min(x1, nx_ - 1); ++x) Scan(x, y, q, keys);
+          // The row's cells are contiguous in the bucket arrays.
+          nk = Scan(start_[row + std::max(x0, 0)], start_[row + std::min(x1, nx_ - 1) + 1], q, kb, nk);
         } else {
-          if (x0 >= 0) Scan(x0, y, q, keys);
-          if (x1 < nx_ && x1 != x0) Scan(x1, y, q, keys);
+          if (x0 >= 0) nk = Scan(start_[row + x0], start_[row + x0 + 1], q, kb, nk);
+          if (x1 < nx_ && x1 != x0) nk = Scan(start_[row + x1], start_[row + x1 + 1], q, kb, nk);
         }
       }
-      if (r >= rmax) break;  // the block covers the grid: every point is a candidate
-      if (static_cast<int>(keys.size()) < k) continue;
-      // Lower bound on the distance of any point outside the block (sides at the grid edge hold none).
-      double bd = std::numeric_limits<double>::infinity();
-      if (x0 > 0) bd = std::min(bd, q0 - (lo0_ + x0 * cell_));
-      if (x1 < nx_ - 1) bd = std::min(bd, lo0_ + (x1 + 1) * cell_ - q0);
-      if (y0 > 0) bd = std::min(bd, q1 - (lo1_ + y0 * cell_));
-      if (y1 < ny_ - 1) bd = std::min(bd, lo1_ + (y1 + 1) * cell_ - q1);
-      std::nth_element(keys.begin(), keys.begin() + (k - 1), keys.end());
-      // Strict with a margin far above float rounding: no outside point can tie with the k-th key.
-      if (bd >= 0 && KeyDist(keys[k - 1]) < bd * bd * (1.0 - 1e-6)) break;
+      double top;
+      if (r >= rmax) {  // the block covers the grid: every point is a candidate
+        top = 0;
+        for (int t = 0; t < nk; ++t) top = std::max(top, KeyDist(kb[t]));
+        top = top > 0 ? top * (1.0 + 1e-6) : 1.0;
+      } else {
+        if (nk < k) continue;
+        // Lower bound on the distance of any point outside the block (sides at the grid edge hold none).
+        double bd = std::numeric_limits<double>::infinity();
+        if (x0 > 0) bd = std::min(bd, q0 - (lo0_ + x0 * cell_));
+        if (x1 < nx_ - 1) bd = std::min(bd, lo0_ + (x1 + 1) * cell_ - q0);
+        if (y0 > 0) bd = std::min(bd, q1 - (lo1_ + y0 * cell_));
+        if (y1 < ny_ - 1) bd = std::min(bd, lo1_ + (y1 + 1) * cell_ - q1);
+        if (!(bd > 0)) continue;
+        // Strict with a margin far above float rounding: no outside point can tie with an in-key.
+        top = bd * bd * (1.0 - 1e-6);
+      }
+      const double inv_w = kBins / top * (1.0 + 1e-9);
+      std::fill(hist, hist + kBins + 1, 0);
+      for (int t = 0; t < nk; ++t) bn[t] = BinOf(kb[t], inv_w);
+      // Two interleaved histograms: consecutive candidates often share a bin.
+      int hist2[kBins + 1];
+      std::fill(hist2, hist2 + kBins + 1, 0);
+      int t = 0;
+      for (; t + 1 < nk; t += 2) {
+        ++hist[bn[t]];
+        ++hist2[bn[t + 1]];
+      }
+      if (t < nk) ++hist[bn[t]];
+      for (int h = 0; h <= kBins; ++h) hist[h] += hist2[h];
+      if (nk - hist[kBins] >= k || r >= rmax) break;
     }
-    if (static_cast<int>(keys.size()) > k) std::nth_element(keys.begin(), keys.begin() + (k - 1), keys.end());
-    for (int t = 0; t < k; ++t) {
-      ids[t] = static_cast<std::int32_t>(keys[t] & 0xffffffffu);
+    int b = 0, below = 0;
+    while (below + hist[b] < k) below += hist[b++];
+    // The (k - below) smallest keys of bin b; everything in a lower bin is kept.
+    const int need = k - below;
+    std::uint64_t kth = 0;
+    if (need == hist[b]) {
+      kth = ~std::uint64_t{0};  // the whole bin
+    } else {
+      std::uint64_t edge[kEdgeMax];
+      std::vector<std::uint64_t> edge_big;
+      std::uint64_t* eb = edge;
+      if (hist[b] > kEdgeMax) {
+        edge_big.resize(hist[b]);
+        eb = edge_big.data();
+      }
+      int ne = 0;
+      for (int t = 0; t < nk; ++t)
+        if (bn[t] == b) eb[ne++] = kb[t];
+      std::nth_element(eb, eb + (need - 1), eb + ne);
+      kth = eb[need - 1];
+    }
+    // Branch-free in-place compaction in scan order, then exact double distances of the kept.
+    int c = 0;
+    for (int t = 0; t < nk; ++t) {
+      const std::uint64_t key = kb[t];
+      kb[c] = key;
+      c += (bn[t] < b) | ((bn[t] == b) & (key <= kth));
+    }
+    for (int t = 0; t < c; ++t) {
+      ids[t] = static_cast<std::int32_t>(kb[t] & 0xffffffffu);
       const auto& p = pts_[ids[t]];
       const double dx = p.x - q.x, dy = p.y - q.y, dz = dims_ == 3 ? p.z - q.z : 0.0;
       d2[t] = dx * dx + dy * dy + dz * dz;
     }
-    return k;
+    return c;
   }
 
  private:
   // 0.5 measured best of 0.4-1.0 by instruction count (callgrind, N = 500-5000, 2D and 3D).
   static constexpr double kCellFactor = 0.5;
+  static constexpr int kBins = 64;
+  static constexpr int kEdgeMax = 64;
   static double Axis(const kernels::emdq::V3& p, int a) { return a == 0 ? p.x : (a == 1 ? p.y : p.z); }
   std::int32_t CellIndex(const kernels::emdq::V3& p) const {
     const int x = std::clamp(static_cast<int>(std::floor((Axis(p, a0_) - lo0_) * inv_cell_)), 0, nx_ - 1);
@@ -126,19 +194,29 @@ class GridKnn {
     std::memcpy(&bits, &f, sizeof(bits));
     return (static_cast<std::uint64_t>(bits) << 32) | static_cast<std::uint32_t>(id);
   }
+  // min(kBins, floor(f * inv_w)) of the key's float distance f, without a branch.
+  static std::uint8_t BinOf(std::uint64_t key, double inv_w) {
+#if defined(__SSE2__)
+    const __m128d v = _mm_min_sd(_mm_mul_sd(_mm_set_sd(KeyDist(key)), _mm_set_sd(inv_w)), _mm_set_sd(kBins));
+    return static_cast<std::uint8_t>(_mm_cvttsd_si32(v));
+#else
+    const double v = KeyDist(key) * inv_w;
+    return static_cast<std::uint8_t>(static_cast<int>(v < kBins ? v : kBins));
+#endif
+  }
   static double KeyDist(std::uint64_t key) {
     const auto bits = static_cast<std::uint32_t>(key >> 32);
     float f;
     std::memcpy(&f, &bits, sizeof(f));
     return f;
   }
-  void Scan(int x, int y, const kernels::emdq::V3& q, std::vector<std::uint64_t>& keys) const {
-    const std::size_t c = static_cast<std::size_t>(y) * nx_ + x;
-    for (std::int32_t t = start_[c]; t < start_[c + 1]; ++t) {
+  int Scan(std::int32_t begin, std::int32_t end, const kernels::emdq::V3& q, std::uint64_t* keys, int nk) const {
+    for (std::int32_t t = begin; t < end; ++t) {
       const auto& p = sorted_[t];
       const double dx = p.x - q.x, dy = p.y - q.y, dz = dims_ == 3 ? p.z - q.z : 0.0;
-      keys.push_back(Key(dx * dx + dy * dy + dz * dz, ids_[t]));
+      keys[nk++] = Key(dx * dx + dy * dy + dz * dz, ids_[t]);
     }
+    return nk;
   }
 
   const kernels::emdq::V3* pts_ = nullptr;
