@@ -196,6 +196,60 @@ double ChiSquareQuantile(int dof, double c) {
   return 0.5 * (lo + hi);
 }
 
+// One re-weighted pass of an R1P trial: residuals d_j = |s1_j - m R s2_j| (kappa-scaled; 1e8 outside
+// the support window), then R (FitRotation2D / Horn) and m refitted with weights clamp(H / d_j)^2.
+// n1, n2: |s1_j|^2, |s2_j|^2. kGeneral = false: no support window and kappa = 0 (the default), and
+// with D = 2 the terms that are exactly zero in the plane (z, R's third row/column) are skipped: the
+// same sums in the same order as the general path.
+template <int D, bool kGeneral>
+void IrlsPass(int n, const ke::V3* s1, const ke::V3* s2, const double* n1, const double* n2, const std::uint8_t* local,
+              double rho2, double kappa, double H, double& m, double* R, double* dist) {
+  double num = 0, den = 0;
+  double A[9] = {0, 0, 0, 0, 0, 0, 0, 0, 0};
+  const double R0 = R[0], R1 = R[1], R2 = R[2], R3 = R[3], R4 = R[4], R5 = R[5], R6 = R[6], R7 = R[7], R8 = R[8];
+  for (int j = 0; j < n; ++j) {
+    if (kGeneral && rho2 > 0 && !local[j]) {
+      dist[j] = kBigDistance;  // outside the support window: neither fitted nor counted
+      continue;
+    }
+    const ke::V3 a = s1[j], b = s2[j];
+    double dj;
+    if (D == 2) {
+      const double ex = a.x - m * (R0 * b.x + R1 * b.y), ey = a.y - m * (R3 * b.x + R4 * b.y);
+      dj = std::sqrt(ex * ex + ey * ey);
+    } else {
+      const double rx = R0 * b.x + R1 * b.y + R2 * b.z, ry = R3 * b.x + R4 * b.y + R5 * b.z,
+                   rz = R6 * b.x + R7 * b.y + R8 * b.z;
+      const double ex = a.x - m * rx, ey = a.y - m * ry, ez = a.z - m * rz;
+      dj = std::sqrt(ex * ex + ey * ey + ez * ez);
+    }
+    if (kGeneral && kappa > 0) dj *= H / (H + kappa * std::sqrt(n2[j]));
+    dist[j] = dj;
+    const double w = dj > 0 ? std::clamp(H / dj, 1e-8, 1.0) : 1.0;
+    const double ww = w * w;
+    num += ww * n1[j];
+    den += ww * n2[j];
+    if (D == 2) {
+      const double wa = ww * a.x, wb = ww * a.y;
+      A[0] += wa * b.x;
+      A[1] += wa * b.y;
+      A[3] += wb * b.x;
+      A[4] += wb * b.y;
+    } else {
+      const double a3[3] = {a.x, a.y, a.z}, b3[3] = {b.x, b.y, b.z};
+      for (int r = 0; r < 3; ++r) {
+        const double wr = ww * a3[r];
+        for (int c = 0; c < 3; ++c) A[r * 3 + c] += wr * b3[c];
+      }
+    }
+  }
+  if (D == 2)
+    ke::FitRotation2D(A, R);
+  else
+    ke::FitRotationHorn(A, R);
+  m = den > 0 ? std::sqrt(num / den) : 1.0;
+}
+
 struct RefineArgs {
   int n = 0, m2 = 0, m_nb = 0, dims = 2;
   const ke::V3* x1 = nullptr;
@@ -444,7 +498,7 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
   double ratio = 0;
   int scored = 0, rejected_scale = 0, rejected_count = 0;
   std::vector<ke::V3> s1(n), s2(n);
-  std::vector<double> dist(n);
+  std::vector<double> dist(n), n1(n), n2(n);
   std::vector<std::uint8_t> local(rho2 > 0 ? n : 0);
   const double kappa = opt.r1p_distance_tolerance;
   const double log_fail = std::log(1.0 - opt.r1p_confidence);
@@ -489,6 +543,7 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
     double m = 1;
     int count = 0, n_local = n;
     double score = 0;
+    bool score_pending = false;
     const double* dk = dist.data();
     if (!g_mu.empty()) {
       std::copy(g_R.begin() + 9 * k, g_R.begin() + 9 * k + 9, R);
@@ -501,46 +556,29 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
       for (int j = 0; j < n; ++j) {
         s1[j] = ke::Sub(p1[j], p1[b]);
         s2[j] = ke::Sub(p2[j], p2[b]);
+        n1[j] = ke::Norm2(s1[j]);
+        n2[j] = ke::Norm2(s2[j]);
       }
       if (rho2 > 0) {
         n_local = 0;
         for (int j = 0; j < n; ++j) {
-          local[j] = ke::Norm2(s2[j]) < rho2;
+          local[j] = n2[j] < rho2;
           n_local += local[j];
         }
       }
       for (int it = 0; it < opt.irls_iterations; ++it) {
-        // One pass: residual, IRLS weight and the weighted cross-covariance (same summation order
-        // as a separate FitRotation pass).
-        double num = 0, den = 0;
-        double A[9] = {0, 0, 0, 0, 0, 0, 0, 0, 0};
-        for (int j = 0; j < n; ++j) {
-          if (rho2 > 0 && !local[j]) {
-            dist[j] = kBigDistance;  // outside the support window: neither fitted nor counted
-            continue;
-          }
-          const ke::V3 rs = Rot(R, s2[j]);
-          const ke::V3 e{s1[j].x - m * rs.x, s1[j].y - m * rs.y, s1[j].z - m * rs.z};
-          dist[j] = std::sqrt(ke::Norm2(e));
-          if (kappa > 0) dist[j] *= H / (H + kappa * std::sqrt(ke::Norm2(s2[j])));
-          const double w = dist[j] > 0 ? std::clamp(H / dist[j], 1e-8, 1.0) : 1.0;
-          const double ww = w * w;
-          num += ww * ke::Norm2(s1[j]);
-          den += ww * ke::Norm2(s2[j]);
-          const double a3[3] = {s1[j].x, s1[j].y, s1[j].z}, b3[3] = {s2[j].x, s2[j].y, s2[j].z};
-          for (int r = 0; r < 3; ++r)
-            for (int c = 0; c < 3; ++c) A[r * 3 + c] += ww * a3[r] * b3[c];
-        }
-        if (d == 2)
-          ke::FitRotation2D(A, R);
+        const bool general = rho2 > 0 || kappa > 0;
+        if (general && d == 2)
+          IrlsPass<2, true>(n, s1.data(), s2.data(), n1.data(), n2.data(), local.data(), rho2, kappa, H, m, R, dist.data());
+        else if (general)
+          IrlsPass<3, true>(n, s1.data(), s2.data(), n1.data(), n2.data(), local.data(), rho2, kappa, H, m, R, dist.data());
+        else if (d == 2)
+          IrlsPass<2, false>(n, s1.data(), s2.data(), n1.data(), n2.data(), nullptr, 0, 0, H, m, R, dist.data());
         else
-          ke::FitRotationHorn(A, R);
-        m = den > 0 ? std::sqrt(num / den) : 1.0;
+          IrlsPass<3, false>(n, s1.data(), s2.data(), n1.data(), n2.data(), nullptr, 0, 0, H, m, R, dist.data());
       }
-      for (int j = 0; j < n; ++j) {
-        if (dist[j] < H) ++count;
-        score += std::exp(-dist[j] * dist[j] / (2 * H2));
-      }
+      for (int j = 0; j < n; ++j) count += dist[j] < H;
+      score_pending = true;  // the soft consensus is needed only by a trial that passes the checks below
     }
     // Support needed: n_min scaled to the window's share of the matches, at least r1p_min_local_inliers
     // (equal to n_min when the window holds every match).
@@ -560,6 +598,9 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
     if (count < n_req) {
       ++rejected_count;
       continue;
+    }
+    if (score_pending) {
+      for (int j = 0; j < n; ++j) score += std::exp(-dist[j] * dist[j] / (2 * H2));
     }
     double q[4];
     ke::QuatFromRotation(R, q);
