@@ -29,9 +29,20 @@ Status cpu::RunEm(const Context& ctx, const EmArgs& a, EmStats* stats) {
     ctx.impl().Run([&] {
       tbb::parallel_for(tbb::blocked_range<int>(0, n, 128), [&](const tbb::blocked_range<int>& rg) {
         for (int i = rg.begin(); i < rg.end(); ++i) {
-          const std::size_t off = static_cast<std::size_t>(i) * a.m2;
-          ke::BlendOne(a.nb_ids + off, a.nb_w + off, a.m2, p_prev.data(), dq_cur.data(), mu_cur.data(), a.align_signs,
-                       &dq_new[i], &mu_new[i]);
+          // Blends two matches at a time (independent dependency chains, same arithmetic per match).
+          if ((i - rg.begin()) % 2 == 0) {
+            const std::size_t off = static_cast<std::size_t>(i) * a.m2;
+            if (i + 1 < rg.end()) {
+              const std::int32_t* ids[2] = {a.nb_ids + off, a.nb_ids + off + a.m2};
+              const double* kw[2] = {a.nb_w + off, a.nb_w + off + a.m2};
+              Dq* od[2] = {&dq_new[i], &dq_new[i + 1]};
+              double* om[2] = {&mu_new[i], &mu_new[i + 1]};
+              ke::BlendLanes<2>(ids, kw, a.m2, p_prev.data(), dq_cur.data(), mu_cur.data(), a.align_signs, od, om);
+            } else {
+              ke::BlendOne(a.nb_ids + off, a.nb_w + off, a.m2, p_prev.data(), dq_cur.data(), mu_cur.data(),
+                           a.align_signs, &dq_new[i], &mu_new[i]);
+            }
+          }
           const ke::V3 w = ke::Warp(dq_new[i], a.x2[i]);
           const ke::V3 e{a.x1[i].x - mu_new[i] * w.x, a.x1[i].y - mu_new[i] * w.y, a.x1[i].z - mu_new[i] * w.z};
           a.e2[i] = ke::Norm2(e);

@@ -205,7 +205,8 @@ template <int D, bool kGeneral>
 void IrlsPass(int n, const ke::V3* s1, const ke::V3* s2, const double* n1, const double* n2, const std::uint8_t* local,
               double rho2, double kappa, double H, double& m, double* R, double* dist) {
   double num = 0, den = 0;
-  double A[9] = {0, 0, 0, 0, 0, 0, 0, 0, 0};
+  // A in scalars (an array is kept in memory by the compiler here).
+  double A0 = 0, A1 = 0, A2 = 0, A3 = 0, A4 = 0, A5 = 0, A6 = 0, A7 = 0, A8 = 0;
   const double R0 = R[0], R1 = R[1], R2 = R[2], R3 = R[3], R4 = R[4], R5 = R[5], R6 = R[6], R7 = R[7], R8 = R[8];
   for (int j = 0; j < n; ++j) {
     if (kGeneral && rho2 > 0 && !local[j]) {
@@ -229,20 +230,22 @@ void IrlsPass(int n, const ke::V3* s1, const ke::V3* s2, const double* n1, const
     const double ww = w * w;
     num += ww * n1[j];
     den += ww * n2[j];
-    if (D == 2) {
-      const double wa = ww * a.x, wb = ww * a.y;
-      A[0] += wa * b.x;
-      A[1] += wa * b.y;
-      A[3] += wb * b.x;
-      A[4] += wb * b.y;
-    } else {
-      const double a3[3] = {a.x, a.y, a.z}, b3[3] = {b.x, b.y, b.z};
-      for (int r = 0; r < 3; ++r) {
-        const double wr = ww * a3[r];
-        for (int c = 0; c < 3; ++c) A[r * 3 + c] += wr * b3[c];
-      }
+    // A_rc += (ww a_r) b_c, as the general formula.
+    const double wx = ww * a.x, wy = ww * a.y;
+    A0 += wx * b.x;
+    A1 += wx * b.y;
+    A3 += wy * b.x;
+    A4 += wy * b.y;
+    if (D == 3) {
+      const double wz = ww * a.z;
+      A2 += wx * b.z;
+      A5 += wy * b.z;
+      A6 += wz * b.x;
+      A7 += wz * b.y;
+      A8 += wz * b.z;
     }
   }
+  const double A[9] = {A0, A1, A2, A3, A4, A5, A6, A7, A8};
   if (D == 2)
     ke::FitRotation2D(A, R);
   else

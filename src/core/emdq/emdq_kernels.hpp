@@ -132,45 +132,66 @@ NRSLAM_HD double Posterior(double e2, double sigma2, double c, double floor_p) {
   return p;
 }
 
+// Blends the neighbours' (sigma, mu) of L matches at once, each exactly as BlendOne below (the lanes
+// only interleave independent dependency chains; every lane's sums run in its own slot order).
+template <int L>
+NRSLAM_HD void BlendLanes(const std::int32_t* const* ids, const double* const* kraw, int m2, const double* p,
+                          const Dq* dq, const double* mu, bool align, Dq* const* out_dq, double* const* out_mu) {
+  double wsum[L], wmax[L], inv[L], m[L], b[L][8];
+  int ref[L];
+  for (int l = 0; l < L; ++l) {
+    wsum[l] = 0;
+    wmax[l] = -1;
+    ref[l] = -1;
+  }
+  for (int k = 0; k < m2; ++k) {
+    for (int l = 0; l < L; ++l) {
+      const int j = ids[l][k];
+      if (j < 0) continue;
+      const double w = p[j] * kraw[l][k];
+      wsum[l] += w;
+      if (w > wmax[l]) {
+        wmax[l] = w;
+        ref[l] = j;
+      }
+    }
+  }
+  for (int l = 0; l < L; ++l) {
+    inv[l] = 1.0 / (wsum[l] + 1e-9);
+    m[l] = 0;
+    for (int c = 0; c < 8; ++c) b[l][c] = 0;
+  }
+  for (int k = 0; k < m2; ++k) {
+    for (int l = 0; l < L; ++l) {
+      const int j = ids[l][k];
+      if (j < 0) continue;
+      double w = p[j] * kraw[l][k] * inv[l];
+      m[l] += w * mu[j];
+      if (align && ref[l] >= 0) {
+        const double* r0 = dq[ref[l]].v;
+        const double* rj = dq[j].v;
+        if (r0[0] * rj[0] + r0[1] * rj[1] + r0[2] * rj[2] + r0[3] * rj[3] < 0) w = -w;
+      }
+      for (int c = 0; c < 8; ++c) b[l][c] += w * dq[j].v[c];
+    }
+  }
+  for (int l = 0; l < L; ++l) {
+    if (align) {
+      const double n = sqrt(b[l][0] * b[l][0] + b[l][1] * b[l][1] + b[l][2] * b[l][2] + b[l][3] * b[l][3]);
+      if (n > 0)
+        for (int c = 0; c < 8; ++c) b[l][c] /= n;
+    }
+    for (int c = 0; c < 8; ++c) out_dq[l]->v[c] = b[l][c];
+    *out_mu[l] = m[l];
+  }
+}
+
 // Blends the neighbours' (sigma, mu) of match i. ids/kraw: 2M entries (-1 = unused), p: previous
 // posteriors, dq/mu: previous per-match values. With `align`, quaternions are put in the hemisphere
 // of the largest-weight neighbour and the blend is divided by |r|.
 NRSLAM_HD void BlendOne(const std::int32_t* ids, const double* kraw, int m2, const double* p, const Dq* dq,
                         const double* mu, bool align, Dq* out_dq, double* out_mu) {
-  double wsum = 0, wmax = -1;
-  int ref = -1;
-  for (int k = 0; k < m2; ++k) {
-    const int j = ids[k];
-    if (j < 0) continue;
-    const double w = p[j] * kraw[k];
-    wsum += w;
-    if (w > wmax) {
-      wmax = w;
-      ref = j;
-    }
-  }
-  const double inv = 1.0 / (wsum + 1e-9);
-  double b[8] = {0, 0, 0, 0, 0, 0, 0, 0};
-  double m = 0;
-  for (int k = 0; k < m2; ++k) {
-    const int j = ids[k];
-    if (j < 0) continue;
-    double w = p[j] * kraw[k] * inv;
-    m += w * mu[j];
-    if (align && ref >= 0) {
-      const double* r0 = dq[ref].v;
-      const double* rj = dq[j].v;
-      if (r0[0] * rj[0] + r0[1] * rj[1] + r0[2] * rj[2] + r0[3] * rj[3] < 0) w = -w;
-    }
-    for (int c = 0; c < 8; ++c) b[c] += w * dq[j].v[c];
-  }
-  if (align) {
-    const double n = sqrt(b[0] * b[0] + b[1] * b[1] + b[2] * b[2] + b[3] * b[3]);
-    if (n > 0)
-      for (int c = 0; c < 8; ++c) b[c] /= n;
-  }
-  for (int c = 0; c < 8; ++c) out_dq->v[c] = b[c];
-  *out_mu = m;
+  BlendLanes<1>(&ids, &kraw, m2, p, dq, mu, align, &out_dq, &out_mu);
 }
 
 }  // namespace nrslam::kernels::emdq
