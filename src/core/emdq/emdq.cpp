@@ -8,6 +8,9 @@
 #include <limits>
 #include <random>
 #include <sstream>
+#if defined(__SSE2__)
+#include <emmintrin.h>
+#endif
 
 #include "backends/emdq_ops.hpp"
 #include "nrslam/config.hpp"
@@ -196,6 +199,16 @@ double ChiSquareQuantile(int dof, double c) {
   return 0.5 * (lo + hi);
 }
 
+// std::clamp(v, 1e-8, 1.0) without a branch (v = H / d > 0 is never NaN here; inliers and outliers
+// alternate unpredictably, so the branches of std::clamp mispredict).
+inline double ClampWeight(double v) {
+#if defined(__SSE2__)
+  return _mm_cvtsd_f64(_mm_min_sd(_mm_max_sd(_mm_set_sd(v), _mm_set_sd(1e-8)), _mm_set_sd(1.0)));
+#else
+  return std::clamp(v, 1e-8, 1.0);
+#endif
+}
+
 // One re-weighted pass of an R1P trial: residuals d_j = |s1_j - m R s2_j| (kappa-scaled; 1e8 outside
 // the support window), then R (FitRotation2D / Horn) and m refitted with weights clamp(H / d_j)^2.
 // n1, n2: |s1_j|^2, |s2_j|^2. kGeneral = false: no support window and kappa = 0 (the default), and
@@ -226,7 +239,7 @@ void IrlsPass(int n, const ke::V3* s1, const ke::V3* s2, const double* n1, const
     }
     if (kGeneral && kappa > 0) dj *= H / (H + kappa * std::sqrt(n2[j]));
     dist[j] = dj;
-    const double w = dj > 0 ? std::clamp(H / dj, 1e-8, 1.0) : 1.0;
+    const double w = dj > 0 ? ClampWeight(H / dj) : 1.0;
     const double ww = w * w;
     num += ww * n1[j];
     den += ww * n2[j];
