@@ -6,6 +6,7 @@
 #pragma once
 
 #include <algorithm>
+#include <bit>
 #include <cmath>
 #include <cstdint>
 #include <cstring>
@@ -80,11 +81,12 @@ class GridKnn {
   int KnnUnordered(const kernels::emdq::V3& q, int k, std::int32_t* ids, double* d2, std::vector<std::uint64_t>& keys) const {
     if (n_ == 0 || k <= 0) return 0;
     k = std::min(k, static_cast<int>(n_));
-    // keys: n_ candidate keys, then n_ bytes of bin numbers.
-    const std::size_t need_words = static_cast<std::size_t>(n_) + (static_cast<std::size_t>(n_) + 7) / 8;
+    // keys: n_ candidate keys, n_ exact squared distances (double bits), then n_ bytes of bin numbers.
+    const std::size_t need_words = 2 * static_cast<std::size_t>(n_) + (static_cast<std::size_t>(n_) + 7) / 8;
     if (keys.size() < need_words) keys.resize(need_words);
     std::uint64_t* kb = keys.data();
-    std::uint8_t* bn = reinterpret_cast<std::uint8_t*>(kb + n_);
+    std::uint64_t* db = kb + n_;
+    std::uint8_t* bn = reinterpret_cast<std::uint8_t*>(kb + 2 * static_cast<std::size_t>(n_));
     int nk = 0;
     const double q0 = Axis(q, a0_), q1 = Axis(q, a1_);
     const int cx = std::clamp(static_cast<int>(std::floor((q0 - lo0_) * inv_cell_)), 0, nx_ - 1);
@@ -102,10 +104,10 @@ class GridKnn {
         const std::size_t row = static_cast<std::size_t>(y) * nx_;
         if (y == y0 || y == y1) {
           // The row's cells are contiguous in the bucket arrays.
-          nk = Scan(start_[row + std::max(x0, 0)], start_[row + std::min(x1, nx_ - 1) + 1], q, kb, nk);
+          nk = Scan(start_[row + std::max(x0, 0)], start_[row + std::min(x1, nx_ - 1) + 1], q, kb, db, nk);
         } else {
-          if (x0 >= 0) nk = Scan(start_[row + x0], start_[row + x0 + 1], q, kb, nk);
-          if (x1 < nx_ && x1 != x0) nk = Scan(start_[row + x1], start_[row + x1 + 1], q, kb, nk);
+          if (x0 >= 0) nk = Scan(start_[row + x0], start_[row + x0 + 1], q, kb, db, nk);
+          if (x1 < nx_ && x1 != x0) nk = Scan(start_[row + x1], start_[row + x1 + 1], q, kb, db, nk);
         }
       }
       double top;
@@ -161,18 +163,14 @@ class GridKnn {
       std::nth_element(eb, eb + (need - 1), eb + ne);
       kth = eb[need - 1];
     }
-    // Branch-free in-place compaction in scan order, then exact double distances of the kept.
+    // The kept keys in scan order (branch-free; a slot is overwritten until its key is kept).
     int c = 0;
     for (int t = 0; t < nk; ++t) {
       const std::uint64_t key = kb[t];
-      kb[c] = key;
+      ids[c] = static_cast<std::int32_t>(key & 0xffffffffu);
+      d2[c] = std::bit_cast<double>(db[t]);
       c += (bn[t] < b) | ((bn[t] == b) & (key <= kth));
-    }
-    for (int t = 0; t < c; ++t) {
-      ids[t] = static_cast<std::int32_t>(kb[t] & 0xffffffffu);
-      const auto& p = pts_[ids[t]];
-      const double dx = p.x - q.x, dy = p.y - q.y, dz = dims_ == 3 ? p.z - q.z : 0.0;
-      d2[t] = dx * dx + dy * dy + dz * dz;
+      if (c == k) break;
     }
     return c;
   }
@@ -210,11 +208,24 @@ class GridKnn {
     std::memcpy(&f, &bits, sizeof(f));
     return f;
   }
-  int Scan(std::int32_t begin, std::int32_t end, const kernels::emdq::V3& q, std::uint64_t* keys, int nk) const {
-    for (std::int32_t t = begin; t < end; ++t) {
-      const auto& p = sorted_[t];
-      const double dx = p.x - q.x, dy = p.y - q.y, dz = dims_ == 3 ? p.z - q.z : 0.0;
-      keys[nk++] = Key(dx * dx + dy * dy + dz * dz, ids_[t]);
+  int Scan(std::int32_t begin, std::int32_t end, const kernels::emdq::V3& q, std::uint64_t* keys, std::uint64_t* d2b,
+           int nk) const {
+    if (dims_ == 3) {
+      for (std::int32_t t = begin; t < end; ++t, ++nk) {
+        const auto& p = sorted_[t];
+        const double dx = p.x - q.x, dy = p.y - q.y, dz = p.z - q.z;
+        const double d = dx * dx + dy * dy + dz * dz;
+        keys[nk] = Key(d, ids_[t]);
+        d2b[nk] = std::bit_cast<std::uint64_t>(d);
+      }
+    } else {
+      for (std::int32_t t = begin; t < end; ++t, ++nk) {
+        const auto& p = sorted_[t];
+        const double dx = p.x - q.x, dy = p.y - q.y;
+        const double d = dx * dx + dy * dy;  // = dx^2 + dy^2 + 0^2 exactly
+        keys[nk] = Key(d, ids_[t]);
+        d2b[nk] = std::bit_cast<std::uint64_t>(d);
+      }
     }
     return nk;
   }
