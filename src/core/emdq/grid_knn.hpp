@@ -62,6 +62,16 @@ class GridKnn {
       ++start_[cell_of[i] + 1];
     }
     for (std::size_t k2 = 0; k2 < cells; ++k2) start_[k2 + 1] += start_[k2];
+    // Summed-area table of the cell counts: the count of any block in O(1).
+    sat_.assign(static_cast<std::size_t>(nx_ + 1) * (ny_ + 1), 0);
+    for (int y = 0; y < ny_; ++y)
+      for (int x = 0; x < nx_; ++x) {
+        const std::size_t c0 = static_cast<std::size_t>(y) * nx_ + x;
+        sat_[(y + 1) * static_cast<std::size_t>(nx_ + 1) + x + 1] = start_[c0 + 1] - start_[c0] +
+                                                                     sat_[y * static_cast<std::size_t>(nx_ + 1) + x + 1] +
+                                                                     sat_[(y + 1) * static_cast<std::size_t>(nx_ + 1) + x] -
+                                                                     sat_[y * static_cast<std::size_t>(nx_ + 1) + x];
+      }
     std::vector<std::int32_t> fill(start_.begin(), start_.end() - 1);
     ids_.resize(n);
     sorted_.resize(n);
@@ -97,10 +107,19 @@ class GridKnn {
     // 1e-9, so rounding never puts a key >= top in a bin), i.e. it is closer than any point outside
     // the block, and the k smallest in-keys are the k nearest.
     int hist[kBins + 1];
-    for (int r = 0;; ++r) {
+    // First block: the smallest ring whose (clipped) block holds kFirstBlock * k points, all of it
+    // scanned at once (row by row); then ring by ring until the k nearest are proven.
+    const int want = static_cast<int>(kFirstBlock * k);
+    int r0 = 0;
+    while (r0 < rmax && BlockCount(cx - r0, cx + r0, cy - r0, cy + r0) < want) ++r0;
+    for (int y = std::max(cy - r0, 0); y <= std::min(cy + r0, ny_ - 1); ++y) {
+      const std::size_t row = static_cast<std::size_t>(y) * nx_;
+      nk = Scan(start_[row + std::max(cx - r0, 0)], start_[row + std::min(cx + r0, nx_ - 1) + 1], q, kb, db, nk);
+    }
+    for (int r = r0;; ++r) {
       // Cells of ring r (Chebyshev distance r from the query's cell), clipped to the grid.
       const int x0 = cx - r, x1 = cx + r, y0 = cy - r, y1 = cy + r;
-      for (int y = std::max(y0, 0); y <= std::min(y1, ny_ - 1); ++y) {
+      for (int y = std::max(y0, 0); y <= std::min(y1, ny_ - 1) && r > r0; ++y) {
         const std::size_t row = static_cast<std::size_t>(y) * nx_;
         if (y == y0 || y == y1) {
           // The row's cells are contiguous in the bucket arrays.
@@ -176,10 +195,21 @@ class GridKnn {
   }
 
  private:
-  // 0.5 measured best of 0.4-1.0 by instruction count (callgrind, N = 500-5000, 2D and 3D).
-  static constexpr double kCellFactor = 0.5;
+  // Cell side and first-block size: 0.35 and 1.5 k measured best of 0.25-0.5 and 1.3-1.6 k (N = 500
+  // and 5000, 2D and 3D bench sets, with the histogram selection).
+  static constexpr double kCellFactor = 0.35;
+  static constexpr double kFirstBlock = 1.5;
   static constexpr int kBins = 64;
   static constexpr int kEdgeMax = 64;
+  // Points in the cells [x0, x1] x [y0, y1] (clipped to the grid).
+  int BlockCount(int x0, int x1, int y0, int y1) const {
+    x0 = std::max(x0, 0);
+    y0 = std::max(y0, 0);
+    x1 = std::min(x1, nx_ - 1) + 1;
+    y1 = std::min(y1, ny_ - 1) + 1;
+    const std::size_t w = static_cast<std::size_t>(nx_ + 1);
+    return sat_[y1 * w + x1] - sat_[y0 * w + x1] - sat_[y1 * w + x0] + sat_[y0 * w + x0];
+  }
   static double Axis(const kernels::emdq::V3& p, int a) { return a == 0 ? p.x : (a == 1 ? p.y : p.z); }
   std::int32_t CellIndex(const kernels::emdq::V3& p) const {
     const int x = std::clamp(static_cast<int>(std::floor((Axis(p, a0_) - lo0_) * inv_cell_)), 0, nx_ - 1);
@@ -236,7 +266,7 @@ class GridKnn {
   int a0_ = 0, a1_ = 1;
   int nx_ = 1, ny_ = 1;
   double lo0_ = 0, lo1_ = 0, cell_ = 1, inv_cell_ = 1;
-  std::vector<std::int32_t> start_, ids_;
+  std::vector<std::int32_t> start_, ids_, sat_;
   std::vector<kernels::emdq::V3> sorted_;
 };
 
