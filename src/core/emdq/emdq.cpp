@@ -266,6 +266,108 @@ void IrlsPass(int n, const ke::V3* s1, const ke::V3* s2, const double* n1, const
   m = den > 0 ? std::sqrt(num / den) : 1.0;
 }
 
+#if defined(__SSE2__)
+// IrlsPass<D, false> with two matches per SSE2 register for the element-wise part (residual, sqrt,
+// weight, products; each lane rounds exactly as the scalar code) and the sums accumulated lane 0
+// then lane 1, i.e. in the same order as IrlsPass: bitwise the same result.
+template <int D>
+void IrlsPassPacked(int n, const ke::V3* s1, const ke::V3* s2, const double* n1, const double* n2, double H,
+                    double& m, double* R, double* dist) {
+  double num = 0, den = 0;
+  double A0 = 0, A1 = 0, A2 = 0, A3 = 0, A4 = 0, A5 = 0, A6 = 0, A7 = 0, A8 = 0;
+  const __m128d r0 = _mm_set1_pd(R[0]), r1 = _mm_set1_pd(R[1]), r2 = _mm_set1_pd(R[2]), r3 = _mm_set1_pd(R[3]),
+                r4 = _mm_set1_pd(R[4]), r5 = _mm_set1_pd(R[5]), r6 = _mm_set1_pd(R[6]), r7 = _mm_set1_pd(R[7]),
+                r8 = _mm_set1_pd(R[8]);
+  const __m128d vm = _mm_set1_pd(m), vh = _mm_set1_pd(H), lo = _mm_set1_pd(1e-8), one = _mm_set1_pd(1.0),
+                zero = _mm_setzero_pd();
+  auto add2 = [](double& acc, __m128d v) {
+    acc += _mm_cvtsd_f64(v);
+    acc += _mm_cvtsd_f64(_mm_unpackhi_pd(v, v));
+  };
+  int j = 0;
+  for (; j + 1 < n; j += 2) {
+    const __m128d a0 = _mm_loadu_pd(&s1[j].x), a1 = _mm_loadu_pd(&s1[j + 1].x);
+    const __m128d b0 = _mm_loadu_pd(&s2[j].x), b1 = _mm_loadu_pd(&s2[j + 1].x);
+    const __m128d ax = _mm_unpacklo_pd(a0, a1), ay = _mm_unpackhi_pd(a0, a1);
+    const __m128d bx = _mm_unpacklo_pd(b0, b1), by = _mm_unpackhi_pd(b0, b1);
+    __m128d d2, az, bz;
+    if (D == 2) {
+      const __m128d ex = _mm_sub_pd(ax, _mm_mul_pd(vm, _mm_add_pd(_mm_mul_pd(r0, bx), _mm_mul_pd(r1, by))));
+      const __m128d ey = _mm_sub_pd(ay, _mm_mul_pd(vm, _mm_add_pd(_mm_mul_pd(r3, bx), _mm_mul_pd(r4, by))));
+      d2 = _mm_add_pd(_mm_mul_pd(ex, ex), _mm_mul_pd(ey, ey));
+    } else {
+      az = _mm_set_pd(s1[j + 1].z, s1[j].z);
+      bz = _mm_set_pd(s2[j + 1].z, s2[j].z);
+      const __m128d rx = _mm_add_pd(_mm_add_pd(_mm_mul_pd(r0, bx), _mm_mul_pd(r1, by)), _mm_mul_pd(r2, bz));
+      const __m128d ry = _mm_add_pd(_mm_add_pd(_mm_mul_pd(r3, bx), _mm_mul_pd(r4, by)), _mm_mul_pd(r5, bz));
+      const __m128d rz = _mm_add_pd(_mm_add_pd(_mm_mul_pd(r6, bx), _mm_mul_pd(r7, by)), _mm_mul_pd(r8, bz));
+      const __m128d ex = _mm_sub_pd(ax, _mm_mul_pd(vm, rx)), ey = _mm_sub_pd(ay, _mm_mul_pd(vm, ry)),
+                    ez = _mm_sub_pd(az, _mm_mul_pd(vm, rz));
+      d2 = _mm_add_pd(_mm_add_pd(_mm_mul_pd(ex, ex), _mm_mul_pd(ey, ey)), _mm_mul_pd(ez, ez));
+    }
+    const __m128d dj = _mm_sqrt_pd(d2);
+    _mm_storeu_pd(dist + j, dj);
+    // w = dj > 0 ? clamp(H / dj, 1e-8, 1) : 1 (the mask is false for NaN, as the scalar test).
+    const __m128d wc = _mm_min_pd(_mm_max_pd(_mm_div_pd(vh, dj), lo), one);
+    const __m128d pos = _mm_cmpgt_pd(dj, zero);
+    const __m128d w = _mm_or_pd(_mm_and_pd(pos, wc), _mm_andnot_pd(pos, one));
+    const __m128d ww = _mm_mul_pd(w, w);
+    add2(num, _mm_mul_pd(ww, _mm_loadu_pd(n1 + j)));
+    add2(den, _mm_mul_pd(ww, _mm_loadu_pd(n2 + j)));
+    const __m128d wx = _mm_mul_pd(ww, ax), wy = _mm_mul_pd(ww, ay);
+    add2(A0, _mm_mul_pd(wx, bx));
+    add2(A1, _mm_mul_pd(wx, by));
+    add2(A3, _mm_mul_pd(wy, bx));
+    add2(A4, _mm_mul_pd(wy, by));
+    if (D == 3) {
+      const __m128d wz = _mm_mul_pd(ww, az);
+      add2(A2, _mm_mul_pd(wx, bz));
+      add2(A5, _mm_mul_pd(wy, bz));
+      add2(A6, _mm_mul_pd(wz, bx));
+      add2(A7, _mm_mul_pd(wz, by));
+      add2(A8, _mm_mul_pd(wz, bz));
+    }
+  }
+  for (; j < n; ++j) {  // odd tail: the scalar element
+    const ke::V3 a = s1[j], b = s2[j];
+    double dj;
+    if (D == 2) {
+      const double ex = a.x - m * (R[0] * b.x + R[1] * b.y), ey = a.y - m * (R[3] * b.x + R[4] * b.y);
+      dj = std::sqrt(ex * ex + ey * ey);
+    } else {
+      const double rx = R[0] * b.x + R[1] * b.y + R[2] * b.z, ry = R[3] * b.x + R[4] * b.y + R[5] * b.z,
+                   rz = R[6] * b.x + R[7] * b.y + R[8] * b.z;
+      const double ex = a.x - m * rx, ey = a.y - m * ry, ez = a.z - m * rz;
+      dj = std::sqrt(ex * ex + ey * ey + ez * ez);
+    }
+    dist[j] = dj;
+    const double w = dj > 0 ? ClampWeight(H / dj) : 1.0;
+    const double ww = w * w;
+    num += ww * n1[j];
+    den += ww * n2[j];
+    const double wx = ww * a.x, wy = ww * a.y;
+    A0 += wx * b.x;
+    A1 += wx * b.y;
+    A3 += wy * b.x;
+    A4 += wy * b.y;
+    if (D == 3) {
+      const double wz = ww * a.z;
+      A2 += wx * b.z;
+      A5 += wy * b.z;
+      A6 += wz * b.x;
+      A7 += wz * b.y;
+      A8 += wz * b.z;
+    }
+  }
+  const double A[9] = {A0, A1, A2, A3, A4, A5, A6, A7, A8};
+  if (D == 2)
+    ke::FitRotation2D(A, R);
+  else
+    ke::FitRotationHorn(A, R);
+  m = den > 0 ? std::sqrt(num / den) : 1.0;
+}
+#endif
+
 struct RefineArgs {
   int n = 0, m2 = 0, m_nb = 0, dims = 2;
   const ke::V3* x1 = nullptr;
@@ -588,10 +690,17 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
           IrlsPass<2, true>(n, s1.data(), s2.data(), n1.data(), n2.data(), local.data(), rho2, kappa, H, m, R, dist.data());
         else if (general)
           IrlsPass<3, true>(n, s1.data(), s2.data(), n1.data(), n2.data(), local.data(), rho2, kappa, H, m, R, dist.data());
+#if defined(__SSE2__)
+        else if (d == 2)
+          IrlsPassPacked<2>(n, s1.data(), s2.data(), n1.data(), n2.data(), H, m, R, dist.data());
+        else
+          IrlsPassPacked<3>(n, s1.data(), s2.data(), n1.data(), n2.data(), H, m, R, dist.data());
+#else
         else if (d == 2)
           IrlsPass<2, false>(n, s1.data(), s2.data(), n1.data(), n2.data(), nullptr, 0, 0, H, m, R, dist.data());
         else
           IrlsPass<3, false>(n, s1.data(), s2.data(), n1.data(), n2.data(), nullptr, 0, 0, H, m, R, dist.data());
+#endif
       }
       for (int j = 0; j < n; ++j) count += dist[j] < H;
       score_pending = true;  // the soft consensus is needed only by a trial that passes the checks below
