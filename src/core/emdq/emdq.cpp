@@ -774,6 +774,7 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
   grid1.Build(p1.data(), n, d, m_nb);
   grid2.Build(p2.data(), n, d, m_nb);
   tree_all.Build(p2.data(), n, d);  // for field uncertainty queries; p2's storage moves into x2 below
+  const bool leave_one_out = opt.leave_one_out, weight_by_mask = opt.weight_by_r1p_mask;
   ctx.impl().Run([&] {
     tbb::parallel_for(tbb::blocked_range<int>(0, n, 64), [&](const tbb::blocked_range<int>& rg) {
       std::vector<std::int32_t> ids(m_nb);
@@ -786,9 +787,11 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
           for (int t = 0; t < c; ++t) {
             const std::size_t slot = static_cast<std::size_t>(i) * m2 + space * m_nb + t;
             const int j = ids[t];
-            double w = std::exp(-beta * dd[t]) + 1e-8;
-            if (opt.weight_by_r1p_mask) w *= mask[j] + 0.1;
-            if (j == i && opt.leave_one_out) w = 0.0;
+            double w = 0.0;  // self, leave-one-out
+            if (j != i || !leave_one_out) {
+              w = std::exp(-beta * dd[t]) + 1e-8;
+              if (weight_by_mask) w *= mask[j] + 0.1;
+            }
             nb_ids[slot] = j;
             nb_w[slot] = w;
             if (!nb_d2.empty()) nb_d2[slot] = dd[t];
