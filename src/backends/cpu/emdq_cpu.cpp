@@ -12,6 +12,24 @@
 namespace nrslam::backends::emdq {
 namespace ke = kernels::emdq;
 
+namespace {
+// BlendLanes inlined into one function (GCC then keeps the lanes' sums in registers, packed).
+#if defined(__GNUC__)
+__attribute__((flatten))
+#endif
+void BlendPair(const std::int32_t* const* ids, const double* const* kw, int m2, const double* p, const Dq* dq,
+               const double* mu, bool align, Dq* const* od, double* const* om, const std::uint8_t* cone) {
+  ke::BlendLanes<2>(ids, kw, m2, p, dq, mu, align, od, om, cone);
+}
+#if defined(__GNUC__)
+__attribute__((flatten))
+#endif
+void BlendSingle(const std::int32_t* const* ids, const double* const* kw, int m2, const double* p, const Dq* dq,
+                 const double* mu, bool align, Dq* const* od, double* const* om, const std::uint8_t* cone) {
+  ke::BlendLanes<1>(ids, kw, m2, p, dq, mu, align, od, om, cone);
+}
+}  // namespace
+
 Status cpu::RunEm(const Context& ctx, const EmArgs& a, EmStats* stats) {
   const int n = a.n;
   std::vector<double> p_prev(n);
@@ -19,6 +37,7 @@ Status cpu::RunEm(const Context& ctx, const EmArgs& a, EmStats* stats) {
   std::vector<double> mu_new(n);
   std::vector<Dq> dq_cur(a.dq, a.dq + n);
   std::vector<double> mu_cur(a.mu, a.mu + n);
+  std::vector<std::uint8_t> cone(n, 0);
   double sigma2 = a.sigma2, gamma = a.gamma;
   int iter = 0;
   bool converged = false;
@@ -26,6 +45,9 @@ Status cpu::RunEm(const Context& ctx, const EmArgs& a, EmStats* stats) {
     std::copy(a.p, a.p + n, p_prev.begin());
     const double c = OutlierTerm(a.outlier_density, sigma2, gamma, a.dims, a.authors_normaliser);
     const double s2_now = sigma2;
+    // Which current quaternions lie in the identity cone (lets BlendLanes skip the sign tests).
+    if (a.align_signs)
+      for (int j = 0; j < n; ++j) cone[j] = ke::InIdentityCone(dq_cur[j]);
     ctx.impl().Run([&] {
       tbb::parallel_for(tbb::blocked_range<int>(0, n, 128), [&](const tbb::blocked_range<int>& rg) {
         for (int i = rg.begin(); i < rg.end(); ++i) {
@@ -37,10 +59,14 @@ Status cpu::RunEm(const Context& ctx, const EmArgs& a, EmStats* stats) {
               const double* kw[2] = {a.nb_w + off, a.nb_w + off + a.m2};
               Dq* od[2] = {&dq_new[i], &dq_new[i + 1]};
               double* om[2] = {&mu_new[i], &mu_new[i + 1]};
-              ke::BlendLanes<2>(ids, kw, a.m2, p_prev.data(), dq_cur.data(), mu_cur.data(), a.align_signs, od, om);
+              BlendPair(ids, kw, a.m2, p_prev.data(), dq_cur.data(), mu_cur.data(), a.align_signs, od, om, cone.data());
             } else {
-              ke::BlendOne(a.nb_ids + off, a.nb_w + off, a.m2, p_prev.data(), dq_cur.data(), mu_cur.data(),
-                           a.align_signs, &dq_new[i], &mu_new[i]);
+              const std::int32_t* ids = a.nb_ids + off;
+              const double* kw = a.nb_w + off;
+              Dq* od = &dq_new[i];
+              double* om = &mu_new[i];
+              BlendSingle(&ids, &kw, a.m2, p_prev.data(), dq_cur.data(), mu_cur.data(), a.align_signs, &od, &om,
+                          cone.data());
             }
           }
           const ke::V3 w = ke::Warp(dq_new[i], a.x2[i]);

@@ -134,21 +134,30 @@ NRSLAM_HD double Posterior(double e2, double sigma2, double c, double floor_p) {
 
 // Blends the neighbours' (sigma, mu) of L matches at once, each exactly as BlendOne below (the lanes
 // only interleave independent dependency chains; every lane's sums run in its own slot order).
+// `cone` (optional, per match): 1 when the match's quaternion is within 45 degrees (with a margin) of
+// the identity, see InIdentityCone. When every neighbour of a lane is, no two of them are 90 degrees
+// apart, every alignment dot product is positive and no sign can flip: the lane skips those tests
+// (same result).
 template <int L>
 NRSLAM_HD void BlendLanes(const std::int32_t* const* ids, const double* const* kraw, int m2, const double* p,
-                          const Dq* dq, const double* mu, bool align, Dq* const* out_dq, double* const* out_mu) {
+                          const Dq* dq, const double* mu, bool align, Dq* const* out_dq, double* const* out_mu,
+                          const std::uint8_t* cone = nullptr) {
   double wsum[L], wmax[L], inv[L], m[L], b[L][8];
   int ref[L];
+  bool test[L];
   for (int l = 0; l < L; ++l) {
     wsum[l] = 0;
     wmax[l] = -1;
     ref[l] = -1;
   }
+  unsigned all_in[L];
+  for (int l = 0; l < L; ++l) all_in[l] = cone ? 1u : 0u;
   for (int k = 0; k < m2; ++k) {
     for (int l = 0; l < L; ++l) {
       const int j = ids[l][k];
       if (j < 0) continue;
       const double w = p[j] * kraw[l][k];
+      if (cone) all_in[l] &= cone[j];
       wsum[l] += w;
       if (w > wmax[l]) {
         wmax[l] = w;
@@ -158,6 +167,7 @@ NRSLAM_HD void BlendLanes(const std::int32_t* const* ids, const double* const* k
   }
   for (int l = 0; l < L; ++l) {
     inv[l] = 1.0 / (wsum[l] + 1e-9);
+    test[l] = align && ref[l] >= 0 && !all_in[l];
     m[l] = 0;
     for (int c = 0; c < 8; ++c) b[l][c] = 0;
   }
@@ -167,7 +177,7 @@ NRSLAM_HD void BlendLanes(const std::int32_t* const* ids, const double* const* k
       if (j < 0) continue;
       double w = p[j] * kraw[l][k] * inv[l];
       m[l] += w * mu[j];
-      if (align && ref[l] >= 0) {
+      if (test[l]) {
         const double* r0 = dq[ref[l]].v;
         const double* rj = dq[j].v;
         if (r0[0] * rj[0] + r0[1] * rj[1] + r0[2] * rj[2] + r0[3] * rj[3] < 0) w = -w;
@@ -184,6 +194,15 @@ NRSLAM_HD void BlendLanes(const std::int32_t* const* ids, const double* const* k
     for (int c = 0; c < 8; ++c) out_dq[l]->v[c] = b[l][c];
     *out_mu[l] = m[l];
   }
+}
+
+// True when the rotation part r of a dual quaternion is provably within 45 degrees of the identity
+// quaternion (w^2 > (1/2 + 1e-7) |r|^2, w > 0): two such quaternions are less than 90 degrees apart,
+// so their dot product is > 1e-7 |r_a| |r_b|, far above its rounding error.
+NRSLAM_HD bool InIdentityCone(const Dq& s) {
+  const double w = s.v[0];
+  const double n2 = s.v[0] * s.v[0] + s.v[1] * s.v[1] + s.v[2] * s.v[2] + s.v[3] * s.v[3];
+  return w > 0 && w * w > (0.5 + 1e-7) * n2;
 }
 
 // Blends the neighbours' (sigma, mu) of match i. ids/kraw: 2M entries (-1 = unused), p: previous
