@@ -270,7 +270,9 @@ void IrlsPass(int n, const ke::V3* s1, const ke::V3* s2, const double* n1, const
 // IrlsPass<D, false> with two matches per SSE2 register for the element-wise part (residual, sqrt,
 // weight, products; each lane rounds exactly as the scalar code) and the sums accumulated lane 0
 // then lane 1, i.e. in the same order as IrlsPass: bitwise the same result.
-template <int D>
+// kFit = false (the last pass): residuals and the new m only; R is refitted by FitFromDistances once
+// the trial passes its checks (most trials do not), from the same weights in the same order.
+template <int D, bool kFit = true>
 void IrlsPassPacked(int n, const ke::V3* s1, const ke::V3* s2, const double* n1, const double* n2, double H,
                     double& m, double* R, double* dist) {
   double num = 0, den = 0;
@@ -314,6 +316,7 @@ void IrlsPassPacked(int n, const ke::V3* s1, const ke::V3* s2, const double* n1,
     const __m128d ww = _mm_mul_pd(w, w);
     add2(num, _mm_mul_pd(ww, _mm_loadu_pd(n1 + j)));
     add2(den, _mm_mul_pd(ww, _mm_loadu_pd(n2 + j)));
+    if (!kFit) continue;
     const __m128d wx = _mm_mul_pd(ww, ax), wy = _mm_mul_pd(ww, ay);
     add2(A0, _mm_mul_pd(wx, bx));
     add2(A1, _mm_mul_pd(wx, by));
@@ -345,6 +348,42 @@ void IrlsPassPacked(int n, const ke::V3* s1, const ke::V3* s2, const double* n1,
     const double ww = w * w;
     num += ww * n1[j];
     den += ww * n2[j];
+    if (!kFit) continue;
+    const double wx = ww * a.x, wy = ww * a.y;
+    A0 += wx * b.x;
+    A1 += wx * b.y;
+    A3 += wy * b.x;
+    A4 += wy * b.y;
+    if (D == 3) {
+      const double wz = ww * a.z;
+      A2 += wx * b.z;
+      A5 += wy * b.z;
+      A6 += wz * b.x;
+      A7 += wz * b.y;
+      A8 += wz * b.z;
+    }
+  }
+  if (kFit) {
+    const double A[9] = {A0, A1, A2, A3, A4, A5, A6, A7, A8};
+    if (D == 2)
+      ke::FitRotation2D(A, R);
+    else
+      ke::FitRotationHorn(A, R);
+  }
+  m = den > 0 ? std::sqrt(num / den) : 1.0;
+}
+#endif
+
+// The rotation refit of an IRLS pass from its residuals d_j (the weights recomputed from them, the
+// cross-covariance summed in the same order): the R that IrlsPass / IrlsPassPacked<D, true> give.
+template <int D>
+void FitFromDistances(int n, const ke::V3* s1, const ke::V3* s2, const double* dist, double H, double* R) {
+  double A0 = 0, A1 = 0, A2 = 0, A3 = 0, A4 = 0, A5 = 0, A6 = 0, A7 = 0, A8 = 0;
+  for (int j = 0; j < n; ++j) {
+    const ke::V3 a = s1[j], b = s2[j];
+    const double dj = dist[j];
+    const double w = dj > 0 ? ClampWeight(H / dj) : 1.0;
+    const double ww = w * w;
     const double wx = ww * a.x, wy = ww * a.y;
     A0 += wx * b.x;
     A1 += wx * b.y;
@@ -364,9 +403,7 @@ void IrlsPassPacked(int n, const ke::V3* s1, const ke::V3* s2, const double* n1,
     ke::FitRotation2D(A, R);
   else
     ke::FitRotationHorn(A, R);
-  m = den > 0 ? std::sqrt(num / den) : 1.0;
 }
-#endif
 
 struct RefineArgs {
   int n = 0, m2 = 0, m_nb = 0, dims = 2;
@@ -661,7 +698,7 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
     double m = 1;
     int count = 0, n_local = n;
     double score = 0;
-    bool score_pending = false;
+    bool score_pending = false, fit_pending = false;
     const double* dk = dist.data();
     if (!g_mu.empty()) {
       std::copy(g_R.begin() + 9 * k, g_R.begin() + 9 * k + 9, R);
@@ -691,7 +728,13 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
         else if (general)
           IrlsPass<3, true>(n, s1.data(), s2.data(), n1.data(), n2.data(), local.data(), rho2, kappa, H, m, R, dist.data());
 #if defined(__SSE2__)
-        else if (d == 2)
+        else if (it + 1 == opt.irls_iterations) {  // last pass: R refitted only if the trial is kept
+          fit_pending = true;
+          if (d == 2)
+            IrlsPassPacked<2, false>(n, s1.data(), s2.data(), n1.data(), n2.data(), H, m, R, dist.data());
+          else
+            IrlsPassPacked<3, false>(n, s1.data(), s2.data(), n1.data(), n2.data(), H, m, R, dist.data());
+        } else if (d == 2)
           IrlsPassPacked<2>(n, s1.data(), s2.data(), n1.data(), n2.data(), H, m, R, dist.data());
         else
           IrlsPassPacked<3>(n, s1.data(), s2.data(), n1.data(), n2.data(), H, m, R, dist.data());
@@ -723,6 +766,12 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
     if (count < n_req) {
       ++rejected_count;
       continue;
+    }
+    if (fit_pending) {
+      if (d == 2)
+        FitFromDistances<2>(n, s1.data(), s2.data(), dist.data(), H, R);
+      else
+        FitFromDistances<3>(n, s1.data(), s2.data(), dist.data(), H, R);
     }
     if (score_pending) {
       for (int j = 0; j < n; ++j) score += std::exp(-dist[j] * dist[j] / (2 * H2));
