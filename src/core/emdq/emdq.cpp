@@ -16,6 +16,7 @@
 #include "nrslam/config.hpp"
 #include "context_impl.hpp"
 #include "emdq/emdq_kernels.hpp"
+#include "emdq/fast_exp.hpp"
 #include "emdq/grid_knn.hpp"
 #include "emdq/kdtree.hpp"
 #include "validate.hpp"
@@ -829,16 +830,20 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
       std::vector<std::int32_t> ids(m_nb);
       std::vector<double> dd(m_nb);
       std::vector<std::uint64_t> keys;
+      std::vector<double> ex(m_nb);
       for (int i = rg.begin(); i < rg.end(); ++i) {
         for (int space = 0; space < 2; ++space) {
           const auto& grid = space == 0 ? grid1 : grid2;
           const int c = grid.KnnUnordered(space == 0 ? p1[i] : p2[i], m_nb, ids.data(), dd.data(), keys);
+          // exp(-beta d^2) of the whole list at once (emdq_detail::ExpNonPositive, < 1 ulp).
+          for (int t = 0; t < c; ++t) ex[t] = -beta * dd[t];
+          emdq_detail::ExpNonPositive(ex.data(), ex.data(), c);
           for (int t = 0; t < c; ++t) {
             const std::size_t slot = static_cast<std::size_t>(i) * m2 + space * m_nb + t;
             const int j = ids[t];
             double w = 0.0;  // self, leave-one-out
             if (j != i || !leave_one_out) {
-              w = std::exp(-beta * dd[t]) + 1e-8;
+              w = ex[t] + 1e-8;
               if (weight_by_mask) w *= mask[j] + 0.1;
             }
             nb_ids[slot] = j;
