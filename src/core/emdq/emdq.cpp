@@ -6,6 +6,7 @@
 #include <algorithm>
 #include <cmath>
 #include <limits>
+#include <mutex>
 #include <random>
 #include <sstream>
 #if defined(__SSE2__)
@@ -142,7 +143,18 @@ class Emdq::Impl {
   std::vector<std::int32_t> inlier_ids;
   std::vector<ke::Dq> dq;
   std::vector<double> mu, err2;
-  emdq_detail::KdTree tree_all, tree_inl;
+  // Field kd-trees over all X2 points and over the inliers' X2 points, built on the first CPU field
+  // query after a Compute (mismatch removal alone does not need them).
+  mutable emdq_detail::KdTree tree_all, tree_inl;
+  mutable bool trees_ready = false;
+  mutable std::mutex trees_mutex;
+  void EnsureTrees() const {
+    std::lock_guard<std::mutex> lock(trees_mutex);
+    if (trees_ready) return;
+    tree_all.Build(x2.data(), x2.size(), dims);
+    tree_inl.Build(x2_inliers.data(), x2_inliers.size(), dims);
+    trees_ready = true;
+  }
 
   Expected<EmdqResult> Run(std::vector<ke::V3> p1, std::vector<ke::V3> p2, int d);
 };
@@ -823,7 +835,6 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
   emdq_detail::GridKnn grid1, grid2;
   grid1.Build(p1.data(), n, d, m_nb);
   grid2.Build(p2.data(), n, d, m_nb);
-  tree_all.Build(p2.data(), n, d);  // for field uncertainty queries; p2's storage moves into x2 below
   const bool leave_one_out = opt.leave_one_out, weight_by_mask = opt.weight_by_r1p_mask;
   ctx.impl().Run([&] {
     tbb::parallel_for(tbb::blocked_range<int>(0, n, 64), [&](const tbb::blocked_range<int>& rg) {
@@ -954,7 +965,6 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
 
   // Keep the field.
   x2 = std::move(p2);
-  tree_all.Rebind(x2.data());  // same points (moved storage): no rebuild
   dq = std::move(dq_v);
   mu = std::move(mu_v);
   err2 = e2;
@@ -965,7 +975,7 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
       inlier_ids.push_back(i);
       x2_inliers.push_back(x2[i]);
     }
-  tree_inl.Build(x2_inliers.data(), x2_inliers.size(), d);
+  trees_ready = false;  // rebuilt by the next CPU field query
   if (res.num_inliers < opt.min_inliers)
     return Status(StatusCode::kNotConverged, "Emdq: the EM loop kept " + std::to_string(res.num_inliers) +
                                                  " inlier(s) out of " + std::to_string(n) +
@@ -1049,6 +1059,7 @@ Expected<std::vector<EmdqFieldSample>> Emdq::EvaluateField(std::span<const Eigen
   } else
 #endif
   {
+    im.EnsureTrees();
     im.ctx.impl().Run([&] {
       tbb::parallel_for(tbb::blocked_range<std::size_t>(0, x.size(), 256), [&](const auto& rg) {
         std::vector<std::int32_t> ids(std::max(kf, ku));
