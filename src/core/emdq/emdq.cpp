@@ -6,13 +6,18 @@
 #include <algorithm>
 #include <cmath>
 #include <limits>
+#include <mutex>
 #include <random>
 #include <sstream>
+#if defined(__SSE2__)
+#include <emmintrin.h>
+#endif
 
 #include "backends/emdq_ops.hpp"
 #include "nrslam/config.hpp"
 #include "context_impl.hpp"
 #include "emdq/emdq_kernels.hpp"
+#include "emdq/fast_exp.hpp"
 #include "emdq/grid_knn.hpp"
 #include "emdq/kdtree.hpp"
 #include "validate.hpp"
@@ -138,7 +143,18 @@ class Emdq::Impl {
   std::vector<std::int32_t> inlier_ids;
   std::vector<ke::Dq> dq;
   std::vector<double> mu, err2;
-  emdq_detail::KdTree tree_all, tree_inl;
+  // Field kd-trees over all X2 points and over the inliers' X2 points, built on the first CPU field
+  // query after a Compute (mismatch removal alone does not need them).
+  mutable emdq_detail::KdTree tree_all, tree_inl;
+  mutable bool trees_ready = false;
+  mutable std::mutex trees_mutex;
+  void EnsureTrees() const {
+    std::lock_guard<std::mutex> lock(trees_mutex);
+    if (trees_ready) return;
+    tree_all.Build(x2.data(), x2.size(), dims);
+    tree_inl.Build(x2_inliers.data(), x2_inliers.size(), dims);
+    trees_ready = true;
+  }
 
   Expected<EmdqResult> Run(std::vector<ke::V3> p1, std::vector<ke::V3> p2, int d);
 };
@@ -194,6 +210,212 @@ double ChiSquareQuantile(int dof, double c) {
     (cdf(m) < c ? lo : hi) = m;
   }
   return 0.5 * (lo + hi);
+}
+
+// std::clamp(v, 1e-8, 1.0) without a branch (v = H / d > 0 is never NaN here; inliers and outliers
+// alternate unpredictably, so the branches of std::clamp mispredict).
+inline double ClampWeight(double v) {
+#if defined(__SSE2__)
+  return _mm_cvtsd_f64(_mm_min_sd(_mm_max_sd(_mm_set_sd(v), _mm_set_sd(1e-8)), _mm_set_sd(1.0)));
+#else
+  return std::clamp(v, 1e-8, 1.0);
+#endif
+}
+
+// One re-weighted pass of an R1P trial: residuals d_j = |s1_j - m R s2_j| (kappa-scaled; 1e8 outside
+// the support window), then R (FitRotation2D / Horn) and m refitted with weights clamp(H / d_j)^2.
+// n1, n2: |s1_j|^2, |s2_j|^2. kGeneral = false: no support window and kappa = 0 (the default), and
+// with D = 2 the terms that are exactly zero in the plane (z, R's third row/column) are skipped: the
+// same sums in the same order as the general path.
+template <int D, bool kGeneral>
+void IrlsPass(int n, const ke::V3* s1, const ke::V3* s2, const double* n1, const double* n2, const std::uint8_t* local,
+              double rho2, double kappa, double H, double& m, double* R, double* dist) {
+  double num = 0, den = 0;
+  // A in scalars (an array is kept in memory by the compiler here).
+  double A0 = 0, A1 = 0, A2 = 0, A3 = 0, A4 = 0, A5 = 0, A6 = 0, A7 = 0, A8 = 0;
+  const double R0 = R[0], R1 = R[1], R2 = R[2], R3 = R[3], R4 = R[4], R5 = R[5], R6 = R[6], R7 = R[7], R8 = R[8];
+  for (int j = 0; j < n; ++j) {
+    if (kGeneral && rho2 > 0 && !local[j]) {
+      dist[j] = kBigDistance;  // outside the support window: neither fitted nor counted
+      continue;
+    }
+    const ke::V3 a = s1[j], b = s2[j];
+    double dj;
+    if (D == 2) {
+      const double ex = a.x - m * (R0 * b.x + R1 * b.y), ey = a.y - m * (R3 * b.x + R4 * b.y);
+      dj = std::sqrt(ex * ex + ey * ey);
+    } else {
+      const double rx = R0 * b.x + R1 * b.y + R2 * b.z, ry = R3 * b.x + R4 * b.y + R5 * b.z,
+                   rz = R6 * b.x + R7 * b.y + R8 * b.z;
+      const double ex = a.x - m * rx, ey = a.y - m * ry, ez = a.z - m * rz;
+      dj = std::sqrt(ex * ex + ey * ey + ez * ez);
+    }
+    if (kGeneral && kappa > 0) dj *= H / (H + kappa * std::sqrt(n2[j]));
+    dist[j] = dj;
+    const double w = dj > 0 ? ClampWeight(H / dj) : 1.0;
+    const double ww = w * w;
+    num += ww * n1[j];
+    den += ww * n2[j];
+    // A_rc += (ww a_r) b_c, as the general formula.
+    const double wx = ww * a.x, wy = ww * a.y;
+    A0 += wx * b.x;
+    A1 += wx * b.y;
+    A3 += wy * b.x;
+    A4 += wy * b.y;
+    if (D == 3) {
+      const double wz = ww * a.z;
+      A2 += wx * b.z;
+      A5 += wy * b.z;
+      A6 += wz * b.x;
+      A7 += wz * b.y;
+      A8 += wz * b.z;
+    }
+  }
+  const double A[9] = {A0, A1, A2, A3, A4, A5, A6, A7, A8};
+  if (D == 2)
+    ke::FitRotation2D(A, R);
+  else
+    ke::FitRotationHorn(A, R);
+  m = den > 0 ? std::sqrt(num / den) : 1.0;
+}
+
+#if defined(__SSE2__)
+// IrlsPass<D, false> with two matches per SSE2 register for the element-wise part (residual, sqrt,
+// weight, products; each lane rounds exactly as the scalar code) and the sums accumulated lane 0
+// then lane 1, i.e. in the same order as IrlsPass: bitwise the same result.
+// kFit = false (the last pass): residuals and the new m only; R is refitted by FitFromDistances once
+// the trial passes its checks (most trials do not), from the same weights in the same order.
+template <int D, bool kFit = true>
+void IrlsPassPacked(int n, const ke::V3* s1, const ke::V3* s2, const double* n1, const double* n2, double H,
+                    double& m, double* R, double* dist) {
+  double num = 0, den = 0;
+  double A0 = 0, A1 = 0, A2 = 0, A3 = 0, A4 = 0, A5 = 0, A6 = 0, A7 = 0, A8 = 0;
+  const __m128d r0 = _mm_set1_pd(R[0]), r1 = _mm_set1_pd(R[1]), r2 = _mm_set1_pd(R[2]), r3 = _mm_set1_pd(R[3]),
+                r4 = _mm_set1_pd(R[4]), r5 = _mm_set1_pd(R[5]), r6 = _mm_set1_pd(R[6]), r7 = _mm_set1_pd(R[7]),
+                r8 = _mm_set1_pd(R[8]);
+  const __m128d vm = _mm_set1_pd(m), vh = _mm_set1_pd(H), lo = _mm_set1_pd(1e-8), one = _mm_set1_pd(1.0),
+                zero = _mm_setzero_pd();
+  auto add2 = [](double& acc, __m128d v) {
+    acc += _mm_cvtsd_f64(v);
+    acc += _mm_cvtsd_f64(_mm_unpackhi_pd(v, v));
+  };
+  int j = 0;
+  for (; j + 1 < n; j += 2) {
+    const __m128d a0 = _mm_loadu_pd(&s1[j].x), a1 = _mm_loadu_pd(&s1[j + 1].x);
+    const __m128d b0 = _mm_loadu_pd(&s2[j].x), b1 = _mm_loadu_pd(&s2[j + 1].x);
+    const __m128d ax = _mm_unpacklo_pd(a0, a1), ay = _mm_unpackhi_pd(a0, a1);
+    const __m128d bx = _mm_unpacklo_pd(b0, b1), by = _mm_unpackhi_pd(b0, b1);
+    __m128d d2, az, bz;
+    if (D == 2) {
+      const __m128d ex = _mm_sub_pd(ax, _mm_mul_pd(vm, _mm_add_pd(_mm_mul_pd(r0, bx), _mm_mul_pd(r1, by))));
+      const __m128d ey = _mm_sub_pd(ay, _mm_mul_pd(vm, _mm_add_pd(_mm_mul_pd(r3, bx), _mm_mul_pd(r4, by))));
+      d2 = _mm_add_pd(_mm_mul_pd(ex, ex), _mm_mul_pd(ey, ey));
+    } else {
+      az = _mm_set_pd(s1[j + 1].z, s1[j].z);
+      bz = _mm_set_pd(s2[j + 1].z, s2[j].z);
+      const __m128d rx = _mm_add_pd(_mm_add_pd(_mm_mul_pd(r0, bx), _mm_mul_pd(r1, by)), _mm_mul_pd(r2, bz));
+      const __m128d ry = _mm_add_pd(_mm_add_pd(_mm_mul_pd(r3, bx), _mm_mul_pd(r4, by)), _mm_mul_pd(r5, bz));
+      const __m128d rz = _mm_add_pd(_mm_add_pd(_mm_mul_pd(r6, bx), _mm_mul_pd(r7, by)), _mm_mul_pd(r8, bz));
+      const __m128d ex = _mm_sub_pd(ax, _mm_mul_pd(vm, rx)), ey = _mm_sub_pd(ay, _mm_mul_pd(vm, ry)),
+                    ez = _mm_sub_pd(az, _mm_mul_pd(vm, rz));
+      d2 = _mm_add_pd(_mm_add_pd(_mm_mul_pd(ex, ex), _mm_mul_pd(ey, ey)), _mm_mul_pd(ez, ez));
+    }
+    const __m128d dj = _mm_sqrt_pd(d2);
+    _mm_storeu_pd(dist + j, dj);
+    // w = dj > 0 ? clamp(H / dj, 1e-8, 1) : 1 (the mask is false for NaN, as the scalar test).
+    const __m128d wc = _mm_min_pd(_mm_max_pd(_mm_div_pd(vh, dj), lo), one);
+    const __m128d pos = _mm_cmpgt_pd(dj, zero);
+    const __m128d w = _mm_or_pd(_mm_and_pd(pos, wc), _mm_andnot_pd(pos, one));
+    const __m128d ww = _mm_mul_pd(w, w);
+    add2(num, _mm_mul_pd(ww, _mm_loadu_pd(n1 + j)));
+    add2(den, _mm_mul_pd(ww, _mm_loadu_pd(n2 + j)));
+    if (!kFit) continue;
+    const __m128d wx = _mm_mul_pd(ww, ax), wy = _mm_mul_pd(ww, ay);
+    add2(A0, _mm_mul_pd(wx, bx));
+    add2(A1, _mm_mul_pd(wx, by));
+    add2(A3, _mm_mul_pd(wy, bx));
+    add2(A4, _mm_mul_pd(wy, by));
+    if (D == 3) {
+      const __m128d wz = _mm_mul_pd(ww, az);
+      add2(A2, _mm_mul_pd(wx, bz));
+      add2(A5, _mm_mul_pd(wy, bz));
+      add2(A6, _mm_mul_pd(wz, bx));
+      add2(A7, _mm_mul_pd(wz, by));
+      add2(A8, _mm_mul_pd(wz, bz));
+    }
+  }
+  for (; j < n; ++j) {  // odd tail: the scalar element
+    const ke::V3 a = s1[j], b = s2[j];
+    double dj;
+    if (D == 2) {
+      const double ex = a.x - m * (R[0] * b.x + R[1] * b.y), ey = a.y - m * (R[3] * b.x + R[4] * b.y);
+      dj = std::sqrt(ex * ex + ey * ey);
+    } else {
+      const double rx = R[0] * b.x + R[1] * b.y + R[2] * b.z, ry = R[3] * b.x + R[4] * b.y + R[5] * b.z,
+                   rz = R[6] * b.x + R[7] * b.y + R[8] * b.z;
+      const double ex = a.x - m * rx, ey = a.y - m * ry, ez = a.z - m * rz;
+      dj = std::sqrt(ex * ex + ey * ey + ez * ez);
+    }
+    dist[j] = dj;
+    const double w = dj > 0 ? ClampWeight(H / dj) : 1.0;
+    const double ww = w * w;
+    num += ww * n1[j];
+    den += ww * n2[j];
+    if (!kFit) continue;
+    const double wx = ww * a.x, wy = ww * a.y;
+    A0 += wx * b.x;
+    A1 += wx * b.y;
+    A3 += wy * b.x;
+    A4 += wy * b.y;
+    if (D == 3) {
+      const double wz = ww * a.z;
+      A2 += wx * b.z;
+      A5 += wy * b.z;
+      A6 += wz * b.x;
+      A7 += wz * b.y;
+      A8 += wz * b.z;
+    }
+  }
+  if (kFit) {
+    const double A[9] = {A0, A1, A2, A3, A4, A5, A6, A7, A8};
+    if (D == 2)
+      ke::FitRotation2D(A, R);
+    else
+      ke::FitRotationHorn(A, R);
+  }
+  m = den > 0 ? std::sqrt(num / den) : 1.0;
+}
+#endif
+
+// The rotation refit of an IRLS pass from its residuals d_j (the weights recomputed from them, the
+// cross-covariance summed in the same order): the R that IrlsPass / IrlsPassPacked<D, true> give.
+template <int D>
+void FitFromDistances(int n, const ke::V3* s1, const ke::V3* s2, const double* dist, double H, double* R) {
+  double A0 = 0, A1 = 0, A2 = 0, A3 = 0, A4 = 0, A5 = 0, A6 = 0, A7 = 0, A8 = 0;
+  for (int j = 0; j < n; ++j) {
+    const ke::V3 a = s1[j], b = s2[j];
+    const double dj = dist[j];
+    const double w = dj > 0 ? ClampWeight(H / dj) : 1.0;
+    const double ww = w * w;
+    const double wx = ww * a.x, wy = ww * a.y;
+    A0 += wx * b.x;
+    A1 += wx * b.y;
+    A3 += wy * b.x;
+    A4 += wy * b.y;
+    if (D == 3) {
+      const double wz = ww * a.z;
+      A2 += wx * b.z;
+      A5 += wy * b.z;
+      A6 += wz * b.x;
+      A7 += wz * b.y;
+      A8 += wz * b.z;
+    }
+  }
+  const double A[9] = {A0, A1, A2, A3, A4, A5, A6, A7, A8};
+  if (D == 2)
+    ke::FitRotation2D(A, R);
+  else
+    ke::FitRotationHorn(A, R);
 }
 
 struct RefineArgs {
@@ -444,7 +666,7 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
   double ratio = 0;
   int scored = 0, rejected_scale = 0, rejected_count = 0;
   std::vector<ke::V3> s1(n), s2(n);
-  std::vector<double> dist(n);
+  std::vector<double> dist(n), n1(n), n2(n);
   std::vector<std::uint8_t> local(rho2 > 0 ? n : 0);
   const double kappa = opt.r1p_distance_tolerance;
   const double log_fail = std::log(1.0 - opt.r1p_confidence);
@@ -489,6 +711,7 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
     double m = 1;
     int count = 0, n_local = n;
     double score = 0;
+    bool score_pending = false, fit_pending = false;
     const double* dk = dist.data();
     if (!g_mu.empty()) {
       std::copy(g_R.begin() + 9 * k, g_R.begin() + 9 * k + 9, R);
@@ -501,46 +724,42 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
       for (int j = 0; j < n; ++j) {
         s1[j] = ke::Sub(p1[j], p1[b]);
         s2[j] = ke::Sub(p2[j], p2[b]);
+        n1[j] = ke::Norm2(s1[j]);
+        n2[j] = ke::Norm2(s2[j]);
       }
       if (rho2 > 0) {
         n_local = 0;
         for (int j = 0; j < n; ++j) {
-          local[j] = ke::Norm2(s2[j]) < rho2;
+          local[j] = n2[j] < rho2;
           n_local += local[j];
         }
       }
       for (int it = 0; it < opt.irls_iterations; ++it) {
-        // One pass: residual, IRLS weight and the weighted cross-covariance (same summation order
-        // as a separate FitRotation pass).
-        double num = 0, den = 0;
-        double A[9] = {0, 0, 0, 0, 0, 0, 0, 0, 0};
-        for (int j = 0; j < n; ++j) {
-          if (rho2 > 0 && !local[j]) {
-            dist[j] = kBigDistance;  // outside the support window: neither fitted nor counted
-            continue;
-          }
-          const ke::V3 rs = Rot(R, s2[j]);
-          const ke::V3 e{s1[j].x - m * rs.x, s1[j].y - m * rs.y, s1[j].z - m * rs.z};
-          dist[j] = std::sqrt(ke::Norm2(e));
-          if (kappa > 0) dist[j] *= H / (H + kappa * std::sqrt(ke::Norm2(s2[j])));
-          const double w = dist[j] > 0 ? std::clamp(H / dist[j], 1e-8, 1.0) : 1.0;
-          const double ww = w * w;
-          num += ww * ke::Norm2(s1[j]);
-          den += ww * ke::Norm2(s2[j]);
-          const double a3[3] = {s1[j].x, s1[j].y, s1[j].z}, b3[3] = {s2[j].x, s2[j].y, s2[j].z};
-          for (int r = 0; r < 3; ++r)
-            for (int c = 0; c < 3; ++c) A[r * 3 + c] += ww * a3[r] * b3[c];
-        }
-        if (d == 2)
-          ke::FitRotation2D(A, R);
+        const bool general = rho2 > 0 || kappa > 0;
+        if (general && d == 2)
+          IrlsPass<2, true>(n, s1.data(), s2.data(), n1.data(), n2.data(), local.data(), rho2, kappa, H, m, R, dist.data());
+        else if (general)
+          IrlsPass<3, true>(n, s1.data(), s2.data(), n1.data(), n2.data(), local.data(), rho2, kappa, H, m, R, dist.data());
+#if defined(__SSE2__)
+        else if (it + 1 == opt.irls_iterations) {  // last pass: R refitted only if the trial is kept
+          fit_pending = true;
+          if (d == 2)
+            IrlsPassPacked<2, false>(n, s1.data(), s2.data(), n1.data(), n2.data(), H, m, R, dist.data());
+          else
+            IrlsPassPacked<3, false>(n, s1.data(), s2.data(), n1.data(), n2.data(), H, m, R, dist.data());
+        } else if (d == 2)
+          IrlsPassPacked<2>(n, s1.data(), s2.data(), n1.data(), n2.data(), H, m, R, dist.data());
         else
-          ke::FitRotationHorn(A, R);
-        m = den > 0 ? std::sqrt(num / den) : 1.0;
+          IrlsPassPacked<3>(n, s1.data(), s2.data(), n1.data(), n2.data(), H, m, R, dist.data());
+#else
+        else if (d == 2)
+          IrlsPass<2, false>(n, s1.data(), s2.data(), n1.data(), n2.data(), nullptr, 0, 0, H, m, R, dist.data());
+        else
+          IrlsPass<3, false>(n, s1.data(), s2.data(), n1.data(), n2.data(), nullptr, 0, 0, H, m, R, dist.data());
+#endif
       }
-      for (int j = 0; j < n; ++j) {
-        if (dist[j] < H) ++count;
-        score += std::exp(-dist[j] * dist[j] / (2 * H2));
-      }
+      for (int j = 0; j < n; ++j) count += dist[j] < H;
+      score_pending = true;  // the soft consensus is needed only by a trial that passes the checks below
     }
     // Support needed: n_min scaled to the window's share of the matches, at least r1p_min_local_inliers
     // (equal to n_min when the window holds every match).
@@ -560,6 +779,15 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
     if (count < n_req) {
       ++rejected_count;
       continue;
+    }
+    if (fit_pending) {
+      if (d == 2)
+        FitFromDistances<2>(n, s1.data(), s2.data(), dist.data(), H, R);
+      else
+        FitFromDistances<3>(n, s1.data(), s2.data(), dist.data(), H, R);
+    }
+    if (score_pending) {
+      for (int j = 0; j < n; ++j) score += std::exp(-dist[j] * dist[j] / (2 * H2));
     }
     double q[4];
     ke::QuatFromRotation(R, q);
@@ -607,22 +835,28 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
   emdq_detail::GridKnn grid1, grid2;
   grid1.Build(p1.data(), n, d, m_nb);
   grid2.Build(p2.data(), n, d, m_nb);
-  tree_all.Build(p2.data(), n, d);  // for field uncertainty queries; p2's storage moves into x2 below
+  const bool leave_one_out = opt.leave_one_out, weight_by_mask = opt.weight_by_r1p_mask;
   ctx.impl().Run([&] {
     tbb::parallel_for(tbb::blocked_range<int>(0, n, 64), [&](const tbb::blocked_range<int>& rg) {
       std::vector<std::int32_t> ids(m_nb);
       std::vector<double> dd(m_nb);
       std::vector<std::uint64_t> keys;
+      std::vector<double> ex(m_nb);
       for (int i = rg.begin(); i < rg.end(); ++i) {
         for (int space = 0; space < 2; ++space) {
           const auto& grid = space == 0 ? grid1 : grid2;
           const int c = grid.KnnUnordered(space == 0 ? p1[i] : p2[i], m_nb, ids.data(), dd.data(), keys);
+          // exp(-beta d^2) of the whole list at once (emdq_detail::ExpNonPositive, < 1 ulp).
+          for (int t = 0; t < c; ++t) ex[t] = -beta * dd[t];
+          emdq_detail::ExpNonPositive(ex.data(), ex.data(), c);
           for (int t = 0; t < c; ++t) {
             const std::size_t slot = static_cast<std::size_t>(i) * m2 + space * m_nb + t;
             const int j = ids[t];
-            double w = std::exp(-beta * dd[t]) + 1e-8;
-            if (opt.weight_by_r1p_mask) w *= mask[j] + 0.1;
-            if (j == i && opt.leave_one_out) w = 0.0;
+            double w = 0.0;  // self, leave-one-out
+            if (j != i || !leave_one_out) {
+              w = ex[t] + 1e-8;
+              if (weight_by_mask) w *= mask[j] + 0.1;
+            }
             nb_ids[slot] = j;
             nb_w[slot] = w;
             if (!nb_d2.empty()) nb_d2[slot] = dd[t];
@@ -731,7 +965,6 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
 
   // Keep the field.
   x2 = std::move(p2);
-  tree_all.Rebind(x2.data());  // same points (moved storage): no rebuild
   dq = std::move(dq_v);
   mu = std::move(mu_v);
   err2 = e2;
@@ -742,7 +975,7 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
       inlier_ids.push_back(i);
       x2_inliers.push_back(x2[i]);
     }
-  tree_inl.Build(x2_inliers.data(), x2_inliers.size(), d);
+  trees_ready = false;  // rebuilt by the next CPU field query
   if (res.num_inliers < opt.min_inliers)
     return Status(StatusCode::kNotConverged, "Emdq: the EM loop kept " + std::to_string(res.num_inliers) +
                                                  " inlier(s) out of " + std::to_string(n) +
@@ -826,6 +1059,7 @@ Expected<std::vector<EmdqFieldSample>> Emdq::EvaluateField(std::span<const Eigen
   } else
 #endif
   {
+    im.EnsureTrees();
     im.ctx.impl().Run([&] {
       tbb::parallel_for(tbb::blocked_range<std::size_t>(0, x.size(), 256), [&](const auto& rg) {
         std::vector<std::int32_t> ids(std::max(kf, ku));
