@@ -222,6 +222,35 @@ inline double ClampWeight(double v) {
 #endif
 }
 
+// The weighted cross-covariance A_rc = sum_j ww_j a_r b_c of an IRLS pass, in scalars (an array
+// is kept in memory by the compiler here), summed in match order, and the rotation fitted to it.
+template <int D>
+struct CrossCovariance {
+  double A0 = 0, A1 = 0, A2 = 0, A3 = 0, A4 = 0, A5 = 0, A6 = 0, A7 = 0, A8 = 0;
+  void Add(double ww, const ke::V3& a, const ke::V3& b) {
+    const double wx = ww * a.x, wy = ww * a.y;
+    A0 += wx * b.x;
+    A1 += wx * b.y;
+    A3 += wy * b.x;
+    A4 += wy * b.y;
+    if (D == 3) {
+      const double wz = ww * a.z;
+      A2 += wx * b.z;
+      A5 += wy * b.z;
+      A6 += wz * b.x;
+      A7 += wz * b.y;
+      A8 += wz * b.z;
+    }
+  }
+  void FitRotation(double* R) const {
+    const double A[9] = {A0, A1, A2, A3, A4, A5, A6, A7, A8};
+    if (D == 2)
+      ke::FitRotation2D(A, R);
+    else
+      ke::FitRotationHorn(A, R);
+  }
+};
+
 // One re-weighted pass of an R1P trial: residuals d_j = |s1_j - m R s2_j| (kappa-scaled; 1e8 outside
 // the support window), then R (FitRotation2D / Horn) and m refitted with weights clamp(H / d_j)^2.
 // n1, n2: |s1_j|^2, |s2_j|^2. kGeneral = false: no support window and kappa = 0 (the default), and
@@ -231,8 +260,7 @@ template <int D, bool kGeneral>
 void IrlsPass(int n, const ke::V3* s1, const ke::V3* s2, const double* n1, const double* n2, const std::uint8_t* local,
               double rho2, double kappa, double H, double& m, double* R, double* dist) {
   double num = 0, den = 0;
-  // A in scalars (an array is kept in memory by the compiler here).
-  double A0 = 0, A1 = 0, A2 = 0, A3 = 0, A4 = 0, A5 = 0, A6 = 0, A7 = 0, A8 = 0;
+  CrossCovariance<D> A;
   const double R0 = R[0], R1 = R[1], R2 = R[2], R3 = R[3], R4 = R[4], R5 = R[5], R6 = R[6], R7 = R[7], R8 = R[8];
   for (int j = 0; j < n; ++j) {
     if (kGeneral && rho2 > 0 && !local[j]) {
@@ -256,26 +284,9 @@ void IrlsPass(int n, const ke::V3* s1, const ke::V3* s2, const double* n1, const
     const double ww = w * w;
     num += ww * n1[j];
     den += ww * n2[j];
-    // A_rc += (ww a_r) b_c, as the general formula.
-    const double wx = ww * a.x, wy = ww * a.y;
-    A0 += wx * b.x;
-    A1 += wx * b.y;
-    A3 += wy * b.x;
-    A4 += wy * b.y;
-    if (D == 3) {
-      const double wz = ww * a.z;
-      A2 += wx * b.z;
-      A5 += wy * b.z;
-      A6 += wz * b.x;
-      A7 += wz * b.y;
-      A8 += wz * b.z;
-    }
+    A.Add(ww, a, b);
   }
-  const double A[9] = {A0, A1, A2, A3, A4, A5, A6, A7, A8};
-  if (D == 2)
-    ke::FitRotation2D(A, R);
-  else
-    ke::FitRotationHorn(A, R);
+  A.FitRotation(R);
   m = den > 0 ? std::sqrt(num / den) : 1.0;
 }
 
@@ -289,7 +300,7 @@ template <int D, bool kFit = true>
 void IrlsPassPacked(int n, const ke::V3* s1, const ke::V3* s2, const double* n1, const double* n2, double H,
                     double& m, double* R, double* dist) {
   double num = 0, den = 0;
-  double A0 = 0, A1 = 0, A2 = 0, A3 = 0, A4 = 0, A5 = 0, A6 = 0, A7 = 0, A8 = 0;
+  CrossCovariance<D> A;
   const __m128d r0 = _mm_set1_pd(R[0]), r1 = _mm_set1_pd(R[1]), r2 = _mm_set1_pd(R[2]), r3 = _mm_set1_pd(R[3]),
                 r4 = _mm_set1_pd(R[4]), r5 = _mm_set1_pd(R[5]), r6 = _mm_set1_pd(R[6]), r7 = _mm_set1_pd(R[7]),
                 r8 = _mm_set1_pd(R[8]);
@@ -331,17 +342,17 @@ void IrlsPassPacked(int n, const ke::V3* s1, const ke::V3* s2, const double* n1,
     add2(den, _mm_mul_pd(ww, _mm_loadu_pd(n2 + j)));
     if (!kFit) continue;
     const __m128d wx = _mm_mul_pd(ww, ax), wy = _mm_mul_pd(ww, ay);
-    add2(A0, _mm_mul_pd(wx, bx));
-    add2(A1, _mm_mul_pd(wx, by));
-    add2(A3, _mm_mul_pd(wy, bx));
-    add2(A4, _mm_mul_pd(wy, by));
+    add2(A.A0, _mm_mul_pd(wx, bx));
+    add2(A.A1, _mm_mul_pd(wx, by));
+    add2(A.A3, _mm_mul_pd(wy, bx));
+    add2(A.A4, _mm_mul_pd(wy, by));
     if (D == 3) {
       const __m128d wz = _mm_mul_pd(ww, az);
-      add2(A2, _mm_mul_pd(wx, bz));
-      add2(A5, _mm_mul_pd(wy, bz));
-      add2(A6, _mm_mul_pd(wz, bx));
-      add2(A7, _mm_mul_pd(wz, by));
-      add2(A8, _mm_mul_pd(wz, bz));
+      add2(A.A2, _mm_mul_pd(wx, bz));
+      add2(A.A5, _mm_mul_pd(wy, bz));
+      add2(A.A6, _mm_mul_pd(wz, bx));
+      add2(A.A7, _mm_mul_pd(wz, by));
+      add2(A.A8, _mm_mul_pd(wz, bz));
     }
   }
   for (; j < n; ++j) {  // odd tail: the scalar element
@@ -362,27 +373,9 @@ void IrlsPassPacked(int n, const ke::V3* s1, const ke::V3* s2, const double* n1,
     num += ww * n1[j];
     den += ww * n2[j];
     if (!kFit) continue;
-    const double wx = ww * a.x, wy = ww * a.y;
-    A0 += wx * b.x;
-    A1 += wx * b.y;
-    A3 += wy * b.x;
-    A4 += wy * b.y;
-    if (D == 3) {
-      const double wz = ww * a.z;
-      A2 += wx * b.z;
-      A5 += wy * b.z;
-      A6 += wz * b.x;
-      A7 += wz * b.y;
-      A8 += wz * b.z;
-    }
+    A.Add(ww, a, b);
   }
-  if (kFit) {
-    const double A[9] = {A0, A1, A2, A3, A4, A5, A6, A7, A8};
-    if (D == 2)
-      ke::FitRotation2D(A, R);
-    else
-      ke::FitRotationHorn(A, R);
-  }
+  if (kFit) A.FitRotation(R);
   m = den > 0 ? std::sqrt(num / den) : 1.0;
 }
 #endif
@@ -391,31 +384,13 @@ void IrlsPassPacked(int n, const ke::V3* s1, const ke::V3* s2, const double* n1,
 // cross-covariance summed in the same order): the R that IrlsPass / IrlsPassPacked<D, true> give.
 template <int D>
 void FitFromDistances(int n, const ke::V3* s1, const ke::V3* s2, const double* dist, double H, double* R) {
-  double A0 = 0, A1 = 0, A2 = 0, A3 = 0, A4 = 0, A5 = 0, A6 = 0, A7 = 0, A8 = 0;
+  CrossCovariance<D> A;
   for (int j = 0; j < n; ++j) {
-    const ke::V3 a = s1[j], b = s2[j];
     const double dj = dist[j];
     const double w = dj > 0 ? ClampWeight(H / dj) : 1.0;
-    const double ww = w * w;
-    const double wx = ww * a.x, wy = ww * a.y;
-    A0 += wx * b.x;
-    A1 += wx * b.y;
-    A3 += wy * b.x;
-    A4 += wy * b.y;
-    if (D == 3) {
-      const double wz = ww * a.z;
-      A2 += wx * b.z;
-      A5 += wy * b.z;
-      A6 += wz * b.x;
-      A7 += wz * b.y;
-      A8 += wz * b.z;
-    }
+    A.Add(w * w, s1[j], s2[j]);
   }
-  const double A[9] = {A0, A1, A2, A3, A4, A5, A6, A7, A8};
-  if (D == 2)
-    ke::FitRotation2D(A, R);
-  else
-    ke::FitRotationHorn(A, R);
+  A.FitRotation(R);
 }
 
 struct RefineArgs {
