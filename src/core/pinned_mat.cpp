@@ -56,10 +56,8 @@ cv::MatAllocator* PinnedMatAllocator() {
   return a;
 }
 
-bool IsPinned(const cv::Mat& m) { return m.u != nullptr && m.u->currAllocator == PinnedMatAllocator(); }
 #else
 cv::MatAllocator* PinnedMatAllocator() { return nullptr; }
-bool IsPinned(const cv::Mat&) { return false; }
 #endif
 
 }  // namespace nrslam

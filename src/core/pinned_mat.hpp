@@ -11,7 +11,4 @@ namespace nrslam {
 // nullptr when the build has no CUDA. The allocator lives until the process ends.
 cv::MatAllocator* PinnedMatAllocator();
 
-// True when `m` owns page-locked memory from PinnedMatAllocator().
-bool IsPinned(const cv::Mat& m);
-
 }  // namespace nrslam

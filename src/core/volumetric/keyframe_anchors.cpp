@@ -49,10 +49,7 @@ Expected<std::vector<Eigen::Vector3f>> MakeCanonicalMap(std::span<const Eigen::V
 }
 
 Expected<KeyframeAnchors> KeyframeAnchors::Create(const KeyframeAnchorOptions& options) {
-  NRSLAM_RETURN_IF_ERROR(options.Validate());
-  auto m = FeatureMatcher::Create(options.matcher);
-  if (!m.ok()) return m.status();
-  return KeyframeAnchors(options, std::move(m).value());
+  return Create(Context::Cpu(), options);
 }
 
 Expected<KeyframeAnchors> KeyframeAnchors::Create(const Context& ctx, const KeyframeAnchorOptions& options) {
