@@ -12,26 +12,17 @@ using namespace nrslam;
 TEST_CASE("cuda fusion: the casting pipeline on CUDA matches the CPU oracle", "[cuda][volumetric]") {
   const Context cpu = test::CpuContext();
   const Context gpu = test::CudaContext();
-  sim::CastingSceneOptions so;
-  so.width = 320;
-  so.height = 240;
-  so.focal_px = 262.5;
-  const int last = 150, first = 145;
-  auto scene = sim::CastingScene::Create(cpu, so, last).value();
-  std::vector<io::Frame> frames;
-  for (int k = first; k <= last; ++k) frames.push_back(scene.Render(k).value());
-  const PointCloud gt = scene.CanonicalSurface();
+  const test::CastingCase cc = test::RenderCasting(cpu, 320, 240, 262.5, 145, 150);
+  const std::vector<io::Frame>& frames = cc.frames;
+  const PointCloud& gt = cc.gt;
   REQUIRE(gt.size() > 1000);
   VolumetricFusionOptions o = VolumetricFusionOptions::Fast();  // GN/PCG on both backends
   o.max_samples = 20000;
   o.keyframes.matcher.cuda_type.reset();  // the same (host SIFT) anchors on both; native ORB: below
-  auto a = VolumetricFusion::Create(cpu, scene.intrinsics(), o, *frames[0].gt_T_world_camera).value();
-  auto b = VolumetricFusion::Create(gpu, scene.intrinsics(), o, *frames[0].gt_T_world_camera).value();
+  auto a = VolumetricFusion::Create(cpu, cc.intrinsics, o, *frames[0].gt_T_world_camera).value();
+  auto b = VolumetricFusion::Create(gpu, cc.intrinsics, o, *frames[0].gt_T_world_camera).value();
   for (const auto& f : frames) {
-    FusionFrame ff;
-    ff.depth = f.depth;
-    ff.color = f.color;
-    ff.thermal = f.thermal;
+    const FusionFrame ff = test::ToFusionFrame(f);
     auto ra = a.Process(ff);
     auto rb = b.Process(ff);
     REQUIRE(ra.ok());
@@ -70,35 +61,21 @@ TEST_CASE("cuda fusion: the casting pipeline on CUDA matches the CPU oracle", "[
 TEST_CASE("cuda fusion: native ORB anchors on the device, casting scene against GT", "[cuda][volumetric]") {
   const Context cpu = test::CpuContext();
   const Context gpu = test::CudaContext();
-  sim::CastingSceneOptions so;
-  so.width = 160;
-  so.height = 120;
-  so.focal_px = 131.25;
   const int last = 150, first = 146;
-  auto scene = sim::CastingScene::Create(cpu, so, last).value();
-  std::vector<io::Frame> frames;
-  for (int k = first; k <= last; ++k) frames.push_back(scene.Render(k).value());
-  const PointCloud gt = scene.CanonicalSurface();
+  const test::CastingCase cc = test::RenderCasting(cpu, 160, 120, 131.25, first, last);
+  const std::vector<io::Frame>& frames = cc.frames;
+  const PointCloud& gt = cc.gt;
   REQUIRE(gt.size() > 1000);
-  Eigen::Vector3f lo = gt.positions[0], hi = gt.positions[0];
-  for (const auto& p : gt.positions) {
-    lo = lo.cwiseMin(p);
-    hi = hi.cwiseMax(p);
-  }
   VolumetricFusionOptions o = VolumetricFusionOptions::Fast();
   o.auto_bounds = false;
-  o.bounds_min = lo.cast<double>().array() - 0.006;
-  o.bounds_max = hi.cast<double>().array() + 0.006;
+  o.bounds_min = cc.lo.cast<double>().array() - 0.006;
+  o.bounds_max = cc.hi.cast<double>().array() + 0.006;
   o.max_samples = 6000;
-  auto fusion = VolumetricFusion::Create(gpu, scene.intrinsics(), o, *frames[0].gt_T_world_camera).value();
+  auto fusion = VolumetricFusion::Create(gpu, cc.intrinsics, o, *frames[0].gt_T_world_camera).value();
   int fused = 0, anchors = 0;
   bool anchors_on_device = false;
   for (std::size_t k = 0; k < frames.size(); ++k) {
-    FusionFrame ff;
-    ff.depth = frames[k].depth;
-    ff.color = frames[k].color;
-    ff.thermal = frames[k].thermal;
-    auto r = fusion.Process(ff);
+    auto r = fusion.Process(test::ToFusionFrame(frames[k]));
     REQUIRE(r.ok());
     fused += r->fused;
     anchors += static_cast<int>(r->anchors);

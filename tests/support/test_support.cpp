@@ -56,4 +56,33 @@ std::vector<Eigen::Vector3f> SheetPoints(std::size_t n, float wx, float wy, std:
   return pts;
 }
 
+CastingCase RenderCasting(const Context& ctx, int width, int height, double focal_px, int first, int last) {
+  sim::CastingSceneOptions so;
+  so.width = width;
+  so.height = height;
+  so.focal_px = focal_px;
+  auto scene = sim::CastingScene::Create(ctx, so, last).value();
+  CastingCase c;
+  c.intrinsics = scene.intrinsics();
+  for (int k = first; k <= last; ++k) c.frames.push_back(scene.Render(k).value());
+  c.gt = scene.CanonicalSurface();  // the cells the rendered frames saw
+  if (!c.gt.positions.empty()) {
+    c.lo = c.hi = c.gt.positions[0];
+    for (const auto& p : c.gt.positions) {
+      c.lo = c.lo.cwiseMin(p);
+      c.hi = c.hi.cwiseMax(p);
+    }
+  }
+  return c;
+}
+
+FusionFrame ToFusionFrame(const io::Frame& f) {
+  FusionFrame o;
+  o.depth = f.depth;
+  o.color = f.color;
+  o.thermal = f.thermal;
+  o.timestamp = f.timestamp;
+  return o;
+}
+
 }  // namespace nrslam::test

@@ -25,4 +25,17 @@ Context CudaContext();
 std::vector<Eigen::Vector3f> SheetPoints(std::size_t n, float wx, float wy, std::uint64_t seed,
                                          std::vector<Eigen::Vector3f>* normals = nullptr);
 
+// Rendered frames [first, last] of the casting scene at width x height (focal_px), the canonical
+// surface those frames saw and its bounding box: the case of the fusion tests on both backends.
+struct CastingCase {
+  CameraIntrinsics intrinsics;
+  std::vector<io::Frame> frames;
+  PointCloud gt;
+  Eigen::Vector3f lo = Eigen::Vector3f::Zero(), hi = Eigen::Vector3f::Zero();  // of gt (zero when empty)
+};
+CastingCase RenderCasting(const Context& ctx, int width, int height, double focal_px, int first, int last);
+
+// The fusion input of a rendered frame: depth, colour, thermal and timestamp.
+FusionFrame ToFusionFrame(const io::Frame& f);
+
 }  // namespace nrslam::test

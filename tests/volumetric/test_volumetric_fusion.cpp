@@ -15,14 +15,7 @@ using Catch::Detail::Approx;
 
 namespace {
 
-FusionFrame ToFusionFrame(const io::Frame& f) {
-  FusionFrame o;
-  o.depth = f.depth;
-  o.color = f.color;
-  o.thermal = f.thermal;
-  o.timestamp = f.timestamp;
-  return o;
-}
+using test::ToFusionFrame;
 
 FusionFrame ToFusionFrame(const RgbdObservation& f) {
   FusionFrame o;
@@ -54,28 +47,18 @@ TEST_CASE("fusion: casting scene, non-rigid fusion matches the GT surface and te
   for (const FeatureType anchor_features : {FeatureType::kSift, FeatureType::kNativeOrb}) {
     INFO("anchor features " << ToString(anchor_features));
     const Context ctx = test::CpuContext();
-    sim::CastingSceneOptions so;
-    so.width = 160;
-    so.height = 120;
-    so.focal_px = 131.25;
     const int last = 150, first = 146;
-    auto scene = sim::CastingScene::Create(ctx, so, last).value();
-    std::vector<io::Frame> frames;
-    for (int k = first; k <= last; ++k) frames.push_back(scene.Render(k).value());
-    const PointCloud gt = scene.CanonicalSurface();  // the cells the rendered frames saw
+    const test::CastingCase cc = test::RenderCasting(ctx, 160, 120, 131.25, first, last);
+    const std::vector<io::Frame>& frames = cc.frames;
+    const PointCloud& gt = cc.gt;
     REQUIRE(gt.size() > 1000);
-    Eigen::Vector3f lo = gt.positions[0], hi = gt.positions[0];
-    for (const auto& p : gt.positions) {
-      lo = lo.cwiseMin(p);
-      hi = hi.cwiseMax(p);
-    }
     VolumetricFusionOptions o = VolumetricFusionOptions::Fast();
     o.auto_bounds = false;
-    o.bounds_min = lo.cast<double>().array() - 0.006;
-    o.bounds_max = hi.cast<double>().array() + 0.006;
+    o.bounds_min = cc.lo.cast<double>().array() - 0.006;
+    o.bounds_max = cc.hi.cast<double>().array() + 0.006;
     o.max_samples = 6000;
     o.keyframes.matcher.type = anchor_features;
-    auto fusion = VolumetricFusion::Create(ctx, scene.intrinsics(), o, *frames[0].gt_T_world_camera).value();
+    auto fusion = VolumetricFusion::Create(ctx, cc.intrinsics, o, *frames[0].gt_T_world_camera).value();
     int fused = 0, anchors = 0;
     for (std::size_t k = 0; k < frames.size(); ++k) {
       const auto& fr = frames[k];
