@@ -468,6 +468,45 @@ Expected<Skinning> DeformationGraph::ComputeSkinning(std::span<const Eigen::Vect
   return ComputeSkinning(*buf);
 }
 
+Status DeformationGraph::ComputeSkinningOnHost(std::span<const Eigen::Vector3f> points,
+                                               std::vector<std::int32_t>* node_index, std::vector<float>* weight,
+                                               std::size_t* num_unbound) const {
+  constexpr const char* kFn = "DeformationGraph::ComputeSkinningOnHost";
+  const Impl& im = *impl_;
+  if (!im.ctx.valid()) return FailedPrecondition(std::string(kFn) + " on a graph that was not built");
+  if (node_index == nullptr || weight == nullptr)
+    return InvalidArgument(std::string(kFn) + ": null output array");
+  const int k = im.options.nodes_per_point;
+  if (k > num_nodes())
+    return InvalidArgument(std::string(kFn) + ": nodes_per_point = " + std::to_string(k) + " exceeds the " +
+                           std::to_string(num_nodes()) + " nodes of the graph");
+  std::vector<std::int32_t> ids(points.size() * static_cast<std::size_t>(k));
+  std::vector<float> w(ids.size());
+  backends::SkinningResult r;
+  if (!points.empty()) {
+    backends::SkinningArgs a;
+    a.grid = im.HostView();
+    a.points = reinterpret_cast<const Float3*>(points.data());
+    a.num_points = points.size();
+    a.k = k;
+    const double sup = im.options.support();
+    a.max_d2 = static_cast<float>(sup * sup);
+    a.inv_two_sigma2 = static_cast<float>(1.0 / (2.0 * im.options.sigma() * im.options.sigma()));
+    a.min_weight = static_cast<float>(im.options.min_weight);
+    a.continuous = im.options.continuous_weights;
+    a.out_ids = ids.data();
+    a.out_w = w.data();
+    NRSLAM_RETURN_IF_ERROR(backends::cpu::ComputeSkinning(im.ctx, a, &r));
+    if (r.first_nonfinite >= 0)
+      return InvalidArgument(std::string(kFn) + ": point " + std::to_string(r.first_nonfinite) +
+                             " has non-finite coordinates");
+  }
+  *node_index = std::move(ids);
+  *weight = std::move(w);
+  if (num_unbound) *num_unbound = r.num_unbound;
+  return Status::Ok();
+}
+
 const Context& DeformationGraph::context() const { return impl_->ctx; }
 const DeformationGraphOptions& DeformationGraph::options() const { return impl_->options; }
 int DeformationGraph::num_nodes() const { return static_cast<int>(impl_->nodes.size()); }

@@ -159,6 +159,19 @@ TEST_CASE("CUDA skinning reports non-finite points and unbound points like the C
   CHECK(g.ComputeSkinning(host_pts).status().code() == StatusCode::kInvalidArgument);
 }
 
+TEST_CASE("host skinning of a CUDA graph is the CPU backend's", "[cuda][graph]") {
+  const auto pts = test::SheetPoints(20000, 0.08f, 0.06f, 12);
+  auto gc = DeformationGraph::Build(test::CpuContext(), pts).value();
+  auto gg = DeformationGraph::Build(test::CudaContext(), pts).value();
+  std::vector<std::int32_t> ic, ig;
+  std::vector<float> wc, wg;
+  REQUIRE(gc.ComputeSkinningOnHost(pts, &ic, &wc).ok());
+  REQUIRE(gg.ComputeSkinningOnHost(pts, &ig, &wg).ok());
+  CHECK(ic == ig);
+  CHECK(wc == wg);
+  CHECK(ic == gc.ComputeSkinning(pts).value().node_index.ToHost().value());
+}
+
 TEST_CASE("CUDA skinning update after the graph grew equals recomputing it", "[cuda][graph][update]") {
   const Context gpu = test::CudaContext();
   const auto a = test::SheetPoints(8000, 0.04f, 0.04f, 6);

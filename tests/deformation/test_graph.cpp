@@ -126,6 +126,31 @@ TEST_CASE("skinning gives the exact k nearest nodes with normalised Gaussian wei
   }
 }
 
+TEST_CASE("host skinning equals the backend's skinning and rejects bad input", "[graph]") {
+  const Context ctx = test::CpuContext();
+  auto pts = test::SheetPoints(6000, 0.06f, 0.04f, 4);
+  for (int i = 0; i < 7; ++i) pts.push_back({1.f + i, 1.f, 1.f});  // far away: unbound
+  auto g = DeformationGraph::Build(ctx, std::span<const Eigen::Vector3f>(pts).first(6000)).value();
+  const Bound ref = HostSkinning(g.ComputeSkinning(pts).value());
+  std::vector<std::int32_t> ids;
+  std::vector<float> w;
+  std::size_t unbound = 0;
+  REQUIRE(g.ComputeSkinningOnHost(pts, &ids, &w, &unbound).ok());
+  CHECK(unbound == 7);
+  CHECK(ids == ref.ids);
+  CHECK(w == ref.w);
+  REQUIRE(g.ComputeSkinningOnHost({}, &ids, &w).ok());
+  CHECK(ids.empty());
+  CHECK(w.empty());
+  auto bad = pts;
+  bad[4321].z() = std::numeric_limits<float>::infinity();
+  const Status s = g.ComputeSkinningOnHost(bad, &ids, &w);
+  REQUIRE(s.code() == StatusCode::kInvalidArgument);
+  CHECK(s.message().find("point 4321") != std::string::npos);
+  CHECK(g.ComputeSkinningOnHost(pts, nullptr, &w).code() == StatusCode::kInvalidArgument);
+  CHECK(DeformationGraph{}.ComputeSkinningOnHost(pts, &ids, &w).code() == StatusCode::kFailedPrecondition);
+}
+
 TEST_CASE("continuous weights are the Gaussian lowered by the (k+1)-th node's", "[graph]") {
   const Context ctx = test::CpuContext();
   const auto pts = test::SheetPoints(5000, 0.06f, 0.04f, 12);

@@ -113,6 +113,12 @@ class NRSLAM_EXPORT DeformationGraph {
   Expected<Skinning> ComputeSkinning(const Buffer<Float3>& points) const;
   // Same, for host points (uploaded to the backend first).
   Expected<Skinning> ComputeSkinning(std::span<const Eigen::Vector3f> points) const;
+  // Same result in host arrays (points.size() * k ids and weights), computed on the host with the
+  // context's CPU threads whatever the backend: for host-side loops over a few thousand points,
+  // where a device round trip (allocation, upload, download) costs more than the work. The kernel
+  // is the CPU backend's, so on a CUDA context the ids and weights are the CPU backend's.
+  Status ComputeSkinningOnHost(std::span<const Eigen::Vector3f> points, std::vector<std::int32_t>* node_index,
+                               std::vector<float>* weight, std::size_t* num_unbound = nullptr) const;
   // Brings `skinning` of `points` (the same points it was computed for) up to date after nodes
   // were added: only points within the support radius of a new node are recomputed, in place, so
   // the result equals ComputeSkinning(points) at a fraction of the cost. A skinning of another graph

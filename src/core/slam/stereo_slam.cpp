@@ -167,22 +167,13 @@ struct HostSkinning {
 };
 
 Expected<HostSkinning> SkinHost(const DeformationGraph& g, std::span<const Eigen::Vector3f> pts) {
+  // On the host whatever the backend: the template lives in host memory, and on a CUDA context a
+  // device round trip per call (several per frame) cost more than the skinning itself.
   HostSkinning h;
-  if (pts.empty()) {
-    h.k = g.options().nodes_per_point;
-    h.num_nodes = static_cast<std::size_t>(g.num_nodes());
-    return h;
-  }
-  auto s = g.ComputeSkinning(pts);
-  if (!s.ok()) return s.status();
-  h.k = s->k;
-  h.num_nodes = s->num_nodes;
-  auto ids = s->node_index.ToHost();
-  if (!ids.ok()) return ids.status();
-  auto w = s->weight.ToHost();
-  if (!w.ok()) return w.status();
-  h.ids = std::move(ids).value();
-  h.w = std::move(w).value();
+  h.k = g.options().nodes_per_point;
+  h.num_nodes = static_cast<std::size_t>(g.num_nodes());
+  if (pts.empty()) return h;
+  NRSLAM_RETURN_IF_ERROR(g.ComputeSkinningOnHost(pts, &h.ids, &h.w));
   return h;
 }
 
