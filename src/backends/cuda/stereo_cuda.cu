@@ -9,8 +9,10 @@
 //   WtaKernel      one block per row: the per-path costs summed, left winner-take-all (a warp per
 //                  pixel), the right view's winners by shared-memory atomicMin of (cost, index),
 //                  then uniqueness, sub-pixel, left-right check and flags;
-//   Speckle*       the speckle filter as union-find over the linked 4-neighbours (the regions are
-//                  the connected components, the same as the host flood fill's).
+//   Speckle*       the speckle filter as union-find over the linked 4-neighbours, first inside
+//                  32x8 tiles in shared memory, then across the tile borders; sizes by
+//                  warp-aggregated atomics (the regions are the connected components, the same
+//                  as the host flood fill's).
 // The per-pixel decisions are the shared element functions of kernels/stereo_kernels.hpp and
 // the sums are integers, so the result is the CPU backend's.
 #include <cuda_runtime.h>
@@ -299,13 +301,16 @@ __global__ void __launch_bounds__(kWtaWarps * 32)
   }
 }
 
-// Speckle filter: union-find with atomicMin on the roots (labels only ever decrease, so a label
-// is always <= its index and every find terminates).
-__device__ __forceinline__ int FindRoot(const volatile int* label, int i) {
+// Speckle filter: union-find with atomicMin on the roots (labels only ever decrease and always
+// point at an ancestor, so a label is <= its index, every find terminates, and the path
+// halving writes of concurrent finds are harmless).
+__device__ __forceinline__ int FindRoot(volatile int* label, int i) {
   int l = label[i];
   while (l != i) {
+    const int g = label[l];
+    if (g != l) label[i] = g;  // path halving
     i = l;
-    l = label[i];
+    l = g;
   }
   return i;
 }
@@ -327,30 +332,87 @@ __device__ void Unite(int* label, int a, int b) {
   }
 }
 
-__global__ void SpeckleInitKernel(int n, int* __restrict__ label, int* __restrict__ size) {
-  const int i = blockIdx.x * blockDim.x + threadIdx.x;
-  if (i >= n) return;
-  label[i] = i;
+// Shared-memory union-find of one tile (local indices; the smallest local index is the root).
+__device__ __forceinline__ int FindLocal(volatile int* s, int t) {
+  while (s[t] != t) t = s[t];
+  return t;
+}
+__device__ void UniteLocal(int* s, int a, int b) {
+  for (;;) {
+    a = FindLocal(s, a);
+    b = FindLocal(s, b);
+    if (a == b) return;
+    if (a < b) {
+      const int old = atomicMin(&s[b], a);
+      if (old == b) return;
+      b = old;
+    } else {
+      const int old = atomicMin(&s[a], b);
+      if (old == a) return;
+      a = old;
+    }
+  }
+}
+
+constexpr int kSpTileW = 32, kSpTileH = 8;
+
+// Pass 1: the unions inside each 32x8 tile in shared memory; every pixel's global label becomes
+// its tile root's global index (row-major order within a tile is the global order, so labels
+// stay <= indices). Sizes are cleared.
+__global__ void __launch_bounds__(kSpTileW* kSpTileH)
+    SpeckleTileKernel(const float* __restrict__ disp, const std::uint8_t* __restrict__ valid, int w, int h,
+                      float range, int* __restrict__ label, int* __restrict__ size) {
+  __shared__ int s[kSpTileW * kSpTileH];
+  const int tx = threadIdx.x, ty = threadIdx.y, t = ty * kSpTileW + tx;
+  const int x = blockIdx.x * kSpTileW + tx, y = blockIdx.y * kSpTileH + ty;
+  const bool inside = x < w && y < h;
+  const int i = y * w + x;
+  s[t] = t;
+  __syncthreads();
+  bool v = false;
+  float d = 0;
+  if (inside) {
+    v = valid[i] != 0;
+    d = disp[i];
+    if (v && tx + 1 < kSpTileW && x + 1 < w && valid[i + 1] && kernels::SpeckleLinked(d, disp[i + 1], range))
+      UniteLocal(s, t, t + 1);
+    if (v && ty + 1 < kSpTileH && y + 1 < h && valid[i + w] && kernels::SpeckleLinked(d, disp[i + w], range))
+      UniteLocal(s, t, t + kSpTileW);
+  }
+  __syncthreads();
+  if (!inside) return;
+  const int r = FindLocal(s, t);
+  label[i] = (blockIdx.y * kSpTileH + r / kSpTileW) * w + blockIdx.x * kSpTileW + r % kSpTileW;
   size[i] = 0;
 }
 
-__global__ void SpeckleMergeKernel(const float* __restrict__ disp, const std::uint8_t* __restrict__ valid, int w,
-                                   int h, float range, int* label) {
+// Pass 2: the unions across tile borders (right column and bottom row of each tile).
+__global__ void SpeckleBorderKernel(const float* __restrict__ disp, const std::uint8_t* __restrict__ valid, int w,
+                                    int h, float range, int* label) {
   const int x = blockIdx.x * blockDim.x + threadIdx.x, y = blockIdx.y * blockDim.y + threadIdx.y;
   if (x >= w || y >= h) return;
+  const bool right_edge = (x % kSpTileW) == kSpTileW - 1, bottom_edge = (y % kSpTileH) == kSpTileH - 1;
+  if (!right_edge && !bottom_edge) return;
   const int i = y * w + x;
   if (!valid[i]) return;
   const float d = disp[i];
-  if (x + 1 < w && valid[i + 1] && kernels::SpeckleLinked(d, disp[i + 1], range)) Unite(label, i, i + 1);
-  if (y + 1 < h && valid[i + w] && kernels::SpeckleLinked(d, disp[i + w], range)) Unite(label, i, i + w);
+  if (right_edge && x + 1 < w && valid[i + 1] && kernels::SpeckleLinked(d, disp[i + 1], range)) Unite(label, i, i + 1);
+  if (bottom_edge && y + 1 < h && valid[i + w] && kernels::SpeckleLinked(d, disp[i + w], range))
+    Unite(label, i, i + w);
 }
 
+// Pass 3: each valid pixel's root, and the region sizes with one atomicAdd per (warp, root).
 __global__ void SpeckleCountKernel(const std::uint8_t* __restrict__ valid, int n, int* label, int* size) {
   const int i = blockIdx.x * blockDim.x + threadIdx.x;
-  if (i >= n || !valid[i]) return;
-  const int r = FindRoot(label, i);
-  label[i] = r;
-  atomicAdd(&size[r], 1);
+  const bool v = i < n && valid[i];
+  int r = -1;
+  if (v) {
+    r = FindRoot(label, i);
+    label[i] = r;
+  }
+  const unsigned group = __match_any_sync(0xffffffffu, r);
+  const int leader = __ffs(group) - 1;
+  if (v && (threadIdx.x & 31) == leader) atomicAdd(&size[r], __popc(group));
 }
 
 __global__ void SpeckleApplyKernel(int n, int window, const int* __restrict__ label, const int* __restrict__ size,
@@ -490,11 +552,13 @@ Status ComputeStereo(const Context& ctx, const StereoParams& p, int num_paths, c
   const int n = static_cast<int>(npix);
   const int threads = 256, blocks = (n + threads - 1) / threads;
   if (speckle.window > 0) {
-    SpeckleInitKernel<<<blocks, threads, 0, st>>>(n, ws->labels.data(), ws->region_size.data());
+    const dim3 tb(kSpTileW, kSpTileH), tg((p.width + kSpTileW - 1) / kSpTileW, (p.height + kSpTileH - 1) / kSpTileH);
+    SpeckleTileKernel<<<tg, tb, 0, st>>>(ws->disparity.data(), ws->valid.data(), p.width, p.height, speckle.range,
+                                         ws->labels.data(), ws->region_size.data());
     NRSLAM_CUDA_CHECK_LAUNCH();
     const dim3 b2(32, 8), g2((p.width + 31) / 32, (p.height + 7) / 8);
-    SpeckleMergeKernel<<<g2, b2, 0, st>>>(ws->disparity.data(), ws->valid.data(), p.width, p.height, speckle.range,
-                                          ws->labels.data());
+    SpeckleBorderKernel<<<g2, b2, 0, st>>>(ws->disparity.data(), ws->valid.data(), p.width, p.height, speckle.range,
+                                           ws->labels.data());
     NRSLAM_CUDA_CHECK_LAUNCH();
     SpeckleCountKernel<<<blocks, threads, 0, st>>>(ws->valid.data(), n, ws->labels.data(), ws->region_size.data());
     NRSLAM_CUDA_CHECK_LAUNCH();
