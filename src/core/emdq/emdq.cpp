@@ -4,7 +4,10 @@
 #include <tbb/parallel_for.h>
 
 #include <algorithm>
+#include <chrono>
 #include <cmath>
+#include <cstdio>
+#include <cstdlib>
 #include <limits>
 #include <mutex>
 #include <random>
@@ -547,7 +550,31 @@ void RefineAffine(const Context& ctx, const EmdqOptions& opt, const RefineArgs& 
 
 }  // namespace
 
+namespace {
+// NRSLAM_EMDQ_PROFILE=1: wall time of each stage of Run, printed to stderr per call.
+bool EmdqProfileOn() {
+  static const bool on = [] {
+    const char* v = std::getenv("NRSLAM_EMDQ_PROFILE");
+    return v != nullptr && v[0] != '\0' && v[0] != '0';
+  }();
+  return on;
+}
+struct EmdqProfile {
+  using Clock = std::chrono::steady_clock;
+  bool on = EmdqProfileOn();
+  Clock::time_point t = Clock::now();
+  double ms[5] = {0, 0, 0, 0, 0};  // setup, r1p, knn, em, finish
+  double Lap() {
+    const auto now = Clock::now();
+    const double v = std::chrono::duration<double, std::milli>(now - t).count();
+    t = now;
+    return v;
+  }
+};
+}  // namespace
+
 Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3> p2, int d) {
+  EmdqProfile prof;
   have_result = false;
   NRSLAM_RETURN_IF_ERROR(CheckInputs(p1, p2, opt.min_inliers, d));
   const int n = static_cast<int>(p1.size());
@@ -645,38 +672,50 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
   std::vector<std::uint8_t> local(rho2 > 0 ? n : 0);
   const double kappa = opt.r1p_distance_tolerance;
   const double log_fail = std::log(1.0 - opt.r1p_confidence);
-  // On CUDA all T trials are scored at once on the device; the accept/stop logic below replays them
-  // in order, exactly as the CPU path that scores each trial on demand.
+  // On CUDA the trials are scored on the device in chunks, in order (32 first, then doubling: the
+  // stopping rule usually ends the loop within the first chunk); the accept/stop logic below
+  // replays them in order, exactly as the CPU path that scores each trial on demand.
   std::vector<double> g_R, g_mu, g_score, g_dist;
   std::vector<int> g_count, g_local;
+  int on_device = 0;  // trials [0, on_device) are scored in g_*
+  auto score_on_device = [&](int upto) -> Status {
 #if NRSLAM_WITH_CUDA
-  if (ctx.is_cuda()) {
-    g_R.resize(static_cast<std::size_t>(trials) * 9);
-    g_mu.resize(trials);
-    g_score.resize(trials);
-    g_count.resize(trials);
-    g_local.resize(trials);
-    g_dist.resize(static_cast<std::size_t>(trials) * n);
+    if (g_mu.empty()) {
+      g_R.resize(static_cast<std::size_t>(trials) * 9);
+      g_mu.resize(trials);
+      g_score.resize(trials);
+      g_count.resize(trials);
+      g_local.resize(trials);
+      g_dist.resize(static_cast<std::size_t>(trials) * n);
+    }
+    const int first = on_device;
+    const int last = std::min(trials, std::max(upto, first + std::max(32, first)));
     backends::emdq::R1pArgs ra;
     ra.n = n;
     ra.dims = d;
-    ra.num_trials = trials;
+    ra.num_trials = last - first;
     ra.irls_iterations = opt.irls_iterations;
     ra.x1 = p1.data();
     ra.x2 = p2.data();
-    ra.anchors = order.data();
+    ra.anchors = order.data() + first;
     ra.H = H;
     ra.support_radius2 = rho2;
     ra.kappa = opt.r1p_distance_tolerance;
-    ra.out_local = g_local.data();
-    ra.out_R = g_R.data();
-    ra.out_mu = g_mu.data();
-    ra.out_count = g_count.data();
-    ra.out_score = g_score.data();
-    ra.out_dist = g_dist.data();
+    ra.out_local = g_local.data() + first;
+    ra.out_R = g_R.data() + static_cast<std::size_t>(first) * 9;
+    ra.out_mu = g_mu.data() + first;
+    ra.out_count = g_count.data() + first;
+    ra.out_score = g_score.data() + first;
+    ra.out_dist = g_dist.data() + static_cast<std::size_t>(first) * n;
     NRSLAM_RETURN_IF_ERROR(backends::emdq::cuda::ScoreR1pTrials(ctx, ra));
-  }
+    on_device = last;
+#else
+    (void)upto;
 #endif
+    return Status::Ok();
+  };
+  const bool device_trials = ctx.is_cuda();
+  if (prof.on) prof.ms[0] = prof.Lap();
   for (int k = 0; k < trials; ++k) {
     const int b = order[k];
     if (mask[b]) continue;
@@ -688,7 +727,8 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
     double score = 0;
     bool score_pending = false, fit_pending = false;
     const double* dk = dist.data();
-    if (!g_mu.empty()) {
+    if (device_trials && k >= on_device) NRSLAM_RETURN_IF_ERROR(score_on_device(k + 1));
+    if (device_trials) {
       std::copy(g_R.begin() + 9 * k, g_R.begin() + 9 * k + 9, R);
       m = g_mu[k];
       count = g_count[k];
@@ -784,6 +824,7 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
     const double qf = std::max(0.01, 1.0 - opt.min_inliers / ((1.0 - ratio) * n + 1e-8));
     stop_t = log_fail / std::log(qf);
   }
+  if (prof.on) prof.ms[1] = prof.Lap();
   res.r1p_trials = scored;
   res.r1p_ratio = ratio;
   res.r1p_inlier = mask;
@@ -841,6 +882,7 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
     });
   });
 
+  if (prof.on) prof.ms[2] = prof.Lap();
   // ---- Stage C: EM ----
   const double D = d;
   double sigma2 = H2;
@@ -889,6 +931,7 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
   else
 #endif
     NRSLAM_RETURN_IF_ERROR(backends::emdq::cpu::RunEm(ctx, ea, &st));
+  if (prof.on) prof.ms[3] = prof.Lap();
   const int iter = st.iterations;
   const bool converged = st.converged;
   sigma2 = st.sigma2;
@@ -951,6 +994,14 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
       x2_inliers.push_back(x2[i]);
     }
   trees_ready = false;  // rebuilt by the next CPU field query
+  if (prof.on) {
+    prof.ms[4] = prof.Lap();
+    std::fprintf(stderr,
+                 "emdq profile (%s, %dD, n=%d): setup %.3f, r1p %.3f (%d trials scored, %d on the device), knn %.3f, "
+                 "em %.3f (%d iterations), finish %.3f ms\n",
+                 ctx.is_cuda() ? "cuda" : "cpu", d, n, prof.ms[0], prof.ms[1], scored, on_device, prof.ms[2],
+                 prof.ms[3], iter, prof.ms[4]);
+  }
   if (res.num_inliers < opt.min_inliers)
     return Status(StatusCode::kNotConverged, "Emdq: the EM loop kept " + std::to_string(res.num_inliers) +
                                                  " inlier(s) out of " + std::to_string(n) +
