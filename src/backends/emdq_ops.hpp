@@ -24,8 +24,18 @@ struct EmArgs {
   int dims = 2;
   const V3* x1 = nullptr;
   const V3* x2 = nullptr;
+  // The neighbour graph (n * m2 slots, X1's m2 / 2 nearest then X2's): given here, or, with
+  // nb_ids == nullptr (CUDA backend only), built on the device from the parameters below: the same
+  // neighbour sets as the host grid kNN (keys float(d2) bits then id), slots in ascending id order,
+  // w = exp(-beta d2) + 1e-8, 0 for the self slot with leave_one_out, times (mask_j + 0.1) with
+  // weight_by_mask.
   const std::int32_t* nb_ids = nullptr;
   const double* nb_w = nullptr;
+  int m_nb = 0;  // neighbours per space, self included (m2 = 2 m_nb)
+  double beta = 1;
+  bool leave_one_out = true;
+  bool weight_by_mask = false;
+  const std::uint8_t* r1p_mask = nullptr;  // n entries, with weight_by_mask
   double* p = nullptr;
   Dq* dq = nullptr;
   double* mu = nullptr;

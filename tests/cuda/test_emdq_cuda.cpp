@@ -84,3 +84,39 @@ TEST_CASE("emdq cuda reports the same typed failures", "[cuda][emdq]") {
   REQUIRE(!r.ok());
   CHECK(r.status().code() == StatusCode::kNotConverged);
 }
+
+TEST_CASE("emdq cuda neighbour graph: tied distances and fewer matches than neighbours", "[cuda][emdq]") {
+  // Matches on an integer lattice (many equal distances: the device kNN must break ties by index as
+  // the host's) moved by a rotation and a shift, every 7th one an outlier; and a set smaller than
+  // EmdqOptions::neighbours, where every match is every other one's neighbour.
+  for (int side : {24, 5}) {
+    std::vector<Eigen::Vector2d> a, b;
+    const double c = std::cos(0.1), s = std::sin(0.1);
+    for (int y = 0; y < side; ++y)
+      for (int x = 0; x < side; ++x) {
+        const Eigen::Vector2d p(20.0 * x + 40, 20.0 * y + 30);
+        a.push_back(p);
+        Eigen::Vector2d q(c * p.x() - s * p.y() + 12, s * p.x() + c * p.y() - 7);
+        if (a.size() % 7 == 0) q += Eigen::Vector2d(90 + 3.0 * x, -60 - 2.0 * y);
+        b.push_back(q);
+      }
+    INFO("side " << side << ", " << a.size() << " matches");
+    EmdqOptions o;
+    o.image_width = 640;
+    o.image_height = 480;
+    auto ecpu = Emdq::Create(test::CpuContext(), o).value();
+    auto egpu = Emdq::Create(test::CudaContext(), o).value();
+    auto rc = ecpu.Compute2D(a, b);
+    auto rg = egpu.Compute2D(a, b);
+    REQUIRE(rc.ok());
+    REQUIRE(rg.ok());
+    CHECK(rc->iterations == rg->iterations);
+    CHECK(rc->inlier == rg->inlier);
+    CHECK(rc->num_inliers >= static_cast<int>(a.size() * 6 / 7) - 1);
+    const double H2 = rc->threshold * rc->threshold;
+    for (std::size_t i = 0; i < a.size(); ++i) {
+      REQUIRE(std::abs(rc->p[i] - rg->p[i]) < kPosteriorTol);
+      REQUIRE(std::abs(rc->error2[i] - rg->error2[i]) < kErrorTolRel * H2);
+    }
+  }
+}

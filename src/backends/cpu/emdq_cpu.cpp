@@ -31,6 +31,8 @@ void BlendSingle(const std::int32_t* const* ids, const double* const* kw, int m2
 }  // namespace
 
 Status cpu::RunEm(const Context& ctx, const EmArgs& a, EmStats* stats) {
+  if (a.nb_ids == nullptr || a.nb_w == nullptr)
+    return InternalError("emdq cpu::RunEm: the CPU backend needs the host neighbour graph");
   const int n = a.n;
   std::vector<double> p_prev(n);
   std::vector<Dq> dq_new(n);

@@ -121,6 +121,92 @@ __global__ void __launch_bounds__(kEmThreads) EmLoopKernel(EmDevice a) {
   }
 }
 
+// ---- neighbour graph on the device -------------------------------------------------------------
+// One warp per (match, space): the m_nb smallest keys (float(d2) bits, id) among all n points, the
+// key order of the host grid kNN, so the same neighbour sets. d2 is the host's double sum, rounded
+// step by step without contraction (__dmul_rn / __dadd_rn), so the keys are the host's bit for bit.
+// The k-th key is found by a radix select over the 32 float bits (one ballot per candidate and
+// bit), ties at the threshold taken in id order; the slots are written in ascending id order.
+constexpr int kKnnWarps = 4;
+
+struct KnnDevice {
+  int n, m_nb, m2;
+  const V3* x1;
+  const V3* x2;
+  double beta;
+  bool leave_one_out, weight_by_mask;
+  const std::uint8_t* mask;
+  std::int32_t* ids;
+  double* w;
+};
+
+__device__ __forceinline__ double D2Exact(const V3& a, const V3& b) {
+  const double dx = __dadd_rn(a.x, -b.x), dy = __dadd_rn(a.y, -b.y), dz = __dadd_rn(a.z, -b.z);
+  return __dadd_rn(__dadd_rn(__dmul_rn(dx, dx), __dmul_rn(dy, dy)), __dmul_rn(dz, dz));
+}
+
+__global__ void __launch_bounds__(32 * kKnnWarps) KnnGraphKernel(KnnDevice a) {
+  const int lane = threadIdx.x & 31;
+  const int task = blockIdx.x * kKnnWarps + (threadIdx.x >> 5);
+  if (task >= 2 * a.n) return;  // whole warps leave together
+  const int i = task >> 1, space = task & 1;
+  const V3* P = space == 0 ? a.x1 : a.x2;
+  const V3 q = P[i];
+  // Radix select of the k-th smallest float key (k = m_nb <= n): after the loop `prefix` is its
+  // bit pattern and `below` the number of keys strictly smaller.
+  const int k = a.m_nb;
+  unsigned prefix = 0, fixed = 0;  // bits decided so far
+  int rank = k;                    // rank of the wanted key among those matching the prefix
+  for (int bit = 31; bit >= 0; --bit) {
+    const unsigned probe = 1u << bit;
+    int zeros = 0;
+    for (int base = 0; base < a.n; base += 32) {
+      const int j = base + lane;
+      bool z = false;
+      if (j < a.n) {
+        const unsigned key = __float_as_uint(__double2float_rn(D2Exact(q, P[j])));
+        z = (key & fixed) == prefix && (key & probe) == 0;
+      }
+      zeros += __popc(__ballot_sync(0xffffffffu, z));
+    }
+    if (rank > zeros) {
+      prefix |= probe;
+      rank -= zeros;
+    }
+    fixed |= probe;
+  }
+  // rank keys equal to the threshold are taken (the first ones in id order), all smaller ones.
+  int out = 0, equal_taken = 0;
+  const std::size_t row = static_cast<std::size_t>(i) * a.m2 + static_cast<std::size_t>(space) * a.m_nb;
+  for (int base = 0; base < a.n; base += 32) {
+    const int j = base + lane;
+    double d2 = 0;
+    unsigned key = 0xffffffffu;
+    if (j < a.n) {
+      d2 = D2Exact(q, P[j]);
+      key = __float_as_uint(__double2float_rn(d2));
+    }
+    const bool less = j < a.n && key < prefix;
+    const bool eq = j < a.n && key == prefix;
+    const unsigned eq_mask = __ballot_sync(0xffffffffu, eq);
+    const int eq_before = __popc(eq_mask & ((1u << lane) - 1u));
+    const bool take = less || (eq && equal_taken + eq_before < rank);
+    const unsigned take_mask = __ballot_sync(0xffffffffu, take);
+    if (take) {
+      const std::size_t slot = row + out + __popc(take_mask & ((1u << lane) - 1u));
+      double w = 0.0;
+      if (j != i || !a.leave_one_out) {
+        w = exp(-a.beta * d2) + 1e-8;
+        if (a.weight_by_mask) w *= a.mask[j] + 0.1;
+      }
+      a.ids[slot] = j;
+      a.w[slot] = w;
+    }
+    out += __popc(take_mask);
+    equal_taken += __popc(eq_mask);
+  }
+}
+
 constexpr int kR1pThreads = 256;
 
 // Sums K values over the block (any K <= 16); every thread gets the totals.
@@ -321,8 +407,21 @@ Status RunEm(const Context& ctx, const EmArgs& a, EmStats* stats) {
     int* par = nullptr;
     NRSLAM_CUDA_RETURN_IF_ERROR(sc.Upload(&x1, a.x1, n));
     NRSLAM_CUDA_RETURN_IF_ERROR(sc.Upload(&x2, a.x2, n));
-    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Upload(&ids, a.nb_ids, nm));
-    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Upload(&w, a.nb_w, nm));
+    if (a.nb_ids != nullptr) {
+      NRSLAM_CUDA_RETURN_IF_ERROR(sc.Upload(&ids, a.nb_ids, nm));
+      NRSLAM_CUDA_RETURN_IF_ERROR(sc.Upload(&w, a.nb_w, nm));
+    } else {
+      if (a.m_nb < 1 || a.m_nb > a.n || 2 * a.m_nb != a.m2)
+        return InternalError("emdq cuda::RunEm: bad neighbour count m_nb = " + std::to_string(a.m_nb));
+      NRSLAM_CUDA_RETURN_IF_ERROR(sc.Alloc(&ids, nm));
+      NRSLAM_CUDA_RETURN_IF_ERROR(sc.Alloc(&w, nm));
+      std::uint8_t* mask = nullptr;
+      if (a.weight_by_mask) NRSLAM_CUDA_RETURN_IF_ERROR(sc.Upload(&mask, a.r1p_mask, n));
+      const KnnDevice kd{a.n, a.m_nb, a.m2, x1, x2, a.beta, a.leave_one_out, a.weight_by_mask, mask, ids, w};
+      const unsigned blocks = static_cast<unsigned>((2 * n + kKnnWarps - 1) / kKnnWarps);
+      KnnGraphKernel<<<blocks, 32 * kKnnWarps, 0, s>>>(kd);
+      NRSLAM_CUDA_CHECK_LAUNCH();
+    }
     NRSLAM_CUDA_RETURN_IF_ERROR(sc.Upload(&p, a.p, n));
     NRSLAM_CUDA_RETURN_IF_ERROR(sc.Alloc(&pp, n));
     NRSLAM_CUDA_RETURN_IF_ERROR(sc.Alloc(&e2, n));

@@ -843,44 +843,49 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
   // ---- Stage B: neighbour graph ----
   const int m_nb = std::min(opt.neighbours, n - 1) + 1;  // + self slot
   const int m2 = 2 * m_nb;
-  std::vector<std::int32_t> nb_ids(static_cast<std::size_t>(n) * m2, -1);
-  std::vector<double> nb_w(static_cast<std::size_t>(n) * m2, 0.0);
+  const bool leave_one_out = opt.leave_one_out, weight_by_mask = opt.weight_by_r1p_mask;
+  // On CUDA the graph is built on the device next to the EM loop (the same neighbour sets), unless
+  // the host's local affine refinement needs it.
+  const bool device_graph = ctx.is_cuda() && opt.refine_iterations == 0;
+  std::vector<std::int32_t> nb_ids(device_graph ? 0 : static_cast<std::size_t>(n) * m2, -1);
+  std::vector<double> nb_w(device_graph ? 0 : static_cast<std::size_t>(n) * m2, 0.0);
   // Squared neighbour distances (in the slot's space), kept for the local affine refinement.
   std::vector<double> nb_d2(opt.refine_iterations > 0 ? static_cast<std::size_t>(n) * m2 : 0, 0.0);
   // All-points kNN on uniform bucket grids (same neighbour sets as the kd-tree's, fewer operations).
-  emdq_detail::GridKnn grid1, grid2;
-  grid1.Build(p1.data(), n, d, m_nb);
-  grid2.Build(p2.data(), n, d, m_nb);
-  const bool leave_one_out = opt.leave_one_out, weight_by_mask = opt.weight_by_r1p_mask;
-  ctx.impl().Run([&] {
-    tbb::parallel_for(tbb::blocked_range<int>(0, n, 64), [&](const tbb::blocked_range<int>& rg) {
-      std::vector<std::int32_t> ids(m_nb);
-      std::vector<double> dd(m_nb);
-      std::vector<std::uint64_t> keys;
-      std::vector<double> ex(m_nb);
-      for (int i = rg.begin(); i < rg.end(); ++i) {
-        for (int space = 0; space < 2; ++space) {
-          const auto& grid = space == 0 ? grid1 : grid2;
-          const int c = grid.KnnUnordered(space == 0 ? p1[i] : p2[i], m_nb, ids.data(), dd.data(), keys);
-          // exp(-beta d^2) of the whole list at once (emdq_detail::ExpNonPositive, < 1 ulp).
-          for (int t = 0; t < c; ++t) ex[t] = -beta * dd[t];
-          emdq_detail::ExpNonPositive(ex.data(), ex.data(), c);
-          for (int t = 0; t < c; ++t) {
-            const std::size_t slot = static_cast<std::size_t>(i) * m2 + space * m_nb + t;
-            const int j = ids[t];
-            double w = 0.0;  // self, leave-one-out
-            if (j != i || !leave_one_out) {
-              w = ex[t] + 1e-8;
-              if (weight_by_mask) w *= mask[j] + 0.1;
+  if (!device_graph) {  // host graph
+    emdq_detail::GridKnn grid1, grid2;
+    grid1.Build(p1.data(), n, d, m_nb);
+    grid2.Build(p2.data(), n, d, m_nb);
+    ctx.impl().Run([&] {
+      tbb::parallel_for(tbb::blocked_range<int>(0, n, 64), [&](const tbb::blocked_range<int>& rg) {
+        std::vector<std::int32_t> ids(m_nb);
+        std::vector<double> dd(m_nb);
+        std::vector<std::uint64_t> keys;
+        std::vector<double> ex(m_nb);
+        for (int i = rg.begin(); i < rg.end(); ++i) {
+          for (int space = 0; space < 2; ++space) {
+            const auto& grid = space == 0 ? grid1 : grid2;
+            const int c = grid.KnnUnordered(space == 0 ? p1[i] : p2[i], m_nb, ids.data(), dd.data(), keys);
+            // exp(-beta d^2) of the whole list at once (emdq_detail::ExpNonPositive, < 1 ulp).
+            for (int t = 0; t < c; ++t) ex[t] = -beta * dd[t];
+            emdq_detail::ExpNonPositive(ex.data(), ex.data(), c);
+            for (int t = 0; t < c; ++t) {
+              const std::size_t slot = static_cast<std::size_t>(i) * m2 + space * m_nb + t;
+              const int j = ids[t];
+              double w = 0.0;  // self, leave-one-out
+              if (j != i || !leave_one_out) {
+                w = ex[t] + 1e-8;
+                if (weight_by_mask) w *= mask[j] + 0.1;
+              }
+              nb_ids[slot] = j;
+              nb_w[slot] = w;
+              if (!nb_d2.empty()) nb_d2[slot] = dd[t];
             }
-            nb_ids[slot] = j;
-            nb_w[slot] = w;
-            if (!nb_d2.empty()) nb_d2[slot] = dd[t];
           }
         }
-      }
+      });
     });
-  });
+  }
 
   if (prof.on) prof.ms[2] = prof.Lap();
   // ---- Stage C: EM ----
@@ -907,8 +912,13 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
   ea.dims = d;
   ea.x1 = p1.data();
   ea.x2 = p2.data();
-  ea.nb_ids = nb_ids.data();
-  ea.nb_w = nb_w.data();
+  ea.nb_ids = device_graph ? nullptr : nb_ids.data();
+  ea.nb_w = device_graph ? nullptr : nb_w.data();
+  ea.m_nb = m_nb;
+  ea.beta = beta;
+  ea.leave_one_out = leave_one_out;
+  ea.weight_by_mask = weight_by_mask;
+  ea.r1p_mask = mask.data();
   ea.p = p.data();
   ea.dq = dq_v.data();
   ea.mu = mu_v.data();
