@@ -1,8 +1,9 @@
-// CUDA backend of EMDQ: R1P trial scoring (one block per trial, all trials in one launch), the whole EM loop as one persistent single-block kernel (blending, residual,
-// posterior and re-anchoring per match; block reductions for sigma^2, gamma and the stopping rule;
-// no host round trip between iterations), and field queries as one kernel (per-query k-nearest
-// selection by brute force with index tie-breaking, as the CPU kd-tree, then the shared blend).
-// Plain structs only; the element functions are the ones the CPU backend runs.
+// CUDA backend of EMDQ: R1P trial scoring (one block per trial, the trials of a chunk in one
+// launch); the neighbour graph (one warp per match and space, the host's kNN keys) and the whole EM
+// loop as one persistent single-block kernel (blending, residual, posterior and re-anchoring per
+// match; block reductions for sigma^2, gamma and the stopping rule; no host round trip between
+// iterations); field queries as one kernel, a warp per query (k nearest by (d2, id) as the CPU
+// kd-tree, then the shared blend). Plain structs only; the element functions are the CPU backend's.
 #include <cuda_runtime.h>
 
 #include <vector>
@@ -17,7 +18,6 @@ namespace {
 namespace ke = kernels::emdq;
 
 constexpr int kEmThreads = 1024;
-constexpr int kFieldThreads = 128;
 
 cudaStream_t StreamOf(const Context& ctx) { return static_cast<cudaStream_t>(ctx.impl().stream); }
 
@@ -315,18 +315,6 @@ __global__ void __launch_bounds__(kR1pThreads) R1pTrialsKernel(R1pDevice a) {
 }
 
 // Keeps the k smallest (d2, id) pairs in ascending order (ties by id).
-__device__ void InsertSorted(double d, std::int32_t id, int k, int& count, double* dd, std::int32_t* ids) {
-  if (count == k && !(d < dd[k - 1] || (d == dd[k - 1] && id < ids[k - 1]))) return;
-  int pos = count < k ? count++ : k - 1;
-  while (pos > 0 && (d < dd[pos - 1] || (d == dd[pos - 1] && id < ids[pos - 1]))) {
-    dd[pos] = dd[pos - 1];
-    ids[pos] = ids[pos - 1];
-    --pos;
-  }
-  dd[pos] = d;
-  ids[pos] = id;
-}
-
 struct FieldDevice {
   std::size_t nq;
   const V3* q;
@@ -347,18 +335,88 @@ struct FieldDevice {
   double* ounc;
 };
 
-__global__ void FieldKernel(FieldDevice a) {
-  const std::size_t t = blockIdx.x * static_cast<std::size_t>(blockDim.x) + threadIdx.x;
-  if (t >= a.nq) return;
-  double dd[kMaxFieldK];
-  std::int32_t ids[kMaxFieldK];
+// One warp per query (the per-thread insertion lists of before spilled to local memory and kept
+// a few SMs busy). The k nearest of a candidate set by (d2, id), as InsertSorted / the CPU kd-tree:
+// radix select of the k-th key over the 64 bits of d2 (non-negative doubles order as their bits),
+// ties at the threshold taken in id order, then the <= 64 winners ranked into ascending order in
+// shared memory.
+constexpr int kFieldWarps = 4;
+
+__device__ int WarpKnn(const V3* pts, int n, V3 q, int dims, int k, double* dd, std::int32_t* ids) {
+  const int lane = threadIdx.x & 31;
+  k = min(k, n);
+  if (k <= 0) return 0;
+  unsigned long long prefix = 0, fixed = 0;
+  int rank = k;
+  for (int bit = 62; bit >= 0; --bit) {  // bit 63 (sign) is 0 for every d2
+    const unsigned long long probe = 1ull << bit;
+    int zeros = 0;
+    for (int base = 0; base < n; base += 32) {
+      const int j = base + lane;
+      bool z = false;
+      if (j < n) {
+        const unsigned long long key = static_cast<unsigned long long>(__double_as_longlong(ke::Dist2(pts[j], q, dims)));
+        z = (key & fixed) == prefix && (key & probe) == 0;
+      }
+      zeros += __popc(__ballot_sync(0xffffffffu, z));
+    }
+    if (rank > zeros) {
+      prefix |= probe;
+      rank -= zeros;
+    }
+    fixed |= probe;
+  }
+  // Gather the winners in id order into dd / ids (scratch), then rank them.
+  __shared__ double sd[kFieldWarps][kMaxFieldK];
+  __shared__ std::int32_t si[kFieldWarps][kMaxFieldK];
+  const int w = (threadIdx.x >> 5);
+  int out = 0, equal_taken = 0;
+  for (int base = 0; base < n; base += 32) {
+    const int j = base + lane;
+    double d2 = 0;
+    unsigned long long key = ~0ull;
+    if (j < n) {
+      d2 = ke::Dist2(pts[j], q, dims);
+      key = static_cast<unsigned long long>(__double_as_longlong(d2));
+    }
+    const bool less = j < n && key < prefix;
+    const bool eq = j < n && key == prefix;
+    const unsigned eq_mask = __ballot_sync(0xffffffffu, eq);
+    const bool take = less || (eq && equal_taken + __popc(eq_mask & ((1u << lane) - 1u)) < rank);
+    const unsigned take_mask = __ballot_sync(0xffffffffu, take);
+    if (take) {
+      const int slot = out + __popc(take_mask & ((1u << lane) - 1u));
+      sd[w][slot] = d2;
+      si[w][slot] = j;
+    }
+    out += __popc(take_mask);
+    equal_taken += __popc(eq_mask);
+  }
+  __syncwarp();
+  for (int t = lane; t < k; t += 32) {
+    const double d = sd[w][t];
+    const std::int32_t id = si[w][t];
+    int r = 0;
+    for (int u = 0; u < k; ++u) r += sd[w][u] < d || (sd[w][u] == d && si[w][u] < id);
+    dd[r] = d;
+    ids[r] = id;
+  }
+  __syncwarp();
+  return k;
+}
+
+__global__ void __launch_bounds__(32 * kFieldWarps) FieldKernel(FieldDevice a) {
+  __shared__ double dd[kFieldWarps][kMaxFieldK];
+  __shared__ std::int32_t ids[kFieldWarps][kMaxFieldK];
+  const int lane = threadIdx.x & 31, w = threadIdx.x >> 5;
+  const std::size_t t = blockIdx.x * static_cast<std::size_t>(kFieldWarps) + w;
+  if (t >= a.nq) return;  // whole warps leave together
   const V3 q = a.q[t];
-  int c = 0;
-  for (int j = 0; j < a.ni; ++j) InsertSorted(ke::Dist2(a.x2i[j], q, a.dims), j, a.kf, c, dd, ids);
-  ke::FieldBlend(q, ids, dd, c, a.inl_ids, a.dq, a.mu, a.beta2, a.align, &a.ox[t], &a.odq[t], &a.omu[t]);
-  c = 0;
-  for (int j = 0; j < a.n; ++j) InsertSorted(ke::Dist2(a.x2[j], q, a.dims), j, a.ku, c, dd, ids);
-  a.ounc[t] = ke::FieldUncertainty(ids, dd, c, a.e2, a.unc_mult, a.unc_len2);
+  int c = WarpKnn(a.x2i, a.ni, q, a.dims, a.kf, dd[w], ids[w]);
+  if (lane == 0) ke::FieldBlend(q, ids[w], dd[w], c, a.inl_ids, a.dq, a.mu, a.beta2, a.align, &a.ox[t], &a.odq[t], &a.omu[t]);
+  __syncwarp();
+  c = WarpKnn(a.x2, a.n, q, a.dims, a.ku, dd[w], ids[w]);
+  if (lane == 0) a.ounc[t] = ke::FieldUncertainty(ids[w], dd[w], c, a.e2, a.unc_mult, a.unc_len2);
 }
 
 // Device allocations on the context's stream, freed on scope exit.
@@ -515,7 +573,7 @@ Status EvaluateField(const Context& ctx, const FieldArgs& a) {
     NRSLAM_CUDA_RETURN_IF_ERROR(sc.Alloc(&ounc, nq));
     const FieldDevice d{nq, q, a.num_inliers, x2i, inl, a.n, x2, dq, mu, e2, a.dims, a.k_field, a.k_unc,
                         a.beta2, a.unc_mult, a.unc_len2, a.align_signs, ox, odq, omu, ounc};
-    FieldKernel<<<static_cast<unsigned>((nq + kFieldThreads - 1) / kFieldThreads), kFieldThreads, 0, s>>>(d);
+    FieldKernel<<<static_cast<unsigned>((nq + kFieldWarps - 1) / kFieldWarps), 32 * kFieldWarps, 0, s>>>(d);
     NRSLAM_CUDA_CHECK_LAUNCH();
     NRSLAM_CUDA_RETURN_IF_ERROR(cudaMemcpyAsync(a.out_x, ox, nq * sizeof(V3), cudaMemcpyDeviceToHost, s));
     NRSLAM_CUDA_RETURN_IF_ERROR(cudaMemcpyAsync(a.out_dq, odq, nq * sizeof(Dq), cudaMemcpyDeviceToHost, s));
