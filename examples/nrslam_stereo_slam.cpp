@@ -6,6 +6,7 @@
 //                      [--variant full|emdq-only|refine-only] [--preset default|paper]
 //                      [--solver auto|ceres-cgnr|ceres-eigen-sparse|ceres-suitesparse|gn-pcg]
 //                      [--threads N] [--quiet] [--render-every K]
+//                      [--template-fusion on|off] [--fusion-truncation M] [--fusion-cap W] [--mosaic on|off]
 //                      [--sim-frames N] [--sim-deformation breathing,heartbeat,tool|none]
 //                      [--sim-trajectory scan|hover|orbit] [--sim-seed S]
 //
@@ -35,6 +36,7 @@
 #include <numeric>
 #include <sstream>
 #include <string>
+#include <tuple>
 #include <vector>
 
 #include <opencv2/imgcodecs.hpp>
@@ -59,6 +61,9 @@ void Usage() {
                "                          [--features orb|sift|akaze|native-orb]  front end on every backend\n"
                "                             (default: orb on the CPU, native-orb on the GPU with a CUDA backend)\n"
                "                          [--threads N] [--quiet] [--render-every K]\n"
+               "                          [--template-fusion on|off] depth fusion into the template points (default on)\n"
+               "                          [--fusion-truncation M] [--fusion-cap W]  its band (metres) and weight cap\n"
+               "                          [--mosaic on|off]  the planar-TSDF mosaic (default on)\n"
                "                          [--sim-frames N] [--sim-deformation breathing,heartbeat,tool|none]\n"
                "                          [--sim-trajectory scan|hover|orbit] [--sim-seed S]\n"
                "  without --input: renders a tissue sequence in memory (60 frames) and runs on it\n";
@@ -154,7 +159,10 @@ std::string OptionsJson(const StereoSlamOptions& o, const std::string& preset, c
     << ToString(o.refine.solver) << "\", \"max_iterations\": " << o.refine.max_iterations
     << ", \"arap_weight\": " << Num(o.refine.arap_weight) << ", \"huber_delta_m\": " << Num(o.refine.huber_delta)
     << ", \"prior_weight\": " << Num(o.refine.prior_weight) << "}"
-    << ", \"template\": {\"stride\": " << o.templ.stride << ", \"cell_px\": " << o.templ.cell_px << "}"
+    << ", \"template\": {\"stride\": " << o.templ.stride << ", \"cell_px\": " << o.templ.cell_px
+    << ", \"fuse_depth\": " << (o.templ.fuse_depth ? "true" : "false")
+    << ", \"fusion_truncation_m\": " << Num(o.templ.fusion_truncation)
+    << ", \"fusion_weight_cap\": " << Num(o.templ.fusion_weight_cap) << "}"
     << ", \"mosaic\": {\"enabled\": " << (o.mosaic_enabled ? "true" : "false") << ", \"blending\": \""
     << (o.mosaic.blending == ColorBlending::kMultiBand ? "multi-band" : "linear") << "\"}}";
   return j.str();
@@ -164,7 +172,8 @@ std::string OptionsJson(const StereoSlamOptions& o, const std::string& preset, c
 
 int main(int argc, char** argv) {
   std::string input, format_s = "auto", calibration, out = "out/stereo_slam", backend_s = "auto", variant_s = "full",
-              preset = "default", solver_s, prior_s, features_s, sim_def = "breathing", sim_traj = "scan";
+              preset = "default", solver_s, prior_s, features_s, sim_def = "breathing", sim_traj = "scan",
+              fusion_s, fusion_trunc_s, fusion_cap_s, mosaic_s;
   long long max_frames = -1, threads = 0, sim_frames = 60, sim_seed = 1, render_every = 0;
   bool quiet = false;
   for (int i = 1; i < argc; ++i) {
@@ -194,6 +203,10 @@ int main(int argc, char** argv) {
     else if (a == "--solver") solver_s = v;
     else if (a == "--refine-prior") prior_s = v;
     else if (a == "--features") features_s = v;
+    else if (a == "--template-fusion") fusion_s = v;
+    else if (a == "--fusion-truncation") fusion_trunc_s = v;
+    else if (a == "--fusion-cap") fusion_cap_s = v;
+    else if (a == "--mosaic") mosaic_s = v;
     else if (a == "--sim-deformation") sim_def = v;
     else if (a == "--sim-trajectory") sim_traj = v;
     else if (a == "--max-frames") num = &max_frames;
@@ -239,6 +252,20 @@ int main(int argc, char** argv) {
     const double w = std::strtod(prior_s.c_str(), &end);
     if (end == prior_s.c_str() || *end != '\0') return Fail("--refine-prior: expects a number, got '" + prior_s + "'");
     base.refine.prior_weight = w;  // range checked by StereoSlamOptions::Validate
+  }
+  for (const auto& [flag, text, field] : {std::tuple{"--template-fusion", &fusion_s, &base.templ.fuse_depth},
+                                          std::tuple{"--mosaic", &mosaic_s, &base.mosaic_enabled}}) {
+    if (text->empty()) continue;
+    if (*text != "on" && *text != "off") return Fail(std::string(flag) + ": expects on or off, got '" + *text + "'");
+    *field = *text == "on";
+  }
+  for (const auto& [flag, text, field] : {std::tuple{"--fusion-truncation", &fusion_trunc_s, &base.templ.fusion_truncation},
+                                          std::tuple{"--fusion-cap", &fusion_cap_s, &base.templ.fusion_weight_cap}}) {
+    if (text->empty()) continue;
+    char* end = nullptr;
+    const double x = std::strtod(text->c_str(), &end);
+    if (end == text->c_str() || *end != '\0') return Fail(std::string(flag) + ": expects a number, got '" + *text + "'");
+    *field = x;  // range checked by StereoSlamOptions::Validate
   }
   StereoSlamOptions opt = StereoSlamOptions::ForVariant(*variant, base);
 

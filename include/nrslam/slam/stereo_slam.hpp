@@ -142,6 +142,22 @@ struct NRSLAM_EXPORT SlamTemplateOptions {
   int stride = 8;
   // A pixel cell of cell_px x cell_px that no template point reaches becomes a new point. >= stride
   int cell_px = 8;
+  // Depth fusion into the template points (the seed's planar TSDF, section 2.3; stage "fusion").
+  // After the commit of each tracked frame, every template point in view is projected through the
+  // pose and the deformation; where the frame's depth D at the projected pixel (bilinear when the 4
+  // neighbours agree within the truncation, else the nearest pixel) lies within fusion_truncation of
+  // the point's depth z along the viewing ray (this gate also skips points hidden behind a nearer
+  // surface), the point moves along the ray by the weighted running average of the signed distance:
+  // x_c += (D / z - 1) x_c / (w + 1), mapped to the canonical position by R^T (the displacement field
+  // is taken as locally a translation), and its weight w (1 when created) grows by 1 up to
+  // fusion_weight_cap. Points created this frame are not fused with their own depth.
+  // false: each template point keeps the depth of the one frame that created it.
+  bool fuse_depth = true;
+  // Truncation band of the signed distance along the viewing ray, metres. > 0
+  double fusion_truncation = 0.0025;
+  // Weight cap (a new observation has weight 1; the newest observation's share never falls below
+  // 1 / (cap + 1)). >= 1
+  double fusion_weight_cap = 50.0;
 };
 
 struct NRSLAM_EXPORT StereoSlamOptions {
@@ -160,11 +176,12 @@ struct NRSLAM_EXPORT StereoSlamOptions {
   bool refinement = true;     // false: EMDQ-only
 
   // The defaults: ORB features spread on an 8 x 6 grid, 4-path SGM, 5 mm nodes, 4 nodes per point,
-  // anchored robust rigid split, Ceres refinement with Eigen's sparse Cholesky.
+  // anchored robust rigid split, Ceres refinement with Eigen's sparse Cholesky, depth fused into the
+  // template points (2.5 mm band, weight cap 50).
   static StereoSlamOptions Default();
   // As close to seed 000 as nrslam allows: SIFT (SURF is not in Debian's OpenCV) with at most 1500
   // features and 500 matches, 5 mm nodes, Huber match edges with 1/(e_m+1) weights, ARAP edges, no
-  // dense point-to-plane term, 6 iterations.
+  // dense point-to-plane term, 6 iterations, depth fused into the template points (section 2.3).
   static StereoSlamOptions Paper();
   // Default() with the switch of a variant applied.
   static StereoSlamOptions ForVariant(SlamVariant v, const StereoSlamOptions& base = Default());
@@ -183,7 +200,7 @@ struct SlamMatch {
 };
 
 struct SlamStageTime {
-  std::string stage;  // "stereo", "features", "lift", "emdq", "tracking", "refine", "template", "mosaic"
+  std::string stage;  // "stereo", "features", "lift", "emdq", "tracking", "refine", "fusion", "template", "mosaic"
   double ms = 0;
   BackendKind backend = BackendKind::kCpu;  // where the stage ran
 };
@@ -216,6 +233,7 @@ struct StereoSlamFrame {
   int num_inliers = 0;
   SlamRefineSummary refine;
   std::vector<SlamNewPoint> new_points;
+  int points_fused = 0;          // template points that merged this frame's depth (fuse_depth)
   std::vector<SlamStageTime> timings;
   double total_ms = 0;           // sum of the stages
   BackendKind backend = BackendKind::kCpu;  // what the frame's stages ran on (cpu if any fell back)
@@ -253,6 +271,9 @@ class NRSLAM_EXPORT StereoSlam {
   const Buffer<Float3>& node_displacements() const;
   // Canonical positions of the sparse tracking template (world frame, metres).
   const std::vector<Eigen::Vector3f>& template_points() const;
+  // Fusion weight of each template point (1 when created, + 1 per fused frame, capped at
+  // SlamTemplateOptions::fusion_weight_cap); same order as template_points().
+  const std::vector<float>& template_weights() const;
   // Current (deformed) world positions x_0 + sum_i w_i d_i of all template points.
   Expected<std::vector<Eigen::Vector3f>> DeformedTemplatePoints() const;
   // The same for any canonical points (world frame, metres), e.g. the mosaic's; empty before

@@ -16,6 +16,7 @@
 #include "slam/slam_solver.hpp"
 #include "slam/tracking_update.hpp"
 #include "context_impl.hpp"
+#include "kernels/mosaic_kernels.hpp"
 #include "validate.hpp"
 
 namespace nrslam {
@@ -86,6 +87,7 @@ StereoSlamOptions StereoSlamOptions::Paper() {
   o.refine.max_iterations = 6;
   o.tracking.rigid_fit_robust_scale = 0;  // the seed's plain least-squares split, frame to frame
   o.tracking.anchored_split = false;
+  o.templ.fuse_depth = true;  // section 2.3: each frame's depth is merged into the template (planar TSDF)
   return o;
 }
 
@@ -142,6 +144,10 @@ Status StereoSlamOptions::Validate() const {
     constexpr const char* kOwner = "StereoSlamOptions";
     NRSLAM_CHECK_OPTION(kOwner, templ.stride, templ.stride >= 1, ">= 1");
     NRSLAM_CHECK_OPTION(kOwner, templ.cell_px, templ.cell_px >= templ.stride, ">= stride");
+    NRSLAM_CHECK_OPTION(kOwner, templ.fusion_truncation,
+                        templ.fusion_truncation > 0 && std::isfinite(templ.fusion_truncation), "> 0");
+    NRSLAM_CHECK_OPTION(kOwner, templ.fusion_weight_cap,
+                        templ.fusion_weight_cap >= 1 && std::isfinite(templ.fusion_weight_cap), ">= 1");
   }
   return Status::Ok();
 }
@@ -220,6 +226,7 @@ struct StereoSlam::Impl {
   std::vector<Float3> disp;            // host copy of the displacements
   Buffer<Float3> disp_dev;             // the same on the graph's backend
   std::vector<Eigen::Vector3f> tmpl;   // template canonical positions
+  std::vector<float> tmpl_w;           // their fusion weights
   HostSkinning tmpl_skin;
   Pose pose;                           // last good pose
   BackendKind refine_backend = BackendKind::kCpu;  // where the last refinement ran
@@ -284,6 +291,7 @@ struct StereoSlam::Impl {
     disp_dev = std::move(b).value();
     NRSLAM_RETURN_IF_ERROR(UploadDisplacements());
     tmpl = pts;  // world = this camera
+    tmpl_w.assign(tmpl.size(), 1.f);
     auto s = SkinHost(*graph, tmpl);
     if (!s.ok()) return s.status();
     tmpl_skin = std::move(s).value();
@@ -355,6 +363,7 @@ struct StereoSlam::Impl {
     }
     const std::size_t first = tmpl.size();
     tmpl.insert(tmpl.end(), x0->begin(), x0->end());
+    tmpl_w.resize(tmpl.size(), 1.f);
     for (std::size_t i = 0; i < pix.size(); ++i) pix[i].index = static_cast<std::int32_t>(first + i);
     out->new_points = std::move(pix);
     // Skinning of the whole template when nodes changed, else of the new points only.
@@ -369,6 +378,48 @@ struct StereoSlam::Impl {
       tmpl_skin.w.insert(tmpl_skin.w.end(), s->w.begin(), s->w.end());
     }
     return Status::Ok();
+  }
+
+  // Planar-TSDF fusion of the frame's depth into the template points in view
+  // (SlamTemplateOptions::fuse_depth): returns how many points were merged.
+  int FuseDepth(const cv::Mat& depth_in) {
+    const cv::Mat depth = depth_in.isContinuous() ? depth_in : depth_in.clone();
+    const CameraIntrinsics& K = rig.left;
+    const int W = depth.cols, H = depth.rows;
+    const float* D = depth.ptr<float>();
+    const float trunc = static_cast<float>(opt.templ.fusion_truncation);
+    const float cap = static_cast<float>(opt.templ.fusion_weight_cap);
+    // ProcessDepth stores no depth as 0 and valid depth inside (min_depth, max_depth).
+    const float dmin = std::max(static_cast<float>(opt.tracking.min_depth), 1e-6f);
+    const float dmax = static_cast<float>(opt.tracking.max_depth);
+    const Eigen::Matrix3d Rt = pose.R.transpose();
+    int fused = 0;
+    ctx.impl().Run([&] {
+      fused = tbb::parallel_reduce(
+          tbb::blocked_range<std::size_t>(0, tmpl.size(), 1024), 0,
+          [&](const tbb::blocked_range<std::size_t>& r, int acc) {
+            for (std::size_t p = r.begin(); p < r.end(); ++p) {
+              const Eigen::Vector3d xc = pose.Apply(tmpl[p].cast<double>() + Displacement(tmpl_skin, p, disp));
+              if (!(xc.z() > dmin)) continue;
+              const Eigen::Vector2d uv = K.Project(xc);
+              if (!K.Contains(uv.x(), uv.y())) continue;
+              const float Ds = kernels::SampleDepth(D, W, H, static_cast<float>(uv.x()), static_cast<float>(uv.y()),
+                                                    dmin, dmax, trunc);
+              if (!kernels::DepthValid(Ds, dmin, dmax)) continue;
+              // Signed distance along the ray; beyond the band (a nearer surface hides the point, or
+              // the depth belongs to another surface) nothing is merged.
+              if (!(std::abs(Ds - xc.z()) < trunc)) continue;
+              const float w = tmpl_w[p];
+              const Eigen::Vector3d delta_c = xc * ((Ds / xc.z() - 1.0) / (w + 1.0));
+              tmpl[p] += (Rt * delta_c).cast<float>();
+              tmpl_w[p] = std::min(w + 1.f, cap);
+              ++acc;
+            }
+            return acc;
+          },
+          [](int a, int b) { return a + b; });
+    });
+    return fused;
   }
 
   // Merges the frame into the mosaic through the current pose and deformation.
@@ -543,6 +594,11 @@ struct StereoSlam::Impl {
     ref_disp = disp;
     ref_depth = depth;
     ref_features = std::move(cur_features).value();
+    if (opt.templ.fuse_depth) {
+      t0 = Clock::now();
+      out.points_fused = FuseDepth(depth);
+      out.timings.push_back({"fusion", MsSince(t0)});
+    }
     t0 = Clock::now();
     NRSLAM_RETURN_IF_ERROR(GrowTemplate(depth, &out));
     ref_disp = disp;
@@ -787,6 +843,7 @@ const DeformationGraph& StereoSlam::graph() const {
 }
 const Buffer<Float3>& StereoSlam::node_displacements() const { return impl_->disp_dev; }
 const std::vector<Eigen::Vector3f>& StereoSlam::template_points() const { return impl_->tmpl; }
+const std::vector<float>& StereoSlam::template_weights() const { return impl_->tmpl_w; }
 Expected<std::vector<Eigen::Vector3f>> StereoSlam::DeformPoints(std::span<const Eigen::Vector3f> canonical) const {
   const Impl& im = *impl_;
   std::vector<Eigen::Vector3f> out(canonical.begin(), canonical.end());
