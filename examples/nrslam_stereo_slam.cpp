@@ -6,7 +6,8 @@
 //                      [--variant full|emdq-only|refine-only] [--preset default|paper]
 //                      [--solver auto|ceres-cgnr|ceres-eigen-sparse|ceres-suitesparse|gn-pcg]
 //                      [--threads N] [--quiet] [--render-every K]
-//                      [--template-fusion on|off] [--fusion-truncation M] [--fusion-cap W] [--mosaic on|off]
+//                      [--template-fusion on|off] [--fusion-truncation M] [--fusion-cap W]
+//                      [--fused-reference-depth on|off] [--mosaic on|off]
 //                      [--sim-frames N] [--sim-deformation breathing,heartbeat,tool|none]
 //                      [--sim-trajectory scan|hover|orbit] [--sim-seed S]
 //
@@ -63,6 +64,8 @@ void Usage() {
                "                          [--threads N] [--quiet] [--render-every K]\n"
                "                          [--template-fusion on|off] depth fusion into the template points (default on)\n"
                "                          [--fusion-truncation M] [--fusion-cap W]  its band (metres) and weight cap\n"
+               "                          [--fused-reference-depth on|off] matches lifted with the template-corrected\n"
+               "                             depth at their reference end (default on)\n"
                "                          [--mosaic on|off]  the planar-TSDF mosaic (default on)\n"
                "                          [--sim-frames N] [--sim-deformation breathing,heartbeat,tool|none]\n"
                "                          [--sim-trajectory scan|hover|orbit] [--sim-seed S]\n"
@@ -162,7 +165,8 @@ std::string OptionsJson(const StereoSlamOptions& o, const std::string& preset, c
     << ", \"template\": {\"stride\": " << o.templ.stride << ", \"cell_px\": " << o.templ.cell_px
     << ", \"fuse_depth\": " << (o.templ.fuse_depth ? "true" : "false")
     << ", \"fusion_truncation_m\": " << Num(o.templ.fusion_truncation)
-    << ", \"fusion_weight_cap\": " << Num(o.templ.fusion_weight_cap) << "}"
+    << ", \"fusion_weight_cap\": " << Num(o.templ.fusion_weight_cap)
+    << ", \"fused_reference_depth\": " << (o.templ.fused_reference_depth ? "true" : "false") << "}"
     << ", \"mosaic\": {\"enabled\": " << (o.mosaic_enabled ? "true" : "false") << ", \"blending\": \""
     << (o.mosaic.blending == ColorBlending::kMultiBand ? "multi-band" : "linear") << "\"}}";
   return j.str();
@@ -173,7 +177,7 @@ std::string OptionsJson(const StereoSlamOptions& o, const std::string& preset, c
 int main(int argc, char** argv) {
   std::string input, format_s = "auto", calibration, out = "out/stereo_slam", backend_s = "auto", variant_s = "full",
               preset = "default", solver_s, prior_s, features_s, sim_def = "breathing", sim_traj = "scan",
-              fusion_s, fusion_trunc_s, fusion_cap_s, mosaic_s;
+              fusion_s, fusion_trunc_s, fusion_cap_s, fused_ref_s, mosaic_s;
   long long max_frames = -1, threads = 0, sim_frames = 60, sim_seed = 1, render_every = 0;
   bool quiet = false;
   for (int i = 1; i < argc; ++i) {
@@ -206,6 +210,7 @@ int main(int argc, char** argv) {
     else if (a == "--template-fusion") fusion_s = v;
     else if (a == "--fusion-truncation") fusion_trunc_s = v;
     else if (a == "--fusion-cap") fusion_cap_s = v;
+    else if (a == "--fused-reference-depth") fused_ref_s = v;
     else if (a == "--mosaic") mosaic_s = v;
     else if (a == "--sim-deformation") sim_def = v;
     else if (a == "--sim-trajectory") sim_traj = v;
@@ -254,6 +259,7 @@ int main(int argc, char** argv) {
     base.refine.prior_weight = w;  // range checked by StereoSlamOptions::Validate
   }
   for (const auto& [flag, text, field] : {std::tuple{"--template-fusion", &fusion_s, &base.templ.fuse_depth},
+                                          std::tuple{"--fused-reference-depth", &fused_ref_s, &base.templ.fused_reference_depth},
                                           std::tuple{"--mosaic", &mosaic_s, &base.mosaic_enabled}}) {
     if (text->empty()) continue;
     if (*text != "on" && *text != "off") return Fail(std::string(flag) + ": expects on or off, got '" + *text + "'");

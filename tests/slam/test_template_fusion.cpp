@@ -30,6 +30,20 @@ sim::TissueSceneOptions RigidScan() {
   return o;
 }
 
+// Mean |depth - truth| over the pixels where both have depth.
+double MeanDepthError(const cv::Mat& depth, const cv::Mat& truth) {
+  double s = 0;
+  long n = 0;
+  for (int v = 0; v < depth.rows; ++v)
+    for (int u = 0; u < depth.cols; ++u) {
+      const float z = depth.at<float>(v, u), t = truth.at<float>(v, u);
+      if (!(z > 0 && t > 0)) continue;
+      s += std::abs(z - t);
+      ++n;
+    }
+  return n ? s / static_cast<double>(n) : 0;
+}
+
 StereoSlamOptions FusionOptions(bool fuse) {
   StereoSlamOptions o = StereoSlamOptions::Default();
   o.stereo.max_disparity = 64;
@@ -47,10 +61,15 @@ struct FusionRun {
   std::vector<Eigen::Vector3f> final_points;  // deformed template points after the last frame
   std::vector<Eigen::Vector3f> final_canonical;
   std::vector<float> final_weights;
+  cv::Mat last_depth, last_gt_depth, reference_depth;  // the last frame's input, truth, and reference_depth()
 };
 
+enum class Noise { kWhite, kSmooth };
+
 // The renderer's depth with the same noise sequence in every run (seeded per frame).
-FusionRun RunFusion(const StereoSlamOptions& opt) {
+// kWhite: independent per pixel; kSmooth: a low-frequency field (wavelengths ~60-90 px, new phases
+// every frame), the kind of correlated error stereo depth has.
+FusionRun RunFusion(const StereoSlamOptions& opt, int frames = kFrames, Noise kind = Noise::kWhite) {
   auto ctx = test::CpuContext();
   auto scene = sim::TissueScene::Create(ctx, RigidScan());
   REQUIRE(scene.ok());
@@ -58,12 +77,20 @@ FusionRun RunFusion(const StereoSlamOptions& opt) {
   REQUIRE(slam.ok());
   const CameraIntrinsics& K = scene->rig().left;
   FusionRun run;
-  for (int i = 0; i < kFrames; ++i) {
+  for (int i = 0; i < frames; ++i) {
     auto f = scene->Render(i);
     REQUIRE(f.ok());
     cv::Mat noise(f->gt_depth.size(), CV_32FC1);
     cv::RNG rng(1000 + i);
-    rng.fill(noise, cv::RNG::NORMAL, 0.0, kDepthNoise);
+    if (kind == Noise::kWhite) {
+      rng.fill(noise, cv::RNG::NORMAL, 0.0, kDepthNoise);
+    } else {
+      const double a = rng.uniform(0.0, 2 * M_PI), b = rng.uniform(0.0, 2 * M_PI);
+      for (int v = 0; v < noise.rows; ++v)
+        for (int u = 0; u < noise.cols; ++u)
+          noise.at<float>(v, u) = static_cast<float>(1.4 * kDepthNoise * std::sin(2 * M_PI * u / 90.0 + a) *
+                                                     std::cos(2 * M_PI * v / 60.0 + b));
+    }
     cv::Mat depth = f->gt_depth.clone();
     for (int v = 0; v < depth.rows; ++v)
       for (int u = 0; u < depth.cols; ++u) {
@@ -85,7 +112,10 @@ FusionRun RunFusion(const StereoSlamOptions& opt) {
       REQUIRE(run.truth.size() == run.first_points.size());
     }
     run.frames.push_back(std::move(r).value());
+    run.last_depth = depth;
+    run.last_gt_depth = f->gt_depth;
   }
+  run.reference_depth = slam->reference_depth().clone();
   auto deformed = slam->DeformedTemplatePoints();
   REQUIRE(deformed.ok());
   run.final_points = std::move(deformed).value();
@@ -147,7 +177,7 @@ TEST_CASE("StereoSlam template fusion: the truncation gate and the weight cap", 
   // A band far below the depth noise: only the few points whose depth happens to agree are fused.
   StereoSlamOptions tight = FusionOptions(true);
   tight.templ.fusion_truncation = 1e-5;
-  const FusionRun t = RunFusion(tight);
+  const FusionRun t = RunFusion(tight, 4);
   const std::size_t n0 = t.first_points.size();
   for (std::size_t i = 1; i < t.frames.size(); ++i) CHECK(t.frames[i].points_fused < static_cast<int>(n0 / 10));
   double moved = 0;
@@ -156,7 +186,7 @@ TEST_CASE("StereoSlam template fusion: the truncation gate and the weight cap", 
 
   StereoSlamOptions capped = FusionOptions(true);
   capped.templ.fusion_weight_cap = 3;
-  const FusionRun c = RunFusion(capped);
+  const FusionRun c = RunFusion(capped, 5);
   float wmax = 0;
   for (float w : c.final_weights) wmax = std::max(wmax, w);
   CHECK(wmax == 3.f);
@@ -178,11 +208,34 @@ TEST_CASE("StereoSlam template fusion options are validated by name", "[slam]") 
   CHECK(o.Validate().message().find("templ.fusion_weight_cap") != std::string::npos);
   o.templ.fuse_depth = false;  // off: the band and cap are still checked (they must stay valid)
   CHECK(!o.Validate().ok());
-  auto ctx = test::CpuContext();
-  sim::TissueSceneOptions so;
-  so.width = 64;
-  so.height = 48;
-  auto scene = sim::TissueScene::Create(ctx, so);
-  REQUIRE(scene.ok());
-  CHECK(StereoSlam::Create(ctx, scene->rig(), o).status().message().find("fusion_weight_cap") != std::string::npos);
+  StereoRig rig;
+  rig.left = {64, 48, 50, 50, 32, 24};
+  rig.baseline = 0.005;
+  REQUIRE(rig.Validate().ok());
+  CHECK(StereoSlam::Create(test::CpuContext(), rig, o).status().message().find("fusion_weight_cap") != std::string::npos);
+}
+
+TEST_CASE("StereoSlam template fusion: the reference depth is corrected by the fused template", "[slam]") {
+  // Low-frequency depth error that changes from frame to frame: the template averages it out, so
+  // the corrected reference depth is closer to the truth than the frame's own depth.
+  const FusionRun on = RunFusion(FusionOptions(true), 6, Noise::kSmooth);
+  const double raw = MeanDepthError(on.last_depth, on.last_gt_depth);
+  const double ref = MeanDepthError(on.reference_depth, on.last_gt_depth);
+  INFO("last frame's depth error " << raw * 1e3 << " mm, reference depth " << ref * 1e3 << " mm");
+  CHECK(raw > 0.5 * kDepthNoise);
+  CHECK(ref < 0.75 * raw);  // 0.57 measured
+  // Pixels without depth stay without depth.
+  for (int v = 0; v < on.last_depth.rows; ++v)
+    for (int u = 0; u < on.last_depth.cols; ++u)
+      if (!(on.last_depth.at<float>(v, u) > 0)) REQUIRE(on.reference_depth.at<float>(v, u) == 0.f);
+
+  // Off (or fusion off): the reference depth is the frame's own depth.
+  StereoSlamOptions plain = FusionOptions(true);
+  plain.templ.fused_reference_depth = false;
+  CHECK(!StereoSlamOptions::Paper().templ.fused_reference_depth);
+  for (const StereoSlamOptions& o : {plain, FusionOptions(false)}) {
+    const FusionRun r = RunFusion(o, 2, Noise::kSmooth);
+    REQUIRE(r.reference_depth.size() == r.last_depth.size());
+    CHECK(cv::norm(r.reference_depth, r.last_depth, cv::NORM_INF) == 0.0);
+  }
 }

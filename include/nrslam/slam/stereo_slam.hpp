@@ -158,6 +158,15 @@ struct NRSLAM_EXPORT SlamTemplateOptions {
   // Weight cap (a new observation has weight 1; the newest observation's share never falls below
   // 1 / (cap + 1)). >= 1
   double fusion_weight_cap = 50.0;
+  // Frame-to-model lifting of the reference end of the matches: after the fusion, the mean of
+  // (fused depth - this frame's depth) over the points merged in each cell_px x cell_px cell,
+  // interpolated bilinearly between the cells that have merges, is added to this frame's depth,
+  // and the next frame's matches are lifted at their reference end with that corrected depth
+  // (reference_depth()). The stereo error is spatially correlated (a low-frequency part that
+  // changes from frame to frame); taking it from the template, which averages many frames, keeps
+  // that part out of the frame-to-frame motion. The current end keeps its own stereo depth.
+  // Ignored when fuse_depth is false.
+  bool fused_reference_depth = true;
 };
 
 struct NRSLAM_EXPORT StereoSlamOptions {
@@ -177,11 +186,13 @@ struct NRSLAM_EXPORT StereoSlamOptions {
 
   // The defaults: ORB features spread on an 8 x 6 grid, 4-path SGM, 5 mm nodes, 4 nodes per point,
   // anchored robust rigid split, Ceres refinement with Eigen's sparse Cholesky, depth fused into the
-  // template points (2.5 mm band, weight cap 50).
+  // template points (2.5 mm band, weight cap 50) and the reference end of the matches lifted with
+  // the template-corrected depth.
   static StereoSlamOptions Default();
   // As close to seed 000 as nrslam allows: SIFT (SURF is not in Debian's OpenCV) with at most 1500
   // features and 500 matches, 5 mm nodes, Huber match edges with 1/(e_m+1) weights, ARAP edges, no
-  // dense point-to-plane term, 6 iterations, depth fused into the template points (section 2.3).
+  // dense point-to-plane term, 6 iterations, depth fused into the template points (section 2.3),
+  // matches lifted with stereo depth at both ends (no template-corrected reference depth).
   static StereoSlamOptions Paper();
   // Default() with the switch of a variant applied.
   static StereoSlamOptions ForVariant(SlamVariant v, const StereoSlamOptions& base = Default());
@@ -271,6 +282,10 @@ class NRSLAM_EXPORT StereoSlam {
   const Buffer<Float3>& node_displacements() const;
   // Canonical positions of the sparse tracking template (world frame, metres).
   const std::vector<Eigen::Vector3f>& template_points() const;
+  // The depth the next frame's matches are lifted with at their reference end: the last tracked
+  // frame's (CV_32FC1 metres, 0 = none), corrected by the fused template when
+  // SlamTemplateOptions::fused_reference_depth; empty before the first frame.
+  const cv::Mat& reference_depth() const;
   // Fusion weight of each template point (1 when created, + 1 per fused frame, capped at
   // SlamTemplateOptions::fusion_weight_cap); same order as template_points().
   const std::vector<float>& template_weights() const;

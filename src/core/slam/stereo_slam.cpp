@@ -88,6 +88,7 @@ StereoSlamOptions StereoSlamOptions::Paper() {
   o.tracking.rigid_fit_robust_scale = 0;  // the seed's plain least-squares split, frame to frame
   o.tracking.anchored_split = false;
   o.templ.fuse_depth = true;  // section 2.3: each frame's depth is merged into the template (planar TSDF)
+  o.templ.fused_reference_depth = false;  // the seed lifts both ends of a match with stereo depth
   return o;
 }
 
@@ -235,6 +236,8 @@ struct StereoSlam::Impl {
   cv::Mat ref_depth;
   FeatureSet ref_features;
   std::vector<std::int32_t> cell_of;  // GrowTemplate's work buffer
+  std::vector<std::int32_t> fuse_cell;  // FuseDepth's work buffers
+  std::vector<float> fuse_residual;
   Pose ref_pose;
   std::vector<Float3> ref_disp;
 
@@ -381,8 +384,9 @@ struct StereoSlam::Impl {
   }
 
   // Planar-TSDF fusion of the frame's depth into the template points in view
-  // (SlamTemplateOptions::fuse_depth): returns how many points were merged.
-  int FuseDepth(const cv::Mat& depth_in) {
+  // (SlamTemplateOptions::fuse_depth): returns how many points were merged. With `reference`, also
+  // the frame's depth corrected by the fused template (SlamTemplateOptions::fused_reference_depth).
+  int FuseDepth(const cv::Mat& depth_in, cv::Mat* reference) {
     const cv::Mat depth = depth_in.isContinuous() ? depth_in : depth_in.clone();
     const CameraIntrinsics& K = rig.left;
     const int W = depth.cols, H = depth.rows;
@@ -394,6 +398,12 @@ struct StereoSlam::Impl {
     const float dmax = static_cast<float>(opt.tracking.max_depth);
     const Eigen::Matrix3d Rt = pose.R.transpose();
     int fused = 0;
+    // Per merged point: its cell and the fused depth minus the frame's depth there.
+    const int cs = opt.templ.cell_px, gw = (W + cs - 1) / cs, gh = (H + cs - 1) / cs;
+    if (reference) {
+      fuse_cell.assign(tmpl.size(), -1);
+      fuse_residual.resize(tmpl.size());
+    }
     ctx.impl().Run([&] {
       fused = tbb::parallel_reduce(
           tbb::blocked_range<std::size_t>(0, tmpl.size(), 1024), 0,
@@ -413,12 +423,55 @@ struct StereoSlam::Impl {
               const Eigen::Vector3d delta_c = xc * ((Ds / xc.z() - 1.0) / (w + 1.0));
               tmpl[p] += (Rt * delta_c).cast<float>();
               tmpl_w[p] = std::min(w + 1.f, cap);
+              if (reference) {
+                const int iu = std::clamp(static_cast<int>(std::lround(uv.x())), 0, W - 1);
+                const int iv = std::clamp(static_cast<int>(std::lround(uv.y())), 0, H - 1);
+                fuse_cell[p] = (iv / cs) * gw + iu / cs;
+                fuse_residual[p] = static_cast<float>(xc.z() + delta_c.z() - Ds);
+              }
               ++acc;
             }
             return acc;
           },
           [](int a, int b) { return a + b; });
     });
+    if (reference) {
+      // Mean residual per cell, interpolated bilinearly between cell centres with the cells that
+      // have merges only (normalised), added to the frame's depth where it has depth.
+      cv::Mat sum = cv::Mat::zeros(gh, gw, CV_32FC1), has = cv::Mat::zeros(gh, gw, CV_32FC1);
+      std::vector<int> count(static_cast<std::size_t>(gw) * gh, 0);
+      float* ps = sum.ptr<float>();
+      float* ph = has.ptr<float>();
+      for (std::size_t p = 0; p < tmpl.size(); ++p) {
+        if (fuse_cell[p] < 0) continue;
+        ps[fuse_cell[p]] += fuse_residual[p];
+        ++count[fuse_cell[p]];
+      }
+      for (int i = 0; i < gw * gh; ++i)
+        if (count[i] > 0) {
+          ps[i] /= static_cast<float>(count[i]);
+          ph[i] = 1.f;
+        }
+      cv::Mat corr, norm;
+      cv::resize(sum, corr, cv::Size(W, H), 0, 0, cv::INTER_LINEAR);
+      cv::resize(has, norm, cv::Size(W, H), 0, 0, cv::INTER_LINEAR);
+      cv::Mat out(H, W, CV_32FC1);
+      ctx.impl().Run([&] {
+        tbb::parallel_for(tbb::blocked_range<int>(0, H, 16), [&](const tbb::blocked_range<int>& r) {
+          for (int v = r.begin(); v < r.end(); ++v) {
+            const float* d = depth.ptr<float>(v);
+            const float* c = corr.ptr<float>(v);
+            const float* n = norm.ptr<float>(v);
+            float* o = out.ptr<float>(v);
+            for (int u = 0; u < W; ++u) {
+              const float z = d[u] > 0 && n[u] > 1e-3f ? d[u] + c[u] / n[u] : d[u];
+              o[u] = kernels::DepthValid(z, dmin, dmax) || z == 0.f ? z : 0.f;
+            }
+          }
+        });
+      });
+      *reference = std::move(out);
+    }
     return fused;
   }
 
@@ -596,7 +649,9 @@ struct StereoSlam::Impl {
     ref_features = std::move(cur_features).value();
     if (opt.templ.fuse_depth) {
       t0 = Clock::now();
-      out.points_fused = FuseDepth(depth);
+      cv::Mat reference;
+      out.points_fused = FuseDepth(depth, opt.templ.fused_reference_depth ? &reference : nullptr);
+      if (opt.templ.fused_reference_depth) ref_depth = std::move(reference);
       out.timings.push_back({"fusion", MsSince(t0)});
     }
     t0 = Clock::now();
@@ -844,6 +899,7 @@ const DeformationGraph& StereoSlam::graph() const {
 const Buffer<Float3>& StereoSlam::node_displacements() const { return impl_->disp_dev; }
 const std::vector<Eigen::Vector3f>& StereoSlam::template_points() const { return impl_->tmpl; }
 const std::vector<float>& StereoSlam::template_weights() const { return impl_->tmpl_w; }
+const cv::Mat& StereoSlam::reference_depth() const { return impl_->ref_depth; }
 Expected<std::vector<Eigen::Vector3f>> StereoSlam::DeformPoints(std::span<const Eigen::Vector3f> canonical) const {
   const Impl& im = *impl_;
   std::vector<Eigen::Vector3f> out(canonical.begin(), canonical.end());
