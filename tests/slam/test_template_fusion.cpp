@@ -223,7 +223,7 @@ TEST_CASE("StereoSlam template fusion: the reference depth is corrected by the f
   const double ref = MeanDepthError(on.reference_depth, on.last_gt_depth);
   INFO("last frame's depth error " << raw * 1e3 << " mm, reference depth " << ref * 1e3 << " mm");
   CHECK(raw > 0.5 * kDepthNoise);
-  CHECK(ref < 0.75 * raw);  // 0.57 measured
+  CHECK(ref < 0.75 * raw);  // 0.53 measured
   // Pixels without depth stay without depth.
   for (int v = 0; v < on.last_depth.rows; ++v)
     for (int u = 0; u < on.last_depth.cols; ++u)

@@ -452,9 +452,11 @@ struct StereoSlam::Impl {
           ps[i] /= static_cast<float>(count[i]);
           ph[i] = 1.f;
         }
+      // To the whole cells (gw cs x gh cs pixels, so that cell centres land on the cells' pixels),
+      // of which the image is the top-left W x H.
       cv::Mat corr, norm;
-      cv::resize(sum, corr, cv::Size(W, H), 0, 0, cv::INTER_LINEAR);
-      cv::resize(has, norm, cv::Size(W, H), 0, 0, cv::INTER_LINEAR);
+      cv::resize(sum, corr, cv::Size(gw * cs, gh * cs), 0, 0, cv::INTER_LINEAR);
+      cv::resize(has, norm, cv::Size(gw * cs, gh * cs), 0, 0, cv::INTER_LINEAR);
       cv::Mat out(H, W, CV_32FC1);
       ctx.impl().Run([&] {
         tbb::parallel_for(tbb::blocked_range<int>(0, H, 16), [&](const tbb::blocked_range<int>& r) {
