@@ -160,9 +160,9 @@ struct NRSLAM_EXPORT SlamTemplateOptions {
   double fusion_weight_cap = 50.0;
   // Frame-to-model lifting of the reference end of the matches: after the fusion, the mean of
   // (fused depth - this frame's depth) over the points merged in each cell_px x cell_px cell,
-  // interpolated bilinearly between the cells that have merges, is added to this frame's depth,
-  // and the next frame's matches are lifted at their reference end with that corrected depth
-  // (reference_depth()). The stereo error is spatially correlated (a low-frequency part that
+  // interpolated bilinearly between the centres of the cells that have merges, corrects this
+  // frame's depth, and the next frame's matches are lifted at their reference end with the
+  // corrected depth of their pixel (reference_depth() gives the whole corrected map). The stereo error is spatially correlated (a low-frequency part that
   // changes from frame to frame); taking it from the template, which averages many frames, keeps
   // that part out of the frame-to-frame motion. The current end keeps its own stereo depth.
   // Ignored when fuse_depth is false.
@@ -284,8 +284,10 @@ class NRSLAM_EXPORT StereoSlam {
   const std::vector<Eigen::Vector3f>& template_points() const;
   // The depth the next frame's matches are lifted with at their reference end: the last tracked
   // frame's (CV_32FC1 metres, 0 = none), corrected by the fused template when
-  // SlamTemplateOptions::fused_reference_depth; empty before the first frame.
-  const cv::Mat& reference_depth() const;
+  // SlamTemplateOptions::fused_reference_depth (a corrected value outside the depth range keeps
+  // the frame's); empty before the first frame. Built on each call (a diagnostic: tracking applies
+  // the correction at the matches' pixels only).
+  cv::Mat reference_depth() const;
   // Fusion weight of each template point (1 when created, + 1 per fused frame, capped at
   // SlamTemplateOptions::fusion_weight_cap); same order as template_points().
   const std::vector<float>& template_weights() const;

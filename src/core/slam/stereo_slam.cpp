@@ -204,6 +204,34 @@ Eigen::Vector3d Displacement(const HostSkinning& s, std::size_t p, const std::ve
   return o;
 }
 
+// The reference depth's correction by the fused template (SlamTemplateOptions::fused_reference_depth):
+// the mean (fused depth - frame depth) of the points merged in each cs x cs pixel cell, read at a
+// pixel by bilinear interpolation between cell centres over the cells that have merges
+// (normalised; borders replicate). Empty: no correction.
+struct DepthCorrection {
+  int cs = 0, gw = 0, gh = 0;
+  std::vector<float> mean;  // per cell, 0 where none
+  std::vector<float> has;   // 1 where the cell has merges
+  bool empty() const { return mean.empty(); }
+  // The correction at pixel (u, v), and whether any cell near it had merges.
+  bool At(int u, int v, float* c) const {
+    const float fx = (u + 0.5f) / cs - 0.5f, fy = (v + 0.5f) / cs - 0.5f;
+    const int x0 = static_cast<int>(std::floor(fx)), y0 = static_cast<int>(std::floor(fy));
+    const float a = fx - x0, b = fy - y0;
+    float num = 0, den = 0;
+    for (int dy = 0; dy < 2; ++dy)
+      for (int dx = 0; dx < 2; ++dx) {
+        const int x = std::clamp(x0 + dx, 0, gw - 1), y = std::clamp(y0 + dy, 0, gh - 1);
+        const float w = (dx ? a : 1 - a) * (dy ? b : 1 - b);
+        num += w * mean[y * gw + x];
+        den += w * has[y * gw + x];
+      }
+    if (!(den > 1e-3f)) return false;
+    *c = num / den;
+    return true;
+  }
+};
+
 double RotationAngleDeg(const Eigen::Matrix3d& R) {
   const double c = std::clamp((R.trace() - 1.0) / 2.0, -1.0, 1.0);
   return std::acos(c) * 180.0 / M_PI;
@@ -238,6 +266,7 @@ struct StereoSlam::Impl {
   std::vector<std::int32_t> cell_of;  // GrowTemplate's work buffer
   std::vector<std::int32_t> fuse_cell;  // FuseDepth's work buffers
   std::vector<float> fuse_residual;
+  DepthCorrection ref_correction;       // of ref_depth by the fused template; empty: none
   Pose ref_pose;
   std::vector<Float3> ref_disp;
 
@@ -384,9 +413,10 @@ struct StereoSlam::Impl {
   }
 
   // Planar-TSDF fusion of the frame's depth into the template points in view
-  // (SlamTemplateOptions::fuse_depth): returns how many points were merged. With `reference`, also
-  // the frame's depth corrected by the fused template (SlamTemplateOptions::fused_reference_depth).
-  int FuseDepth(const cv::Mat& depth_in, cv::Mat* reference) {
+  // (SlamTemplateOptions::fuse_depth): returns how many points were merged. With `correction`,
+  // also the correction of this frame's depth by the fused template, per cell
+  // (SlamTemplateOptions::fused_reference_depth).
+  int FuseDepth(const cv::Mat& depth_in, DepthCorrection* correction) {
     const cv::Mat depth = depth_in.isContinuous() ? depth_in : depth_in.clone();
     const CameraIntrinsics& K = rig.left;
     const int W = depth.cols, H = depth.rows;
@@ -400,7 +430,7 @@ struct StereoSlam::Impl {
     int fused = 0;
     // Per merged point: its cell and the fused depth minus the frame's depth there.
     const int cs = opt.templ.cell_px, gw = (W + cs - 1) / cs, gh = (H + cs - 1) / cs;
-    if (reference) {
+    if (correction) {
       fuse_cell.assign(tmpl.size(), -1);
       fuse_residual.resize(tmpl.size());
     }
@@ -423,7 +453,7 @@ struct StereoSlam::Impl {
               const Eigen::Vector3d delta_c = xc * ((Ds / xc.z() - 1.0) / (w + 1.0));
               tmpl[p] += (Rt * delta_c).cast<float>();
               tmpl_w[p] = std::min(w + 1.f, cap);
-              if (reference) {
+              if (correction) {
                 const int iu = std::clamp(static_cast<int>(std::lround(uv.x())), 0, W - 1);
                 const int iv = std::clamp(static_cast<int>(std::lround(uv.y())), 0, H - 1);
                 fuse_cell[p] = (iv / cs) * gw + iu / cs;
@@ -435,44 +465,24 @@ struct StereoSlam::Impl {
           },
           [](int a, int b) { return a + b; });
     });
-    if (reference) {
-      // Mean residual per cell, interpolated bilinearly between cell centres with the cells that
-      // have merges only (normalised), added to the frame's depth where it has depth.
-      cv::Mat sum = cv::Mat::zeros(gh, gw, CV_32FC1), has = cv::Mat::zeros(gh, gw, CV_32FC1);
-      std::vector<int> count(static_cast<std::size_t>(gw) * gh, 0);
-      float* ps = sum.ptr<float>();
-      float* ph = has.ptr<float>();
+    if (correction) {
+      DepthCorrection& c = *correction;
+      c.cs = cs;
+      c.gw = gw;
+      c.gh = gh;
+      c.mean.assign(static_cast<std::size_t>(gw) * gh, 0.f);
+      c.has.assign(c.mean.size(), 0.f);
+      std::vector<int> count(c.mean.size(), 0);
       for (std::size_t p = 0; p < tmpl.size(); ++p) {
         if (fuse_cell[p] < 0) continue;
-        ps[fuse_cell[p]] += fuse_residual[p];
+        c.mean[fuse_cell[p]] += fuse_residual[p];
         ++count[fuse_cell[p]];
       }
-      for (int i = 0; i < gw * gh; ++i)
+      for (std::size_t i = 0; i < c.mean.size(); ++i)
         if (count[i] > 0) {
-          ps[i] /= static_cast<float>(count[i]);
-          ph[i] = 1.f;
+          c.mean[i] /= static_cast<float>(count[i]);
+          c.has[i] = 1.f;
         }
-      // To the whole cells (gw cs x gh cs pixels, so that cell centres land on the cells' pixels),
-      // of which the image is the top-left W x H.
-      cv::Mat corr, norm;
-      cv::resize(sum, corr, cv::Size(gw * cs, gh * cs), 0, 0, cv::INTER_LINEAR);
-      cv::resize(has, norm, cv::Size(gw * cs, gh * cs), 0, 0, cv::INTER_LINEAR);
-      cv::Mat out(H, W, CV_32FC1);
-      ctx.impl().Run([&] {
-        tbb::parallel_for(tbb::blocked_range<int>(0, H, 16), [&](const tbb::blocked_range<int>& r) {
-          for (int v = r.begin(); v < r.end(); ++v) {
-            const float* d = depth.ptr<float>(v);
-            const float* c = corr.ptr<float>(v);
-            const float* n = norm.ptr<float>(v);
-            float* o = out.ptr<float>(v);
-            for (int u = 0; u < W; ++u) {
-              const float z = d[u] > 0 && n[u] > 1e-3f ? d[u] + c[u] / n[u] : d[u];
-              o[u] = kernels::DepthValid(z, dmin, dmax) || z == 0.f ? z : 0.f;
-            }
-          }
-        });
-      });
-      *reference = std::move(out);
     }
     return fused;
   }
@@ -517,6 +527,16 @@ struct StereoSlam::Impl {
     auto lifted = LiftMatchesTo3D(*fm, ref_depth, depth, rig.left, rig.left, 1.0, opt.tracking.min_depth,
                                   opt.tracking.max_depth);
     if (!lifted.ok()) return lifted.status();
+    if (!ref_correction.empty()) {
+      // The reference end at the template-corrected depth of its pixel (the one the lift read).
+      for (std::size_t i = 0; i < lifted->pa.size(); ++i) {
+        const Eigen::Vector2d& x = fm->xa[lifted->match_index[i]];
+        float c = 0;
+        if (!ref_correction.At(static_cast<int>(std::lround(x.x())), static_cast<int>(std::lround(x.y())), &c)) continue;
+        const double z = lifted->pa[i].z(), zc = z + c;
+        if (zc > opt.tracking.min_depth && zc < opt.tracking.max_depth) lifted->pa[i] *= zc / z;
+      }
+    }
     out.timings.push_back({"lift", MsSince(t0)});
     const std::size_t n = lifted->pa.size();
     out.matches.resize(n);
@@ -651,9 +671,8 @@ struct StereoSlam::Impl {
     ref_features = std::move(cur_features).value();
     if (opt.templ.fuse_depth) {
       t0 = Clock::now();
-      cv::Mat reference;
-      out.points_fused = FuseDepth(depth, opt.templ.fused_reference_depth ? &reference : nullptr);
-      if (opt.templ.fused_reference_depth) ref_depth = std::move(reference);
+      ref_correction = {};
+      out.points_fused = FuseDepth(depth, opt.templ.fused_reference_depth ? &ref_correction : nullptr);
       out.timings.push_back({"fusion", MsSince(t0)});
     }
     t0 = Clock::now();
@@ -864,6 +883,7 @@ Expected<StereoSlamFrame> StereoSlam::ProcessDepth(const cv::Mat& left, const cv
         if (!fs.ok()) return fs.status();
         im.ref_features = std::move(fs).value();
         im.ref_depth = depth;
+        im.ref_correction = {};
         im.ref_pose = im.pose;
         im.ref_disp = im.disp;
       }
@@ -901,7 +921,22 @@ const DeformationGraph& StereoSlam::graph() const {
 const Buffer<Float3>& StereoSlam::node_displacements() const { return impl_->disp_dev; }
 const std::vector<Eigen::Vector3f>& StereoSlam::template_points() const { return impl_->tmpl; }
 const std::vector<float>& StereoSlam::template_weights() const { return impl_->tmpl_w; }
-const cv::Mat& StereoSlam::reference_depth() const { return impl_->ref_depth; }
+cv::Mat StereoSlam::reference_depth() const {
+  const Impl& im = *impl_;
+  if (im.ref_depth.empty() || im.ref_correction.empty()) return im.ref_depth.clone();
+  cv::Mat out = im.ref_depth.clone();
+  const double zmin = im.opt.tracking.min_depth, zmax = im.opt.tracking.max_depth;
+  for (int v = 0; v < out.rows; ++v) {
+    float* d = out.ptr<float>(v);
+    for (int u = 0; u < out.cols; ++u) {
+      float c = 0;
+      if (!(d[u] > 0) || !im.ref_correction.At(u, v, &c)) continue;
+      const double zc = d[u] + c;
+      if (zc > zmin && zc < zmax) d[u] = static_cast<float>(zc);
+    }
+  }
+  return out;
+}
 Expected<std::vector<Eigen::Vector3f>> StereoSlam::DeformPoints(std::span<const Eigen::Vector3f> canonical) const {
   const Impl& im = *impl_;
   std::vector<Eigen::Vector3f> out(canonical.begin(), canonical.end());
