@@ -162,10 +162,11 @@ struct NRSLAM_EXPORT SlamTemplateOptions {
   // (fused depth - this frame's depth) over the points merged in each cell_px x cell_px cell,
   // interpolated bilinearly between the centres of the cells that have merges, corrects this
   // frame's depth, and the next frame's matches are lifted at their reference end with the
-  // corrected depth of their pixel (reference_depth() gives the whole corrected map). The stereo error is spatially correlated (a low-frequency part that
-  // changes from frame to frame); taking it from the template, which averages many frames, keeps
-  // that part out of the frame-to-frame motion. The current end keeps its own stereo depth.
-  // Ignored when fuse_depth is false.
+  // corrected depth of their pixel (reference_depth() gives the whole corrected map). Stereo
+  // error has a spatially correlated, low-frequency part that changes from frame to frame; taken
+  // from the template, which averages many frames, that part stays out of the frame-to-frame
+  // motion (docs/stereo_slam.md: ATE 2.5 -> 0.8 mm, heartbeat). The current end keeps its own
+  // stereo depth. Ignored when fuse_depth is false.
   bool fused_reference_depth = true;
 };
 
