@@ -16,6 +16,7 @@
 #include "slam/slam_solver.hpp"
 #include "slam/tracking_update.hpp"
 #include "context_impl.hpp"
+#include "kernels/mosaic_kernels.hpp"
 #include "validate.hpp"
 
 namespace nrslam {
@@ -86,6 +87,8 @@ StereoSlamOptions StereoSlamOptions::Paper() {
   o.refine.max_iterations = 6;
   o.tracking.rigid_fit_robust_scale = 0;  // the seed's plain least-squares split, frame to frame
   o.tracking.anchored_split = false;
+  o.templ.fuse_depth = true;  // section 2.3: each frame's depth is merged into the template (planar TSDF)
+  o.templ.fused_reference_depth = false;  // the seed lifts both ends of a match with stereo depth
   return o;
 }
 
@@ -142,6 +145,10 @@ Status StereoSlamOptions::Validate() const {
     constexpr const char* kOwner = "StereoSlamOptions";
     NRSLAM_CHECK_OPTION(kOwner, templ.stride, templ.stride >= 1, ">= 1");
     NRSLAM_CHECK_OPTION(kOwner, templ.cell_px, templ.cell_px >= templ.stride, ">= stride");
+    NRSLAM_CHECK_OPTION(kOwner, templ.fusion_truncation,
+                        templ.fusion_truncation > 0 && std::isfinite(templ.fusion_truncation), "> 0");
+    NRSLAM_CHECK_OPTION(kOwner, templ.fusion_weight_cap,
+                        templ.fusion_weight_cap >= 1 && std::isfinite(templ.fusion_weight_cap), ">= 1");
   }
   return Status::Ok();
 }
@@ -188,6 +195,34 @@ Eigen::Vector3d Displacement(const HostSkinning& s, std::size_t p, const std::ve
   return o;
 }
 
+// The reference depth's correction by the fused template (SlamTemplateOptions::fused_reference_depth):
+// the mean (fused depth - frame depth) of the points merged in each cs x cs pixel cell, read at a
+// pixel by bilinear interpolation between cell centres over the cells that have merges
+// (normalised; borders replicate). Empty: no correction.
+struct DepthCorrection {
+  int cs = 0, gw = 0, gh = 0;
+  std::vector<float> mean;  // per cell, 0 where none
+  std::vector<float> has;   // 1 where the cell has merges
+  bool empty() const { return mean.empty(); }
+  // The correction at pixel (u, v), and whether any cell near it had merges.
+  bool At(int u, int v, float* c) const {
+    const float fx = (u + 0.5f) / cs - 0.5f, fy = (v + 0.5f) / cs - 0.5f;
+    const int x0 = static_cast<int>(std::floor(fx)), y0 = static_cast<int>(std::floor(fy));
+    const float a = fx - x0, b = fy - y0;
+    float num = 0, den = 0;
+    for (int dy = 0; dy < 2; ++dy)
+      for (int dx = 0; dx < 2; ++dx) {
+        const int x = std::clamp(x0 + dx, 0, gw - 1), y = std::clamp(y0 + dy, 0, gh - 1);
+        const float w = (dx ? a : 1 - a) * (dy ? b : 1 - b);
+        num += w * mean[y * gw + x];
+        den += w * has[y * gw + x];
+      }
+    if (!(den > 1e-3f)) return false;
+    *c = num / den;
+    return true;
+  }
+};
+
 double RotationAngleDeg(const Eigen::Matrix3d& R) {
   const double c = std::clamp((R.trace() - 1.0) / 2.0, -1.0, 1.0);
   return std::acos(c) * 180.0 / M_PI;
@@ -211,6 +246,7 @@ struct StereoSlam::Impl {
   std::vector<Float3> disp;            // host copy of the displacements
   Buffer<Float3> disp_dev;             // the same on the graph's backend
   std::vector<Eigen::Vector3f> tmpl;   // template canonical positions
+  std::vector<float> tmpl_w;           // their fusion weights
   HostSkinning tmpl_skin;
   Pose pose;                           // last good pose
   BackendKind refine_backend = BackendKind::kCpu;  // where the last refinement ran
@@ -219,6 +255,9 @@ struct StereoSlam::Impl {
   cv::Mat ref_depth;
   FeatureSet ref_features;
   std::vector<std::int32_t> cell_of;  // GrowTemplate's work buffer
+  std::vector<std::int32_t> fuse_cell;  // FuseDepth's work buffers
+  std::vector<float> fuse_residual;
+  DepthCorrection ref_correction;       // of ref_depth by the fused template; empty: none
   Pose ref_pose;
   std::vector<Float3> ref_disp;
 
@@ -275,6 +314,7 @@ struct StereoSlam::Impl {
     disp_dev = std::move(b).value();
     NRSLAM_RETURN_IF_ERROR(UploadDisplacements());
     tmpl = pts;  // world = this camera
+    tmpl_w.assign(tmpl.size(), 1.f);
     auto s = SkinHost(*graph, tmpl);
     if (!s.ok()) return s.status();
     tmpl_skin = std::move(s).value();
@@ -346,6 +386,7 @@ struct StereoSlam::Impl {
     }
     const std::size_t first = tmpl.size();
     tmpl.insert(tmpl.end(), x0->begin(), x0->end());
+    tmpl_w.resize(tmpl.size(), 1.f);
     for (std::size_t i = 0; i < pix.size(); ++i) pix[i].index = static_cast<std::int32_t>(first + i);
     out->new_points = std::move(pix);
     // Skinning of the whole template when nodes changed, else of the new points only.
@@ -360,6 +401,81 @@ struct StereoSlam::Impl {
       tmpl_skin.w.insert(tmpl_skin.w.end(), s->w.begin(), s->w.end());
     }
     return Status::Ok();
+  }
+
+  // Planar-TSDF fusion of the frame's depth into the template points in view
+  // (SlamTemplateOptions::fuse_depth): returns how many points were merged. With `correction`,
+  // also the correction of this frame's depth by the fused template, per cell
+  // (SlamTemplateOptions::fused_reference_depth).
+  int FuseDepth(const cv::Mat& depth_in, DepthCorrection* correction) {
+    const cv::Mat depth = depth_in.isContinuous() ? depth_in : depth_in.clone();
+    const CameraIntrinsics& K = rig.left;
+    const int W = depth.cols, H = depth.rows;
+    const float* D = depth.ptr<float>();
+    const float trunc = static_cast<float>(opt.templ.fusion_truncation);
+    const float cap = static_cast<float>(opt.templ.fusion_weight_cap);
+    // ProcessDepth stores no depth as 0 and valid depth inside (min_depth, max_depth).
+    const float dmin = std::max(static_cast<float>(opt.tracking.min_depth), 1e-6f);
+    const float dmax = static_cast<float>(opt.tracking.max_depth);
+    const Eigen::Matrix3d Rt = pose.R.transpose();
+    int fused = 0;
+    // Per merged point: its cell and the fused depth minus the frame's depth there.
+    const int cs = opt.templ.cell_px, gw = (W + cs - 1) / cs, gh = (H + cs - 1) / cs;
+    if (correction) {
+      fuse_cell.assign(tmpl.size(), -1);
+      fuse_residual.resize(tmpl.size());
+    }
+    ctx.impl().Run([&] {
+      fused = tbb::parallel_reduce(
+          tbb::blocked_range<std::size_t>(0, tmpl.size(), 1024), 0,
+          [&](const tbb::blocked_range<std::size_t>& r, int acc) {
+            for (std::size_t p = r.begin(); p < r.end(); ++p) {
+              const Eigen::Vector3d xc = pose.Apply(tmpl[p].cast<double>() + Displacement(tmpl_skin, p, disp));
+              if (!(xc.z() > dmin)) continue;
+              const Eigen::Vector2d uv = K.Project(xc);
+              if (!K.Contains(uv.x(), uv.y())) continue;
+              const float Ds = kernels::SampleDepth(D, W, H, static_cast<float>(uv.x()), static_cast<float>(uv.y()),
+                                                    dmin, dmax, trunc);
+              if (!kernels::DepthValid(Ds, dmin, dmax)) continue;
+              // Signed distance along the ray; beyond the band (a nearer surface hides the point, or
+              // the depth belongs to another surface) nothing is merged.
+              if (!(std::abs(Ds - xc.z()) < trunc)) continue;
+              const float w = tmpl_w[p];
+              const Eigen::Vector3d delta_c = xc * ((Ds / xc.z() - 1.0) / (w + 1.0));
+              tmpl[p] += (Rt * delta_c).cast<float>();
+              tmpl_w[p] = std::min(w + 1.f, cap);
+              if (correction) {
+                const int iu = std::clamp(static_cast<int>(std::lround(uv.x())), 0, W - 1);
+                const int iv = std::clamp(static_cast<int>(std::lround(uv.y())), 0, H - 1);
+                fuse_cell[p] = (iv / cs) * gw + iu / cs;
+                fuse_residual[p] = static_cast<float>(xc.z() + delta_c.z() - Ds);
+              }
+              ++acc;
+            }
+            return acc;
+          },
+          [](int a, int b) { return a + b; });
+    });
+    if (correction) {
+      DepthCorrection& c = *correction;
+      c.cs = cs;
+      c.gw = gw;
+      c.gh = gh;
+      c.mean.assign(static_cast<std::size_t>(gw) * gh, 0.f);
+      c.has.assign(c.mean.size(), 0.f);
+      std::vector<int> count(c.mean.size(), 0);
+      for (std::size_t p = 0; p < tmpl.size(); ++p) {
+        if (fuse_cell[p] < 0) continue;
+        c.mean[fuse_cell[p]] += fuse_residual[p];
+        ++count[fuse_cell[p]];
+      }
+      for (std::size_t i = 0; i < c.mean.size(); ++i)
+        if (count[i] > 0) {
+          c.mean[i] /= static_cast<float>(count[i]);
+          c.has[i] = 1.f;
+        }
+    }
+    return fused;
   }
 
   // Merges the frame into the mosaic through the current pose and deformation.
@@ -402,6 +518,16 @@ struct StereoSlam::Impl {
     auto lifted = LiftMatchesTo3D(*fm, ref_depth, depth, rig.left, rig.left, 1.0, opt.tracking.min_depth,
                                   opt.tracking.max_depth);
     if (!lifted.ok()) return lifted.status();
+    if (!ref_correction.empty()) {
+      // The reference end at the template-corrected depth of its pixel (the one the lift read).
+      for (std::size_t i = 0; i < lifted->pa.size(); ++i) {
+        const Eigen::Vector2d& x = fm->xa[lifted->match_index[i]];
+        float c = 0;
+        if (!ref_correction.At(static_cast<int>(std::lround(x.x())), static_cast<int>(std::lround(x.y())), &c)) continue;
+        const double z = lifted->pa[i].z(), zc = z + c;
+        if (zc > opt.tracking.min_depth && zc < opt.tracking.max_depth) lifted->pa[i] *= zc / z;
+      }
+    }
     out.timings.push_back({"lift", MsSince(t0)});
     const std::size_t n = lifted->pa.size();
     out.matches.resize(n);
@@ -534,6 +660,12 @@ struct StereoSlam::Impl {
     ref_disp = disp;
     ref_depth = depth;
     ref_features = std::move(cur_features).value();
+    if (opt.templ.fuse_depth) {
+      t0 = Clock::now();
+      ref_correction = {};
+      out.points_fused = FuseDepth(depth, opt.templ.fused_reference_depth ? &ref_correction : nullptr);
+      out.timings.push_back({"fusion", MsSince(t0)});
+    }
     t0 = Clock::now();
     NRSLAM_RETURN_IF_ERROR(GrowTemplate(depth, &out));
     ref_disp = disp;
@@ -742,6 +874,7 @@ Expected<StereoSlamFrame> StereoSlam::ProcessDepth(const cv::Mat& left, const cv
         if (!fs.ok()) return fs.status();
         im.ref_features = std::move(fs).value();
         im.ref_depth = depth;
+        im.ref_correction = {};
         im.ref_pose = im.pose;
         im.ref_disp = im.disp;
       }
@@ -778,6 +911,23 @@ const DeformationGraph& StereoSlam::graph() const {
 }
 const Buffer<Float3>& StereoSlam::node_displacements() const { return impl_->disp_dev; }
 const std::vector<Eigen::Vector3f>& StereoSlam::template_points() const { return impl_->tmpl; }
+const std::vector<float>& StereoSlam::template_weights() const { return impl_->tmpl_w; }
+cv::Mat StereoSlam::reference_depth() const {
+  const Impl& im = *impl_;
+  if (im.ref_depth.empty() || im.ref_correction.empty()) return im.ref_depth.clone();
+  cv::Mat out = im.ref_depth.clone();
+  const double zmin = im.opt.tracking.min_depth, zmax = im.opt.tracking.max_depth;
+  for (int v = 0; v < out.rows; ++v) {
+    float* d = out.ptr<float>(v);
+    for (int u = 0; u < out.cols; ++u) {
+      float c = 0;
+      if (!(d[u] > 0) || !im.ref_correction.At(u, v, &c)) continue;
+      const double zc = d[u] + c;
+      if (zc > zmin && zc < zmax) d[u] = static_cast<float>(zc);
+    }
+  }
+  return out;
+}
 Expected<std::vector<Eigen::Vector3f>> StereoSlam::DeformPoints(std::span<const Eigen::Vector3f> canonical) const {
   const Impl& im = *impl_;
   std::vector<Eigen::Vector3f> out(canonical.begin(), canonical.end());
