@@ -85,6 +85,9 @@ class DeformationGraph::Impl {
   }
 
   Status Rebuild();  // grid + edges + backend copies after the node set changed
+  // The skinning kernel's arguments for `n` points on `grid` (host or backend view) into ids / w.
+  backends::SkinningArgs SkinArgs(const kernels::NodeGridView& grid, const Float3* pts, std::size_t n, int k,
+                                  std::int32_t* ids, float* w) const;
   // Runs the skinning kernel of the backend into s (k, buffers set), optionally filtered.
   Status RunSkinning(const Buffer<Float3>& points, Skinning& s, const kernels::CellFilterView& filter,
                      backends::SkinningResult* r) const;
@@ -379,21 +382,28 @@ Expected<Skinning> DeformationGraph::ComputeSkinning(const Buffer<Float3>& point
   return s;
 }
 
-Status DeformationGraph::Impl::RunSkinning(const Buffer<Float3>& points, Skinning& s,
-                                           const kernels::CellFilterView& filter,
-                                           backends::SkinningResult* r) const {
+backends::SkinningArgs DeformationGraph::Impl::SkinArgs(const kernels::NodeGridView& grid, const Float3* pts,
+                                                        std::size_t n, int k, std::int32_t* ids, float* w) const {
   backends::SkinningArgs a;
-  a.grid = BackendView();
-  a.points = points.data();
-  a.num_points = points.size();
-  a.k = s.k;
+  a.grid = grid;
+  a.points = pts;
+  a.num_points = n;
+  a.k = k;
   const double sup = options.support();
   a.max_d2 = static_cast<float>(sup * sup);
   a.inv_two_sigma2 = static_cast<float>(1.0 / (2.0 * options.sigma() * options.sigma()));
   a.min_weight = static_cast<float>(options.min_weight);
   a.continuous = options.continuous_weights;
-  a.out_ids = s.node_index.data();
-  a.out_w = s.weight.data();
+  a.out_ids = ids;
+  a.out_w = w;
+  return a;
+}
+
+Status DeformationGraph::Impl::RunSkinning(const Buffer<Float3>& points, Skinning& s,
+                                           const kernels::CellFilterView& filter,
+                                           backends::SkinningResult* r) const {
+  backends::SkinningArgs a =
+      SkinArgs(BackendView(), points.data(), points.size(), s.k, s.node_index.data(), s.weight.data());
   a.filter = filter;
 #if NRSLAM_WITH_CUDA
   if (ctx.is_cuda()) return backends::cuda::ComputeSkinning(ctx, a, r);
@@ -484,18 +494,8 @@ Status DeformationGraph::ComputeSkinningOnHost(std::span<const Eigen::Vector3f> 
   std::vector<float> w(ids.size());
   backends::SkinningResult r;
   if (!points.empty()) {
-    backends::SkinningArgs a;
-    a.grid = im.HostView();
-    a.points = reinterpret_cast<const Float3*>(points.data());
-    a.num_points = points.size();
-    a.k = k;
-    const double sup = im.options.support();
-    a.max_d2 = static_cast<float>(sup * sup);
-    a.inv_two_sigma2 = static_cast<float>(1.0 / (2.0 * im.options.sigma() * im.options.sigma()));
-    a.min_weight = static_cast<float>(im.options.min_weight);
-    a.continuous = im.options.continuous_weights;
-    a.out_ids = ids.data();
-    a.out_w = w.data();
+    const backends::SkinningArgs a = im.SkinArgs(im.HostView(), reinterpret_cast<const Float3*>(points.data()),
+                                                 points.size(), k, ids.data(), w.data());
     NRSLAM_RETURN_IF_ERROR(backends::cpu::ComputeSkinning(im.ctx, a, &r));
     if (r.first_nonfinite >= 0)
       return InvalidArgument(std::string(kFn) + ": point " + std::to_string(r.first_nonfinite) +

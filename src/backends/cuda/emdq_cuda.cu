@@ -121,6 +121,56 @@ __global__ void __launch_bounds__(kEmThreads) EmLoopKernel(EmDevice a) {
   }
 }
 
+// ---- warp k-selection ---------------------------------------------------------------------------
+// The k smallest of the keys (to_key(dist(j)), j) over the candidates j < n, by one whole warp (every
+// lane calls it; k <= n): a radix select of the k-th key over bits [0, top_bit] (the bits above are
+// 0 in every key; to_key must order as dist does), ties at the threshold taken in id order. The
+// lane of each winner calls emit(j, dist(j), slot), slots 0 .. k-1 in ascending id order.
+template <typename Key, typename Dist, typename ToKey, typename Emit>
+__device__ void WarpSmallestK(int n, int k, int top_bit, Dist dist, ToKey to_key, Emit emit) {
+  const int lane = threadIdx.x & 31;
+  const unsigned lower = (1u << lane) - 1u;  // lanes before this one
+  Key prefix = 0, fixed = 0;  // bits of the k-th key decided so far
+  int rank = k;               // its rank among the keys that match the prefix
+  for (int bit = top_bit; bit >= 0; --bit) {
+    const Key probe = Key(1) << bit;
+    int zeros = 0;
+    for (int base = 0; base < n; base += 32) {
+      const int j = base + lane;
+      bool z = false;
+      if (j < n) {
+        const Key key = to_key(dist(j));
+        z = (key & fixed) == prefix && (key & probe) == 0;
+      }
+      zeros += __popc(__ballot_sync(0xffffffffu, z));
+    }
+    if (rank > zeros) {
+      prefix |= probe;
+      rank -= zeros;
+    }
+    fixed |= probe;
+  }
+  // Every key below the k-th, and the first `rank` keys equal to it.
+  int out = 0, equal_taken = 0;
+  for (int base = 0; base < n; base += 32) {
+    const int j = base + lane;
+    double d = 0;
+    Key key = ~Key(0);
+    if (j < n) {
+      d = dist(j);
+      key = to_key(d);
+    }
+    const bool less = j < n && key < prefix;
+    const bool eq = j < n && key == prefix;
+    const unsigned eq_mask = __ballot_sync(0xffffffffu, eq);
+    const bool take = less || (eq && equal_taken + __popc(eq_mask & lower) < rank);
+    const unsigned take_mask = __ballot_sync(0xffffffffu, take);
+    if (take) emit(j, d, out + __popc(take_mask & lower));
+    out += __popc(take_mask);
+    equal_taken += __popc(eq_mask);
+  }
+}
+
 // ---- neighbour graph on the device -------------------------------------------------------------
 // One warp per (match, space): the m_nb smallest keys (float(d2) bits, id) among all n points, the
 // key order of the host grid kNN, so the same neighbour sets. d2 is the host's double sum, rounded
@@ -146,65 +196,24 @@ __device__ __forceinline__ double D2Exact(const V3& a, const V3& b) {
 }
 
 __global__ void __launch_bounds__(32 * kKnnWarps) KnnGraphKernel(KnnDevice a) {
-  const int lane = threadIdx.x & 31;
   const int task = blockIdx.x * kKnnWarps + (threadIdx.x >> 5);
   if (task >= 2 * a.n) return;  // whole warps leave together
   const int i = task >> 1, space = task & 1;
   const V3* P = space == 0 ? a.x1 : a.x2;
   const V3 q = P[i];
-  // Radix select of the k-th smallest float key (k = m_nb <= n): after the loop `prefix` is its
-  // bit pattern and `below` the number of keys strictly smaller.
-  const int k = a.m_nb;
-  unsigned prefix = 0, fixed = 0;  // bits decided so far
-  int rank = k;                    // rank of the wanted key among those matching the prefix
-  for (int bit = 31; bit >= 0; --bit) {
-    const unsigned probe = 1u << bit;
-    int zeros = 0;
-    for (int base = 0; base < a.n; base += 32) {
-      const int j = base + lane;
-      bool z = false;
-      if (j < a.n) {
-        const unsigned key = __float_as_uint(__double2float_rn(D2Exact(q, P[j])));
-        z = (key & fixed) == prefix && (key & probe) == 0;
-      }
-      zeros += __popc(__ballot_sync(0xffffffffu, z));
-    }
-    if (rank > zeros) {
-      prefix |= probe;
-      rank -= zeros;
-    }
-    fixed |= probe;
-  }
-  // rank keys equal to the threshold are taken (the first ones in id order), all smaller ones.
-  int out = 0, equal_taken = 0;
   const std::size_t row = static_cast<std::size_t>(i) * a.m2 + static_cast<std::size_t>(space) * a.m_nb;
-  for (int base = 0; base < a.n; base += 32) {
-    const int j = base + lane;
-    double d2 = 0;
-    unsigned key = 0xffffffffu;
-    if (j < a.n) {
-      d2 = D2Exact(q, P[j]);
-      key = __float_as_uint(__double2float_rn(d2));
-    }
-    const bool less = j < a.n && key < prefix;
-    const bool eq = j < a.n && key == prefix;
-    const unsigned eq_mask = __ballot_sync(0xffffffffu, eq);
-    const int eq_before = __popc(eq_mask & ((1u << lane) - 1u));
-    const bool take = less || (eq && equal_taken + eq_before < rank);
-    const unsigned take_mask = __ballot_sync(0xffffffffu, take);
-    if (take) {
-      const std::size_t slot = row + out + __popc(take_mask & ((1u << lane) - 1u));
-      double w = 0.0;
-      if (j != i || !a.leave_one_out) {
-        w = exp(-a.beta * d2) + 1e-8;
-        if (a.weight_by_mask) w *= a.mask[j] + 0.1;
-      }
-      a.ids[slot] = j;
-      a.w[slot] = w;
-    }
-    out += __popc(take_mask);
-    equal_taken += __popc(eq_mask);
-  }
+  WarpSmallestK<unsigned>(
+      a.n, a.m_nb, 31, [&](int j) { return D2Exact(q, P[j]); },
+      [](double d2) { return __float_as_uint(__double2float_rn(d2)); },
+      [&](int j, double d2, int slot) {
+        double w = 0.0;  // self, leave-one-out
+        if (j != i || !a.leave_one_out) {
+          w = exp(-a.beta * d2) + 1e-8;
+          if (a.weight_by_mask) w *= a.mask[j] + 0.1;
+        }
+        a.ids[row + slot] = j;
+        a.w[row + slot] = w;
+      });
 }
 
 constexpr int kR1pThreads = 256;
@@ -346,52 +355,17 @@ __device__ int WarpKnn(const V3* pts, int n, V3 q, int dims, int k, double* dd, 
   const int lane = threadIdx.x & 31;
   k = min(k, n);
   if (k <= 0) return 0;
-  unsigned long long prefix = 0, fixed = 0;
-  int rank = k;
-  for (int bit = 62; bit >= 0; --bit) {  // bit 63 (sign) is 0 for every d2
-    const unsigned long long probe = 1ull << bit;
-    int zeros = 0;
-    for (int base = 0; base < n; base += 32) {
-      const int j = base + lane;
-      bool z = false;
-      if (j < n) {
-        const unsigned long long key = static_cast<unsigned long long>(__double_as_longlong(ke::Dist2(pts[j], q, dims)));
-        z = (key & fixed) == prefix && (key & probe) == 0;
-      }
-      zeros += __popc(__ballot_sync(0xffffffffu, z));
-    }
-    if (rank > zeros) {
-      prefix |= probe;
-      rank -= zeros;
-    }
-    fixed |= probe;
-  }
-  // Gather the winners in id order into dd / ids (scratch), then rank them.
+  // The winners in id order into per-warp scratch, then ranked into dd / ids.
   __shared__ double sd[kFieldWarps][kMaxFieldK];
   __shared__ std::int32_t si[kFieldWarps][kMaxFieldK];
   const int w = (threadIdx.x >> 5);
-  int out = 0, equal_taken = 0;
-  for (int base = 0; base < n; base += 32) {
-    const int j = base + lane;
-    double d2 = 0;
-    unsigned long long key = ~0ull;
-    if (j < n) {
-      d2 = ke::Dist2(pts[j], q, dims);
-      key = static_cast<unsigned long long>(__double_as_longlong(d2));
-    }
-    const bool less = j < n && key < prefix;
-    const bool eq = j < n && key == prefix;
-    const unsigned eq_mask = __ballot_sync(0xffffffffu, eq);
-    const bool take = less || (eq && equal_taken + __popc(eq_mask & ((1u << lane) - 1u)) < rank);
-    const unsigned take_mask = __ballot_sync(0xffffffffu, take);
-    if (take) {
-      const int slot = out + __popc(take_mask & ((1u << lane) - 1u));
-      sd[w][slot] = d2;
-      si[w][slot] = j;
-    }
-    out += __popc(take_mask);
-    equal_taken += __popc(eq_mask);
-  }
+  WarpSmallestK<unsigned long long>(
+      n, k, 62, [&](int j) { return ke::Dist2(pts[j], q, dims); },  // bit 63 (sign) is 0 for every d2
+      [](double d2) { return static_cast<unsigned long long>(__double_as_longlong(d2)); },
+      [&](int j, double d2, int slot) {
+        sd[w][slot] = d2;
+        si[w][slot] = j;
+      });
   __syncwarp();
   for (int t = lane; t < k; t += 32) {
     const double d = sd[w][t];

@@ -315,10 +315,19 @@ __device__ __forceinline__ int FindRoot(volatile int* label, int i) {
   return i;
 }
 
-__device__ void Unite(int* label, int a, int b) {
+// Shared-memory union-find of one tile (local indices; the smallest local index is the root).
+__device__ __forceinline__ int FindLocal(volatile int* s, int t) {
+  while (s[t] != t) t = s[t];
+  return t;
+}
+
+// Unites the sets of a and b: the larger root is pointed at the smaller one by atomicMin, retried
+// while another thread changed it first. Find: FindRoot (global labels) or FindLocal (a tile).
+template <int (*Find)(volatile int*, int)>
+__device__ void UniteWith(int* label, int a, int b) {
   for (;;) {
-    a = FindRoot(label, a);
-    b = FindRoot(label, b);
+    a = Find(label, a);
+    b = Find(label, b);
     if (a == b) return;
     if (a < b) {
       const int old = atomicMin(&label[b], a);
@@ -326,28 +335,6 @@ __device__ void Unite(int* label, int a, int b) {
       b = old;
     } else {
       const int old = atomicMin(&label[a], b);
-      if (old == a) return;
-      a = old;
-    }
-  }
-}
-
-// Shared-memory union-find of one tile (local indices; the smallest local index is the root).
-__device__ __forceinline__ int FindLocal(volatile int* s, int t) {
-  while (s[t] != t) t = s[t];
-  return t;
-}
-__device__ void UniteLocal(int* s, int a, int b) {
-  for (;;) {
-    a = FindLocal(s, a);
-    b = FindLocal(s, b);
-    if (a == b) return;
-    if (a < b) {
-      const int old = atomicMin(&s[b], a);
-      if (old == b) return;
-      b = old;
-    } else {
-      const int old = atomicMin(&s[a], b);
       if (old == a) return;
       a = old;
     }
@@ -375,9 +362,9 @@ __global__ void __launch_bounds__(kSpTileW* kSpTileH)
     v = valid[i] != 0;
     d = disp[i];
     if (v && tx + 1 < kSpTileW && x + 1 < w && valid[i + 1] && kernels::SpeckleLinked(d, disp[i + 1], range))
-      UniteLocal(s, t, t + 1);
+      UniteWith<FindLocal>(s, t, t + 1);
     if (v && ty + 1 < kSpTileH && y + 1 < h && valid[i + w] && kernels::SpeckleLinked(d, disp[i + w], range))
-      UniteLocal(s, t, t + kSpTileW);
+      UniteWith<FindLocal>(s, t, t + kSpTileW);
   }
   __syncthreads();
   if (!inside) return;
@@ -396,9 +383,10 @@ __global__ void SpeckleBorderKernel(const float* __restrict__ disp, const std::u
   const int i = y * w + x;
   if (!valid[i]) return;
   const float d = disp[i];
-  if (right_edge && x + 1 < w && valid[i + 1] && kernels::SpeckleLinked(d, disp[i + 1], range)) Unite(label, i, i + 1);
+  if (right_edge && x + 1 < w && valid[i + 1] && kernels::SpeckleLinked(d, disp[i + 1], range))
+    UniteWith<FindRoot>(label, i, i + 1);
   if (bottom_edge && y + 1 < h && valid[i + w] && kernels::SpeckleLinked(d, disp[i + w], range))
-    Unite(label, i, i + w);
+    UniteWith<FindRoot>(label, i, i + w);
 }
 
 // Pass 3: each valid pixel's root, and the region sizes with one atomicAdd per (warp, root).

@@ -548,9 +548,6 @@ void RefineAffine(const Context& ctx, const EmdqOptions& opt, const RefineArgs& 
   res->refine_iterations = std::min(it, opt.refine_iterations);
 }
 
-}  // namespace
-
-namespace {
 // NRSLAM_EMDQ_PROFILE=1: wall time of each stage of Run, printed to stderr per call.
 bool EmdqProfileOn() {
   static const bool on = [] {

@@ -221,6 +221,14 @@ struct DepthCorrection {
     *c = num / den;
     return true;
   }
+  // Depth z read at pixel (u, v), corrected: z + At(u, v) when a cell near it had merges and the
+  // result lies in (zmin, zmax), else z unchanged.
+  double Corrected(double z, int u, int v, double zmin, double zmax) const {
+    float c = 0;
+    if (!At(u, v, &c)) return z;
+    const double zc = z + c;
+    return zc > zmin && zc < zmax ? zc : z;
+  }
 };
 
 double RotationAngleDeg(const Eigen::Matrix3d& R) {
@@ -522,10 +530,11 @@ struct StereoSlam::Impl {
       // The reference end at the template-corrected depth of its pixel (the one the lift read).
       for (std::size_t i = 0; i < lifted->pa.size(); ++i) {
         const Eigen::Vector2d& x = fm->xa[lifted->match_index[i]];
-        float c = 0;
-        if (!ref_correction.At(static_cast<int>(std::lround(x.x())), static_cast<int>(std::lround(x.y())), &c)) continue;
-        const double z = lifted->pa[i].z(), zc = z + c;
-        if (zc > opt.tracking.min_depth && zc < opt.tracking.max_depth) lifted->pa[i] *= zc / z;
+        const double z = lifted->pa[i].z();
+        const double zc = ref_correction.Corrected(z, static_cast<int>(std::lround(x.x())),
+                                                   static_cast<int>(std::lround(x.y())), opt.tracking.min_depth,
+                                                   opt.tracking.max_depth);
+        if (zc != z) lifted->pa[i] *= zc / z;
       }
     }
     out.timings.push_back({"lift", MsSince(t0)});
@@ -920,10 +929,7 @@ cv::Mat StereoSlam::reference_depth() const {
   for (int v = 0; v < out.rows; ++v) {
     float* d = out.ptr<float>(v);
     for (int u = 0; u < out.cols; ++u) {
-      float c = 0;
-      if (!(d[u] > 0) || !im.ref_correction.At(u, v, &c)) continue;
-      const double zc = d[u] + c;
-      if (zc > zmin && zc < zmax) d[u] = static_cast<float>(zc);
+      if (d[u] > 0) d[u] = static_cast<float>(im.ref_correction.Corrected(d[u], u, v, zmin, zmax));
     }
   }
   return out;
