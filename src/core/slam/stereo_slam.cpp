@@ -585,23 +585,31 @@ struct StereoSlam::Impl {
       }
 
       t0 = Clock::now();
-      std::vector<Eigen::Vector3d> xc(num_nodes);
-      for (int i = 0; i < num_nodes; ++i)
-        xc[i] = ref_pose.Apply(nodes[i].cast<double>() + Eigen::Vector3d(ref_disp[i].x, ref_disp[i].y, ref_disp[i].z));
-      auto field = emdq.EvaluateField(xc);
+      // The field is evaluated at the nodes in the reference view only (the others are not tracked).
+      std::vector<Eigen::Vector3d> xc;
+      std::vector<int> in_view;
+      for (int i = 0; i < num_nodes; ++i) {
+        const Eigen::Vector3d x =
+            ref_pose.Apply(nodes[i].cast<double>() + Eigen::Vector3d(ref_disp[i].x, ref_disp[i].y, ref_disp[i].z));
+        if (x.z() <= 0) continue;
+        const Eigen::Vector2d uv = rig.left.Project(x);
+        if (!rig.left.Contains(uv.x(), uv.y())) continue;
+        xc.push_back(x);
+        in_view.push_back(i);
+      }
+      auto field = xc.empty() ? Expected<std::vector<EmdqFieldSample>>(std::vector<EmdqFieldSample>{})
+                              : emdq.EvaluateField(xc);
       if (!field.ok()) return field.status();
       const double gate = opt.tracking.uncertainty_gate * er->threshold * er->threshold;
       std::vector<int> tracked;
       std::vector<Eigen::Vector3d> a, b, fit_src;
-      for (int i = 0; i < num_nodes; ++i) {
-        if (xc[i].z() <= 0) continue;
-        const Eigen::Vector2d uv = rig.left.Project(xc[i]);
-        if (!rig.left.Contains(uv.x(), uv.y())) continue;
-        if (!((*field)[i].uncertainty <= gate) || !(*field)[i].x_mapped.allFinite()) continue;
+      for (std::size_t j = 0; j < in_view.size(); ++j) {
+        const int i = in_view[j];
+        if (!((*field)[j].uncertainty <= gate) || !(*field)[j].x_mapped.allFinite()) continue;
         tracked.push_back(i);
-        a.push_back(xc[i]);
-        b.push_back((*field)[i].x_mapped);
-        fit_src.push_back(opt.tracking.anchored_split ? ref_pose.Apply(nodes[i].cast<double>()) : xc[i]);
+        a.push_back(xc[j]);
+        b.push_back((*field)[j].x_mapped);
+        fit_src.push_back(opt.tracking.anchored_split ? ref_pose.Apply(nodes[i].cast<double>()) : xc[j]);
       }
       if (static_cast<int>(tracked.size()) < opt.tracking.min_tracked_nodes)
         return lost("no nodes in view: " + std::to_string(tracked.size()) + " nodes inside the EMDQ field (minimum " +
