@@ -106,7 +106,11 @@ NRSLAM_HD float SampleDepth(const float* depth, int w, int h, float u, float v, 
   if (!DepthValid(d00, dmin, dmax) || !DepthValid(d01, dmin, dmax) || !DepthValid(d10, dmin, dmax) ||
       !DepthValid(d11, dmin, dmax))
     return dn;
-  const float lo = fminf(fminf(d00, d01), fminf(d10, d11)), hi = fmaxf(fmaxf(d00, d01), fmaxf(d10, d11));
+  // The four depths are valid (finite, >= dmin > 0), so plain comparisons give fminf / fmaxf's
+  // values exactly (and are inlined on the CPU, where fminf / fmaxf are library calls).
+  const float m0 = d00 < d01 ? d00 : d01, m1 = d10 < d11 ? d10 : d11;
+  const float M0 = d00 > d01 ? d00 : d01, M1 = d10 > d11 ? d10 : d11;
+  const float lo = m0 < m1 ? m0 : m1, hi = M0 > M1 ? M0 : M1;
   if (hi - lo > band) return dn;
   const float a = u - u0, b = v - v0;
   return (1 - b) * ((1 - a) * d00 + a * d01) + b * ((1 - a) * d10 + a * d11);
@@ -135,9 +139,10 @@ struct PrepArgs {
   Float3* color = nullptr;
   Float3* normal = nullptr;
 };
-NRSLAM_HD void PrepPixel(const PrepArgs& a, int i) {
+// Pixel (x, y), i = y * w + x.
+NRSLAM_HD void PrepPixelAt(const PrepArgs& a, int x, int y) {
   const int w = a.K.w, h = a.K.h;
-  const int x = i % w, y = i / w;
+  const int i = y * w + x;
   a.color[i] = {static_cast<float>(a.bgr[3 * i]), static_cast<float>(a.bgr[3 * i + 1]),
                 static_cast<float>(a.bgr[3 * i + 2])};
   Float3 n{0, 0, 0};
@@ -159,6 +164,7 @@ NRSLAM_HD void PrepPixel(const PrepArgs& a, int i) {
   }
   a.normal[i] = n;
 }
+NRSLAM_HD void PrepPixel(const PrepArgs& a, int i) { PrepPixelAt(a, i % a.K.w, i / a.K.w); }
 
 // Separable Gaussian, normalised by the kernel mass inside the image (a constant image stays
 // constant up to the border).
@@ -268,10 +274,11 @@ NRSLAM_HD bool ProjectForZBuffer(const IntegrateArgs& a, std::size_t i, std::uin
   return true;
 }
 
-// Classifies pixel i and writes W_max (1 = the image beats the template here).
-NRSLAM_HD void ClassifyPixel(const IntegrateArgs& a, int i) {
+// Classifies pixel (x, y), i = y * w + x, and writes W_max (1 = the image beats the template here).
+// merge_depth (optional): receives the sampled depth of a merged winner (MergeGeometry's Ds).
+NRSLAM_HD void ClassifyPixelAt(const IntegrateArgs& a, int x, int y, float* merge_depth = nullptr) {
   const int w = a.K.w, h = a.K.h;
-  const int x = i % w, y = i / w;
+  const int i = y * w + x;
   const float D = a.depth[i];
   const bool has_depth = DepthValid(D, a.dmin, a.dmax);
   const float WI = BorderConfidence(static_cast<float>(x), static_cast<float>(y), w, h, a.border);
@@ -289,6 +296,7 @@ NRSLAM_HD void ClassifyPixel(const IntegrateArgs& a, int i) {
       if (fabsf(sdf) < a.trunc) {
         st = kPixMerge;
         WT = a.p.cweight[win];
+        if (merge_depth) *merge_depth = Ds;
       } else if (sdf > 0) {
         st = kPixConflict;  // template point in front of the observed surface
         WT = a.p.cweight[win];
@@ -317,14 +325,11 @@ NRSLAM_HD void ClassifyPixel(const IntegrateArgs& a, int i) {
   a.state[i] = st;
   if (a.wmax) a.wmax[i] = (st == kPixNone || st == kPixNew || WI > WT) ? 1.f : 0.f;
 }
+NRSLAM_HD void ClassifyPixel(const IntegrateArgs& a, int i) { ClassifyPixelAt(a, i % a.K.w, i / a.K.w); }
 
-// Merges the winner of pixel i (state kPixMerge). Returns true when its colour changed.
-NRSLAM_HD bool MergePixel(const IntegrateArgs& a, int i) {
-  if (a.state[i] != kPixMerge) return false;
-  const int w = a.K.w, h = a.K.h;
-  const std::int32_t p = KeyIndex(a.zbuf[i]);
-  const Float3 uvz = a.proj[p];
-  const float Ds = SampleDepth(a.depth, w, h, uvz.x, uvz.y, a.dmin, a.dmax, a.trunc);
+// Merges the geometry of point p, the winner of pixel i (projection uvz, sampled depth Ds): planar
+// TSDF, normal, TSDF weight, footprint. Touches only point p's canon / normal / tweight / radius.
+NRSLAM_HD void MergeGeometry(const IntegrateArgs& a, int i, std::int32_t p, const Float3& uvz, float Ds) {
   // Planar TSDF: move along the viewing ray to the weighted average of the signed distance.
   const Float3 xc = Apply(a.T_cw, a.xw[p]);
   const float wp = a.p.tweight[p];
@@ -340,7 +345,11 @@ NRSLAM_HD bool MergePixel(const IntegrateArgs& a, int i) {
   a.p.tweight[p] = wp + 1.f < a.weight_cap ? wp + 1.f : a.weight_cap;
   const float footprint = Ds / a.K.fx;
   if (footprint < a.p.radius[p]) a.p.radius[p] = footprint;
-  // Colour.
+}
+
+// Merges the colour of point p, the winner of pixel i (projection uvz). Returns true when it changed.
+NRSLAM_HD bool MergeColour(const IntegrateArgs& a, int i, std::int32_t p, const Float3& uvz) {
+  const int w = a.K.w, h = a.K.h;
   const float WI = BorderConfidence(uvz.x, uvz.y, w, h, a.border);
   if (a.multiband) {
     bool changed = false;
@@ -362,6 +371,16 @@ NRSLAM_HD bool MergePixel(const IntegrateArgs& a, int i) {
   const float ws = wc + WI;
   a.p.cweight[p] = ws < a.weight_cap ? ws : a.weight_cap;
   return true;
+}
+
+// Merges the winner of pixel i (state kPixMerge). Returns true when its colour changed.
+NRSLAM_HD bool MergePixel(const IntegrateArgs& a, int i) {
+  if (a.state[i] != kPixMerge) return false;
+  const std::int32_t p = KeyIndex(a.zbuf[i]);
+  const Float3 uvz = a.proj[p];
+  const float Ds = SampleDepth(a.depth, a.K.w, a.K.h, uvz.x, uvz.y, a.dmin, a.dmax, a.trunc);
+  MergeGeometry(a, i, p, uvz, Ds);
+  return MergeColour(a, i, p, uvz);
 }
 
 // Writes the new point of pixel i (state kPixNew) at first_new + new_offset[i] (world position;

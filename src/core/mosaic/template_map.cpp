@@ -3,6 +3,8 @@
 #include <algorithm>
 #include <chrono>
 #include <cmath>
+#include <cstdio>
+#include <cstdlib>
 #include <opencv2/imgproc.hpp>
 
 #include "backends/mosaic_ops.hpp"
@@ -100,6 +102,35 @@ kernels::BlurKernel MakeBlur(double sigma) {
   k.inv_mass = static_cast<float>(1.0 / mass);
   return k;
 }
+
+// NRSLAM_MOSAIC_PROFILE=1: wall time of each step of Integrate (after a context synchronisation),
+// printed to stderr per call.
+bool MosaicProfileOn() {
+  static const bool on = [] {
+    const char* v = std::getenv("NRSLAM_MOSAIC_PROFILE");
+    return v != nullptr && v[0] != '\0' && v[0] != '0';
+  }();
+  return on;
+}
+struct MosaicProfile {
+  using Clock = std::chrono::steady_clock;
+  const Context& ctx;
+  bool on = MosaicProfileOn();
+  Clock::time_point t = Clock::now();
+  std::string line;
+  void Lap(const char* what) {
+    if (!on) return;
+    (void)ctx.Synchronize();
+    const auto now = Clock::now();
+    char buf[64];
+    std::snprintf(buf, sizeof buf, " %s %.2f", what, std::chrono::duration<double, std::milli>(now - t).count());
+    line += buf;
+    t = now;
+  }
+  void Print(std::size_t n) const {
+    if (on) std::fprintf(stderr, "mosaic profile (ms, %zu points):%s\n", n, line.c_str());
+  }
+};
 
 bool PoseFinite(const SE3& T) {
   return T.translation().allFinite() && T.rotation().coeffs().allFinite();
@@ -310,6 +341,7 @@ Status TemplateMap::Impl::Integrate(const cv::Mat& color, const cv::Mat& depth_i
                                     const SE3& T_wc, const DeformationGraph* graph, const Buffer<Float3>* disp) {
   constexpr const char* kFn = "TemplateMap::Integrate";
   const auto t0 = std::chrono::steady_clock::now();
+  MosaicProfile prof{ctx, MosaicProfileOn(), std::chrono::steady_clock::now(), {}};
   NRSLAM_RETURN_IF_ERROR(CheckImages(color, depth_in, K, kFn));
   if (!PoseFinite(T_wc)) return InvalidArgument(std::string(kFn) + ": T_world_camera is not finite");
   NRSLAM_RETURN_IF_ERROR(CheckDeformation(graph, disp, kFn));
@@ -340,6 +372,7 @@ Status TemplateMap::Impl::Integrate(const cv::Mat& color, const cv::Mat& depth_i
   NRSLAM_RETURN_IF_ERROR(state.Resize(npix));
   NRSLAM_RETURN_IF_ERROR(zbuf.Resize(npix));
   NRSLAM_RETURN_IF_ERROR(new_offset.Resize(npix));
+  prof.Lap("upload");
 
   const float trunc = static_cast<float>(o.truncation_m);
   kernels::PrepArgs pa;
@@ -352,6 +385,7 @@ Status TemplateMap::Impl::Integrate(const cv::Mat& color, const cv::Mat& depth_i
   pa.color = mbb ? img_color.data() : img_band[0].data();
   pa.normal = img_normal.data();
   NRSLAM_RETURN_IF_ERROR(NRSLAM_MOSAIC_DISPATCH(ctx, MosaicPrep, pa));
+  prof.Lap("prep");
   if (mbb) {
     const auto g0 = MakeBlur(o.band_sigmas_px[0]), g1 = MakeBlur(o.band_sigmas_px[1]);
     NRSLAM_RETURN_IF_ERROR(
@@ -361,8 +395,12 @@ Status TemplateMap::Impl::Integrate(const cv::Mat& color, const cv::Mat& depth_i
     NRSLAM_RETURN_IF_ERROR(NRSLAM_MOSAIC_DISPATCH(ctx, MosaicSplitBands, img_color.data(), img_band[1].data(),
                                                   img_band[2].data(), img_band[0].data(), npix));
   }
+  prof.Lap("bands");
 
+  if (graph != nullptr && n > 0) NRSLAM_RETURN_IF_ERROR(UpdateSkinning(*graph));
+  prof.Lap("skin");
   auto xw = Deformed(graph, disp);
+  prof.Lap("warp");
   if (!xw.ok()) return xw.status();
   NRSLAM_RETURN_IF_ERROR(proj.Resize(n));
 
@@ -394,7 +432,9 @@ Status TemplateMap::Impl::Integrate(const cv::Mat& color, const cv::Mat& depth_i
 
   backends::MosaicCounts counts;
   NRSLAM_RETURN_IF_ERROR(NRSLAM_MOSAIC_DISPATCH(ctx, MosaicProject, a, &counts));
+  prof.Lap("project");
   NRSLAM_RETURN_IF_ERROR(NRSLAM_MOSAIC_DISPATCH(ctx, MosaicClassify, a, &counts));
+  prof.Lap("classify");
   if (mbb) {
     for (int k = 0; k < 3; ++k) {
       const auto g = MakeBlur(o.band_sigmas_px[k]);
@@ -402,7 +442,9 @@ Status TemplateMap::Impl::Integrate(const cv::Mat& color, const cv::Mat& depth_i
           NRSLAM_MOSAIC_DISPATCH(ctx, MosaicBlur1, g, wmax.data(), wtmp.data(), wsig[k].data(), w, h));
     }
   }
+  prof.Lap("wblur");
   NRSLAM_RETURN_IF_ERROR(NRSLAM_MOSAIC_DISPATCH(ctx, MosaicMerge, a, &counts));
+  prof.Lap("merge");
 
   // New points.
   const std::size_t room = o.max_points > n ? o.max_points - n : 0;
@@ -411,10 +453,12 @@ Status TemplateMap::Impl::Integrate(const cv::Mat& color, const cv::Mat& depth_i
   if (add > 0) {
     const std::size_t first = n;
     NRSLAM_RETURN_IF_ERROR(ResizePoints(n + add));
+    prof.Lap("resize");
     a.p = View();
     a.first_new = first;
     a.max_new = add;
     NRSLAM_RETURN_IF_ERROR(NRSLAM_MOSAIC_DISPATCH(ctx, MosaicNewPoints, a));
+    prof.Lap("new");
     if (graph != nullptr) {
       // Canonical positions: x0 + sum_i w_i(x0) d_i = xw by fixed-point iterations.
       NRSLAM_RETURN_IF_ERROR(tmp_xw.Resize(add));
@@ -430,10 +474,12 @@ Status TemplateMap::Impl::Integrate(const cv::Mat& color, const cv::Mat& depth_i
         NRSLAM_RETURN_IF_ERROR(NRSLAM_MOSAIC_DISPATCH(ctx, MosaicFixedPoint, tmp_xw.data(), tmp_warp.data(),
                                                       tmp_x0.data(), add));
       }
+      prof.Lap("fixpoint");
       NRSLAM_RETURN_IF_ERROR(
           detail::CopyWithinBackend(ctx, canon.data() + first, tmp_x0.data(), add * sizeof(Float3)));
       auto s = graph->ComputeSkinning(tmp_x0);
       if (!s.ok()) return s.status().Prepend("TemplateMap: skinning of new points");
+      prof.Lap("newskin");
       // The cache is current for `graph` (Deformed() ran), so the new rows extend it.
       if (skin_valid && skin.graph_id == graph->id() && skin.num_points == first) {
         NRSLAM_RETURN_IF_ERROR(AppendSkinning(*s));
@@ -443,6 +489,14 @@ Status TemplateMap::Impl::Integrate(const cv::Mat& color, const cv::Mat& depth_i
     }
   }
   NRSLAM_RETURN_IF_ERROR(ctx.Synchronize());
+  prof.Lap("append");
+  if (prof.on) {
+    char buf[128];
+    std::snprintf(buf, sizeof buf, " | projected %zu merged %zu conflicts %zu new %zu colour %zu", counts.projected,
+                  counts.merged, counts.conflicts, counts.added, counts.color_updated);
+    prof.line += buf;
+  }
+  prof.Print(n);
   st.projected = counts.projected;
   st.merged = counts.merged;
   st.conflicts = counts.conflicts;
