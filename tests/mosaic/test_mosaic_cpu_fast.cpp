@@ -1,5 +1,6 @@
-// The row-wise CPU passes of the template map (src/backends/cpu/mosaic_cpu.cpp) against the element
-// functions run pixel by pixel (NRSLAM_MOSAIC_CPU_REFERENCE=1): bit-identical point arrays, colour
+// The row-wise CPU passes of the template map (src/backends/cpu/mosaic_cpu.cpp; baseline instruction
+// set and the best this CPU has) against the element functions run pixel by pixel
+// (NRSLAM_MOSAIC_CPU_REFERENCE=1): bit-identical point arrays, colour
 // weights and renders after a sequence of Integrate calls, multi-band and linear, rigid and through
 // a deformation graph, on an image smaller than the widest blur (border paths only) and with holes
 // and non-finite values in the depth.
@@ -22,27 +23,31 @@ using namespace nrslam::test::mosaic;
 
 namespace {
 
-// Sets NRSLAM_MOSAIC_CPU_REFERENCE for its lifetime, restores the previous value after.
-class ReferenceEnv {
+// Sets (value != nullptr) or clears an environment variable for its lifetime, restores it after.
+class ScopedEnv {
  public:
-  explicit ReferenceEnv(bool on) {
-    if (const char* old = std::getenv(kName)) old_ = old;
-    if (on)
-      setenv(kName, "1", 1);
+  ScopedEnv(const char* name, const char* value) : name_(name) {
+    if (const char* old = std::getenv(name)) old_ = old;
+    if (value)
+      setenv(name, value, 1);
     else
-      unsetenv(kName);
+      unsetenv(name);
   }
-  ~ReferenceEnv() {
+  ~ScopedEnv() {
     if (old_)
-      setenv(kName, old_->c_str(), 1);
+      setenv(name_, old_->c_str(), 1);
     else
-      unsetenv(kName);
+      unsetenv(name_);
   }
 
  private:
-  static constexpr const char* kName = "NRSLAM_MOSAIC_CPU_REFERENCE";
+  const char* name_;
   std::optional<std::string> old_;
 };
+
+// The CPU paths: the element functions pixel by pixel, the row kernels on the baseline
+// instruction set, and on the best one this CPU has (AVX2 where present).
+enum class Path { kReference, kGeneric, kBest };
 
 struct Snapshot {
   std::vector<Float3> canon, normal, band[3];
@@ -67,8 +72,9 @@ struct Input {
   std::vector<Buffer<Float3>> disp;  // per frame, with graph
 };
 
-Snapshot Run(bool reference, const Input& in, const TemplateMapOptions& o) {
-  ReferenceEnv env(reference);
+Snapshot Run(Path path, const Input& in, const TemplateMapOptions& o) {
+  ScopedEnv ref("NRSLAM_MOSAIC_CPU_REFERENCE", path == Path::kReference ? "1" : nullptr);
+  ScopedEnv isa("NRSLAM_MOSAIC_CPU_ISA", path == Path::kGeneric ? "generic" : nullptr);
   auto m = TemplateMap::Create(test::CpuContext(), o);
   REQUIRE(m.ok());
   for (std::size_t f = 0; f < in.frames.size(); ++f) {
@@ -96,21 +102,24 @@ Snapshot Run(bool reference, const Input& in, const TemplateMapOptions& o) {
 }
 
 void RequireSame(const Input& in, const TemplateMapOptions& o) {
-  const Snapshot ref = Run(true, in, o);
-  const Snapshot fast = Run(false, in, o);
-  INFO("points " << ref.canon.size() << " / " << fast.canon.size());
-  REQUIRE(ref.canon.size() > 0);
-  CHECK(SameBits(ref.canon, fast.canon));
-  CHECK(SameBits(ref.normal, fast.normal));
-  for (int k = 0; k < 3; ++k) CHECK(SameBits(ref.band[k], fast.band[k]));
-  CHECK(SameBits(ref.cweight, fast.cweight));
-  CHECK(SameBits(ref.tweight, fast.tweight));
-  CHECK(SameBits(ref.render.color_bgr8, fast.render.color_bgr8));
-  CHECK(SameBits(ref.render.depth_m, fast.render.depth_m));
-  CHECK(SameBits(ref.render.point_index, fast.render.point_index));
-  CHECK(ref.added_last == fast.added_last);
-  CHECK(ref.merged_last == fast.merged_last);
-  CHECK(ref.color_updated_last == fast.color_updated_last);
+  const Snapshot ref = Run(Path::kReference, in, o);
+  for (Path path : {Path::kGeneric, Path::kBest}) {
+    INFO((path == Path::kGeneric ? "generic" : "best") << " instruction set");
+    const Snapshot fast = Run(path, in, o);
+    INFO("points " << ref.canon.size() << " / " << fast.canon.size());
+    REQUIRE(ref.canon.size() > 0);
+    CHECK(SameBits(ref.canon, fast.canon));
+    CHECK(SameBits(ref.normal, fast.normal));
+    for (int k = 0; k < 3; ++k) CHECK(SameBits(ref.band[k], fast.band[k]));
+    CHECK(SameBits(ref.cweight, fast.cweight));
+    CHECK(SameBits(ref.tweight, fast.tweight));
+    CHECK(SameBits(ref.render.color_bgr8, fast.render.color_bgr8));
+    CHECK(SameBits(ref.render.depth_m, fast.render.depth_m));
+    CHECK(SameBits(ref.render.point_index, fast.render.point_index));
+    CHECK(ref.added_last == fast.added_last);
+    CHECK(ref.merged_last == fast.merged_last);
+    CHECK(ref.color_updated_last == fast.color_updated_last);
+  }
 }
 
 sim::TissueScene MakeScene(bool breathing) {

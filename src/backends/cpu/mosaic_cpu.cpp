@@ -1,22 +1,30 @@
 // CPU (TBB) backend of the template map: the shared element functions in parallel loops; the
 // z-buffers use atomic min on 32/64-bit keys (std::atomic_ref).
 //
-// The image passes run row by row (no per-pixel division), the blurs as row-wise loops over the
-// floats of a row that the compiler vectorises, the new-point scan in row blocks. Each output
-// element is computed by the same floating-point operations in the same order as the element
-// functions of kernels/mosaic_kernels.hpp, so the results are bit-identical to them.
+// The image passes run row by row (mosaic_cpu_rows.inc: no per-pixel division, the blurs and the
+// band split as loops over the floats of a row that the compiler vectorises, AVX2 where the CPU has
+// it), the new-point scan in row blocks, the geometry of a merge during the classification. Each
+// output element is computed by the same floating-point operations in the same order as the
+// element functions of kernels/mosaic_kernels.hpp, so the results are bit-identical to them.
 // NRSLAM_MOSAIC_CPU_REFERENCE=1 runs the element functions pixel by pixel instead (read per call;
-// the tests compare the two).
+// it must not change during one Integrate; the tests compare the two).
 #include <tbb/parallel_for.h>
 #include <tbb/parallel_reduce.h>
 
 #include <algorithm>
 #include <atomic>
 #include <cstdlib>
+#include <string_view>
 #include <vector>
 
 #include "backends/mosaic_ops.hpp"
 #include "context_impl.hpp"
+
+#if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__)
+#define NRSLAM_MOSAIC_X86 1
+#else
+#define NRSLAM_MOSAIC_X86 0
+#endif
 
 namespace nrslam::backends::cpu {
 namespace {
@@ -53,9 +61,17 @@ std::size_t CountRange(const Context& ctx, std::size_t n, std::size_t grain, F&&
   return total;
 }
 
-bool Reference() {
-  const char* v = std::getenv("NRSLAM_MOSAIC_CPU_REFERENCE");
-  return v != nullptr && v[0] != '\0' && v[0] != '0';
+// Sums f(begin, end) over a partition of [0, n) in parallel.
+template <typename F>
+std::size_t SumRanges(const Context& ctx, std::size_t n, std::size_t grain, F&& f) {
+  std::size_t total = 0;
+  ctx.impl().Run([&] {
+    total = tbb::parallel_reduce(
+        tbb::blocked_range<std::size_t>(0, n, grain), std::size_t{0},
+        [&](const auto& r, std::size_t acc) { return acc + f(r.begin(), r.end()); },
+        [](std::size_t x, std::size_t y) { return x + y; });
+  });
+  return total;
 }
 
 // Rows [0, h) in blocks of `rows`, in parallel; f(y0, y1).
@@ -66,6 +82,47 @@ void ForRows(const Context& ctx, int h, int rows, F&& f) {
   });
 }
 
+struct RowKernels {
+  void (*blur_h1)(const kernels::BlurKernel&, const float*, float*, int, int, int, int);
+  void (*blur_h3)(const kernels::BlurKernel&, const Float3*, Float3*, int, int, int, int);
+  void (*blur_v)(const kernels::BlurKernel&, const float*, float*, std::size_t, int, int, int);
+  void (*split)(const Float3*, Float3*, const Float3*, Float3*, std::size_t, std::size_t);
+  void (*prep)(const kernels::PrepArgs&, const float*, const float*, int, int);
+  std::size_t (*project)(const kernels::IntegrateArgs&, std::size_t, std::size_t);
+  void (*classify)(const kernels::IntegrateArgs&, int, int, std::size_t*);
+  std::size_t (*merge_colour)(const kernels::IntegrateArgs&, std::size_t, std::size_t);
+};
+
+namespace generic {
+#include "backends/cpu/mosaic_cpu_rows.inc"
+}  // namespace generic
+
+#if NRSLAM_MOSAIC_X86
+#pragma GCC push_options
+#pragma GCC target("avx2")
+namespace avx2 {
+#include "backends/cpu/mosaic_cpu_rows.inc"
+}  // namespace avx2
+#pragma GCC pop_options
+#endif
+
+// The row kernels for this CPU; NRSLAM_MOSAIC_CPU_ISA=generic keeps the baseline instruction set
+// (read per call, as NRSLAM_MOSAIC_CPU_REFERENCE).
+const RowKernels& Rows() {
+#if NRSLAM_MOSAIC_X86
+  static const bool has_avx2 = __builtin_cpu_supports("avx2");
+  const char* v = std::getenv("NRSLAM_MOSAIC_CPU_ISA");
+  const bool generic_only = v != nullptr && std::string_view(v) == "generic";
+  if (has_avx2 && !generic_only) return avx2::kRowKernels;
+#endif
+  return generic::kRowKernels;
+}
+
+bool Reference() {
+  const char* v = std::getenv("NRSLAM_MOSAIC_CPU_REFERENCE");
+  return v != nullptr && v[0] != '\0' && v[0] != '0';
+}
+
 template <typename T>
 void BlurReference(const Context& ctx, const kernels::BlurKernel& k, const T* in, T* tmp, T* out, int w, int h) {
   const std::size_t n = static_cast<std::size_t>(w) * h;
@@ -73,84 +130,7 @@ void BlurReference(const Context& ctx, const kernels::BlurKernel& k, const T* in
   ForRange(ctx, n, 4096, [&](std::size_t i) { out[i] = kernels::BlurAt(k, tmp, w, h, static_cast<int>(i), false); });
 }
 
-// kernels::BlurAt, horizontal, for row y: interior pixels as loops over the row's floats (C per
-// pixel), one tap at a time (acc = in w_0, then acc + w_j in[-j], acc + w_j in[+j], then
-// acc * inv_mass: BlurAt's operations in BlurAt's order); the border pixels by BlurAt itself.
-template <typename T, int C>
-void BlurRowH(const kernels::BlurKernel& k, const T* in, T* out, int w, int h, int y) {
-  const int R = k.radius;
-  const float* __restrict r = reinterpret_cast<const float*>(in + static_cast<std::size_t>(y) * w);
-  float* __restrict o = reinterpret_cast<float*>(out + static_cast<std::size_t>(y) * w);
-  const int xi0 = std::min(R, w), xi1 = std::max(xi0, w - R);  // interior [xi0, xi1)
-  for (int x = 0; x < xi0; ++x) out[y * w + x] = kernels::BlurAt(k, in, w, h, y * w + x, true);
-  for (int x = xi1; x < w; ++x) out[y * w + x] = kernels::BlurAt(k, in, w, h, y * w + x, true);
-  if (xi1 <= xi0) return;
-  const int e0 = xi0 * C, e1 = xi1 * C;
-  const float w0 = k.w[0], inv = k.inv_mass;
-  for (int e = e0; e < e1; ++e) o[e] = r[e] * w0;
-  for (int j = 1; j <= R; ++j) {
-    const float wj = k.w[j];
-    const int off = j * C;
-    for (int e = e0; e < e1; ++e) {
-      float acc = o[e];
-      acc = acc + wj * r[e - off];
-      acc = acc + wj * r[e + off];
-      o[e] = acc;
-    }
-  }
-  for (int e = e0; e < e1; ++e) o[e] = o[e] * inv;
-}
-
-// kernels::BlurAt, vertical, for row y, over the row's floats. Interior rows: as BlurRowH; border
-// rows: BlurAt's renormalised sum (acc = 0, + w_|j| in[j] over the rows inside, * (1 / mass)).
-template <int C>
-void BlurRowV(const kernels::BlurKernel& k, const float* in, float* out, int w, int h, int y) {
-  const int R = k.radius;
-  const std::size_t W = static_cast<std::size_t>(w) * C;
-  const float* __restrict c = in + y * W;
-  float* __restrict o = out + y * W;
-  if (y - R >= 0 && y + R < h) {
-    const float w0 = k.w[0], inv = k.inv_mass;
-    for (std::size_t e = 0; e < W; ++e) o[e] = c[e] * w0;
-    for (int j = 1; j <= R; ++j) {
-      const float wj = k.w[j];
-      const float* __restrict up = c - j * W;
-      const float* __restrict dn = c + j * W;
-      for (std::size_t e = 0; e < W; ++e) {
-        float acc = o[e];
-        acc = acc + wj * up[e];
-        acc = acc + wj * dn[e];
-        o[e] = acc;
-      }
-    }
-    for (std::size_t e = 0; e < W; ++e) o[e] = o[e] * inv;
-    return;
-  }
-  for (std::size_t e = 0; e < W; ++e) o[e] = 0.f;
-  float mass = 0;
-  for (int j = -R; j <= R; ++j) {
-    const int cc = y + j;
-    if (cc < 0 || cc >= h) continue;
-    const float wt = k.w[j < 0 ? -j : j];
-    const float* __restrict src = in + cc * W;
-    for (std::size_t e = 0; e < W; ++e) o[e] = o[e] + wt * src[e];
-    mass += wt;
-  }
-  const float s = 1.f / mass;
-  for (std::size_t e = 0; e < W; ++e) o[e] = o[e] * s;
-}
-
-template <typename T, int C>
-void Blur(const Context& ctx, const kernels::BlurKernel& k, const T* in, T* tmp, T* out, int w, int h) {
-  if (Reference()) return BlurReference(ctx, k, in, tmp, out, w, h);
-  ForRows(ctx, h, 8, [&](int y0, int y1) {
-    for (int y = y0; y < y1; ++y) BlurRowH<T, C>(k, in, tmp, w, h, y);
-  });
-  ForRows(ctx, h, 8, [&](int y0, int y1) {
-    for (int y = y0; y < y1; ++y)
-      BlurRowV<C>(k, reinterpret_cast<const float*>(tmp), reinterpret_cast<float*>(out), w, h, y);
-  });
-}
+constexpr int kRowBlock = 8;
 
 }  // namespace
 
@@ -160,32 +140,65 @@ Status MosaicPrep(const Context& ctx, const kernels::PrepArgs& a) {
              [&](std::size_t i) { kernels::PrepPixel(a, static_cast<int>(i)); });
     return Status::Ok();
   }
-  ForRows(ctx, a.K.h, 8, [&](int y0, int y1) {
-    for (int y = y0; y < y1; ++y)
-      for (int x = 0; x < a.K.w; ++x) kernels::PrepPixelAt(a, x, y);
-  });
+  // (px - cx) / fx per column, (py - cy) / fy per row: kernels::PrepDivide's values.
+  const kernels::PrepDivide d{a.K};
+  std::vector<float> qx(a.K.w), qy(a.K.h);
+  for (int x = 0; x < a.K.w; ++x) qx[x] = d.qx(x);
+  for (int y = 0; y < a.K.h; ++y) qy[y] = d.qy(y);
+  const auto& rk = Rows();
+  ForRows(ctx, a.K.h, kRowBlock, [&](int y0, int y1) { rk.prep(a, qx.data(), qy.data(), y0, y1); });
   return Status::Ok();
 }
 
 Status MosaicBlur3(const Context& ctx, const kernels::BlurKernel& k, const Float3* in, Float3* tmp, Float3* out, int w,
                    int h) {
-  Blur<Float3, 3>(ctx, k, in, tmp, out, w, h);
+  if (Reference()) {
+    BlurReference(ctx, k, in, tmp, out, w, h);
+    return Status::Ok();
+  }
+  const auto& rk = Rows();
+  ForRows(ctx, h, kRowBlock, [&](int y0, int y1) { rk.blur_h3(k, in, tmp, w, h, y0, y1); });
+  ForRows(ctx, h, kRowBlock, [&](int y0, int y1) {
+    rk.blur_v(k, reinterpret_cast<const float*>(tmp), reinterpret_cast<float*>(out), 3 * static_cast<std::size_t>(w),
+              h, y0, y1);
+  });
   return Status::Ok();
 }
 Status MosaicBlur1(const Context& ctx, const kernels::BlurKernel& k, const float* in, float* tmp, float* out, int w,
                    int h) {
-  Blur<float, 1>(ctx, k, in, tmp, out, w, h);
+  if (Reference()) {
+    BlurReference(ctx, k, in, tmp, out, w, h);
+    return Status::Ok();
+  }
+  const auto& rk = Rows();
+  ForRows(ctx, h, kRowBlock, [&](int y0, int y1) { rk.blur_h1(k, in, tmp, w, h, y0, y1); });
+  ForRows(ctx, h, kRowBlock,
+          [&](int y0, int y1) { rk.blur_v(k, tmp, out, static_cast<std::size_t>(w), h, y0, y1); });
   return Status::Ok();
 }
 
 Status MosaicSplitBands(const Context& ctx, const Float3* img, Float3* l0, Float3* l1, Float3* b0, std::size_t n) {
-  ForRange(ctx, n, 8192, [&](std::size_t i) { kernels::SplitBands(img, l0, l1, b0, static_cast<int>(i)); });
+  if (Reference()) {
+    ForRange(ctx, n, 8192, [&](std::size_t i) { kernels::SplitBands(img, l0, l1, b0, static_cast<int>(i)); });
+    return Status::Ok();
+  }
+  const auto& rk = Rows();
+  ctx.impl().Run([&] {
+    tbb::parallel_for(tbb::blocked_range<std::size_t>(0, n, 8192),
+                      [&](const auto& r) { rk.split(img, l0, l1, b0, r.begin(), r.end()); });
+  });
   return Status::Ok();
 }
 
 Status MosaicProject(const Context& ctx, const kernels::IntegrateArgs& a, MosaicCounts* counts) {
   const std::size_t npix = static_cast<std::size_t>(a.K.w) * a.K.h;
   std::fill(a.zbuf, a.zbuf + npix, kernels::kEmptyKey);
+  if (!Reference()) {
+    const auto& rk = Rows();
+    counts->projected =
+        SumRanges(ctx, a.num_points, 8192, [&](std::size_t i0, std::size_t i1) { return rk.project(a, i0, i1); });
+    return Status::Ok();
+  }
   counts->projected = CountRange(ctx, a.num_points, 8192, [&](std::size_t i) {
     std::uint64_t key;
     int pix;
@@ -199,36 +212,15 @@ Status MosaicProject(const Context& ctx, const kernels::IntegrateArgs& a, Mosaic
 Status MosaicClassify(const Context& ctx, const kernels::IntegrateArgs& a, MosaicCounts* counts) {
   const std::size_t npix = static_cast<std::size_t>(a.K.w) * a.K.h;
   if (!Reference()) {
-    // Row blocks: classify and count; exclusive scan of the blocks' new-point counts; offsets.
-    const int w = a.K.w, h = a.K.h, rows = 8;
+    // Row blocks: classify (and merge the geometry) and count; exclusive scan of the blocks'
+    // new-point counts; the offsets of each block from its first.
+    const int w = a.K.w, h = a.K.h, rows = kRowBlock;
     const int blocks = (h + rows - 1) / rows;
-    std::vector<std::size_t> cnt(3 * static_cast<std::size_t>(blocks) + 1, 0);  // new, merged, conflicts
+    std::vector<std::size_t> cnt(3 * static_cast<std::size_t>(blocks), 0);  // new, merged, conflicts
+    const auto& rk = Rows();
     ctx.impl().Run([&] {
       tbb::parallel_for(tbb::blocked_range<int>(0, blocks, 1), [&](const auto& r) {
-        for (int b = r.begin(); b < r.end(); ++b) {
-          const int y0 = b * rows, y1 = std::min(h, y0 + rows);
-          std::size_t nn = 0, nm = 0, nc = 0;
-          for (int y = y0; y < y1; ++y)
-            for (int x = 0; x < w; ++x) {
-              const int i = y * w + x;
-              float Ds = 0;
-              kernels::ClassifyPixelAt(a, x, y, &Ds);
-              const std::uint8_t s = a.state[i];
-              nn += s == kernels::kPixNew ? 1 : 0;
-              nc += s == kernels::kPixConflict ? 1 : 0;
-              if (s == kernels::kPixMerge) {
-                // The geometry of the merge now (MosaicMerge does the colour, after the blurs of
-                // W_max): it writes only the winner's canon / normal / tweight / radius, which no
-                // other pixel's classification reads.
-                ++nm;
-                const std::int32_t p = kernels::KeyIndex(a.zbuf[i]);
-                kernels::MergeGeometry(a, i, p, a.proj[p], Ds);
-              }
-            }
-          cnt[3 * b] = nn;
-          cnt[3 * b + 1] = nm;
-          cnt[3 * b + 2] = nc;
-        }
+        for (int b = r.begin(); b < r.end(); ++b) rk.classify(a, b * rows, std::min(h, b * rows + rows), &cnt[3 * b]);
       });
     });
     std::vector<std::int32_t> first(blocks);
@@ -275,17 +267,16 @@ Status MosaicClassify(const Context& ctx, const kernels::IntegrateArgs& a, Mosai
 }
 
 Status MosaicMerge(const Context& ctx, const kernels::IntegrateArgs& a, MosaicCounts* counts) {
+  const std::size_t npix = static_cast<std::size_t>(a.K.w) * a.K.h;
   if (Reference()) {
-    counts->color_updated = CountRange(ctx, static_cast<std::size_t>(a.K.w) * a.K.h, 4096,
-                                       [&](std::size_t i) { return kernels::MergePixel(a, static_cast<int>(i)); });
+    counts->color_updated =
+        CountRange(ctx, npix, 4096, [&](std::size_t i) { return kernels::MergePixel(a, static_cast<int>(i)); });
     return Status::Ok();
   }
   // The geometry was merged by MosaicClassify; the colour here.
-  counts->color_updated = CountRange(ctx, static_cast<std::size_t>(a.K.w) * a.K.h, 4096, [&](std::size_t i) {
-    if (a.state[i] != kernels::kPixMerge) return false;
-    const std::int32_t p = kernels::KeyIndex(a.zbuf[i]);
-    return kernels::MergeColour(a, static_cast<int>(i), p, a.proj[p]);
-  });
+  const auto& rk = Rows();
+  counts->color_updated =
+      SumRanges(ctx, npix, 4096, [&](std::size_t i0, std::size_t i1) { return rk.merge_colour(a, i0, i1); });
   return Status::Ok();
 }
 

@@ -116,17 +116,35 @@ NRSLAM_HD float SampleDepth(const float* depth, int w, int h, float u, float v, 
   return (1 - b) * ((1 - a) * d00 + a * d01) + b * ((1 - a) * d10 + a * d11);
 }
 
-NRSLAM_HD Float3 SampleBilinear(const Float3* img, int w, int h, float u, float v) {
+// The four pixels and weights of a bilinear sample at (u, v), clamped to the image; SampleAt
+// applies them to an image. SampleBilinear(img, ...) = SampleAt(img, BilinearAt(...)).
+struct BilinearTaps {
+  int i00 = 0, i01 = 0, i10 = 0, i11 = 0;
+  float a = 0, b = 0;
+};
+NRSLAM_HD BilinearTaps BilinearAt(int w, int h, float u, float v) {
   float uu = u < 0 ? 0.f : (u > w - 1 ? static_cast<float>(w - 1) : u);
   float vv = v < 0 ? 0.f : (v > h - 1 ? static_cast<float>(h - 1) : v);
   int u0 = static_cast<int>(floorf(uu)), v0 = static_cast<int>(floorf(vv));
   if (u0 > w - 2) u0 = w - 2 < 0 ? 0 : w - 2;
   if (v0 > h - 2) v0 = h - 2 < 0 ? 0 : h - 2;
   const int u1 = u0 + 1 < w ? u0 + 1 : u0, v1 = v0 + 1 < h ? v0 + 1 : v0;
-  const float a = uu - u0, b = vv - v0;
-  const Float3 top = Lerp(img[v0 * w + u0], img[v0 * w + u1], a);
-  const Float3 bot = Lerp(img[v1 * w + u0], img[v1 * w + u1], a);
-  return Lerp(top, bot, b);
+  BilinearTaps t;
+  t.i00 = v0 * w + u0;
+  t.i01 = v0 * w + u1;
+  t.i10 = v1 * w + u0;
+  t.i11 = v1 * w + u1;
+  t.a = uu - u0;
+  t.b = vv - v0;
+  return t;
+}
+NRSLAM_HD Float3 SampleAt(const Float3* img, const BilinearTaps& t) {
+  const Float3 top = Lerp(img[t.i00], img[t.i01], t.a);
+  const Float3 bot = Lerp(img[t.i10], img[t.i11], t.a);
+  return Lerp(top, bot, t.b);
+}
+NRSLAM_HD Float3 SampleBilinear(const Float3* img, int w, int h, float u, float v) {
+  return SampleAt(img, BilinearAt(w, h, u, v));
 }
 
 // Per pixel: BGR8 -> float colour, camera-frame normal from the depth map (central differences,
@@ -139,8 +157,17 @@ struct PrepArgs {
   Float3* color = nullptr;
   Float3* normal = nullptr;
 };
+// (px - cx) / fx and (py - cy) / fy of PrepPixelAt: divided here; the CPU backend reads them from
+// per-column / per-row tables of the same values.
+struct PrepDivide {
+  Pinhole K;
+  NRSLAM_HD float qx(int px) const { return (px - K.cx) / K.fx; }
+  NRSLAM_HD float qy(int py) const { return (py - K.cy) / K.fy; }
+};
+
 // Pixel (x, y), i = y * w + x.
-NRSLAM_HD void PrepPixelAt(const PrepArgs& a, int x, int y) {
+template <typename Q>
+NRSLAM_HD void PrepPixelAtQ(const PrepArgs& a, int x, int y, const Q& q) {
   const int w = a.K.w, h = a.K.h;
   const int i = y * w + x;
   a.color[i] = {static_cast<float>(a.bgr[3 * i]), static_cast<float>(a.bgr[3 * i + 1]),
@@ -152,9 +179,7 @@ NRSLAM_HD void PrepPixelAt(const PrepArgs& a, int x, int y) {
     if (DepthValid(dl, a.dmin, a.dmax) && DepthValid(dr, a.dmin, a.dmax) && DepthValid(du, a.dmin, a.dmax) &&
         DepthValid(dd, a.dmin, a.dmax) && fabsf(dl - d) < a.band && fabsf(dr - d) < a.band &&
         fabsf(du - d) < a.band && fabsf(dd - d) < a.band) {
-      auto P = [&](int px, int py, float z) {
-        return Float3{(px - a.K.cx) / a.K.fx * z, (py - a.K.cy) / a.K.fy * z, z};
-      };
+      auto P = [&](int px, int py, float z) { return Float3{q.qx(px) * z, q.qy(py) * z, z}; };
       const Float3 gx = Sub(P(x + 1, y, dr), P(x - 1, y, dl));
       const Float3 gy = Sub(P(x, y + 1, dd), P(x, y - 1, du));
       n = Normalized(Cross(gy, gx));
@@ -164,6 +189,7 @@ NRSLAM_HD void PrepPixelAt(const PrepArgs& a, int x, int y) {
   }
   a.normal[i] = n;
 }
+NRSLAM_HD void PrepPixelAt(const PrepArgs& a, int x, int y) { PrepPixelAtQ(a, x, y, PrepDivide{a.K}); }
 NRSLAM_HD void PrepPixel(const PrepArgs& a, int i) { PrepPixelAt(a, i % a.K.w, i / a.K.w); }
 
 // Separable Gaussian, normalised by the kernel mass inside the image (a constant image stays
@@ -354,10 +380,11 @@ NRSLAM_HD bool MergeColour(const IntegrateArgs& a, int i, std::int32_t p, const 
   if (a.multiband) {
     bool changed = false;
     Float3* bands[3] = {a.p.band0, a.p.band1, a.p.band2};
+    const BilinearTaps taps = BilinearAt(w, h, uvz.x, uvz.y);  // the same for the three bands
     for (int k = 0; k < 3; ++k) {
       const float Wk = a.wsig[k][i];
       if (Wk <= 0) continue;
-      const Float3 bI = SampleBilinear(a.band_img[k], w, h, uvz.x, uvz.y);
+      const Float3 bI = SampleAt(a.band_img[k], taps);
       bands[k][p] = Lerp(bands[k][p], bI, Wk);
       changed = true;
     }
