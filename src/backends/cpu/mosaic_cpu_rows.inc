@@ -8,6 +8,9 @@
 
 #define NRSLAM_MOSAIC_ROWS_FN __attribute__((flatten)) static
 
+constexpr int kPrefetchAhead = 16;  // pixels
+constexpr int kBlurBlock = 32;      // floats per register-blocked run of a blur
+
 // kernels::BlurAt, horizontal, rows [y0, y1): the interior pixels of a row as loops over its floats
 // (C per pixel), one tap at a time (acc = in w_0, then acc + w_j in[-j], acc + w_j in[+j], then
 // acc * inv_mass: BlurAt's operations in BlurAt's order); the border pixels by BlurAt itself.
@@ -23,18 +26,35 @@ NRSLAM_MOSAIC_ROWS_FN void BlurRowsH(const kernels::BlurKernel& k, const T* in, 
     for (int x = xi1; x < w; ++x) out[y * w + x] = kernels::BlurAt(k, in, w, h, y * w + x, true);
     if (xi1 <= xi0) continue;
     const int e0 = xi0 * C, e1 = xi1 * C;
-    for (int e = e0; e < e1; ++e) o[e] = r[e] * w0;
+    int e = e0;
+    for (; e + kBlurBlock <= e1; e += kBlurBlock) {  // kBlurBlock accumulators kept in registers
+      float acc[kBlurBlock];
+      for (int t = 0; t < kBlurBlock; ++t) acc[t] = r[e + t] * w0;
+      for (int j = 1; j <= R; ++j) {
+        const float wj = k.w[j];
+        const float* __restrict lo = r + e - j * C;
+        const float* __restrict hi = r + e + j * C;
+        for (int t = 0; t < kBlurBlock; ++t) {
+          acc[t] = acc[t] + wj * lo[t];
+          acc[t] = acc[t] + wj * hi[t];
+        }
+      }
+      for (int t = 0; t < kBlurBlock; ++t) o[e + t] = acc[t] * inv;
+    }
+    if (e == e1) continue;
+    const int et = e;
+    for (e = et; e < e1; ++e) o[e] = r[e] * w0;
     for (int j = 1; j <= R; ++j) {
       const float wj = k.w[j];
       const int off = j * C;
-      for (int e = e0; e < e1; ++e) {
+      for (e = et; e < e1; ++e) {
         float acc = o[e];
         acc = acc + wj * r[e - off];
         acc = acc + wj * r[e + off];
         o[e] = acc;
       }
     }
-    for (int e = e0; e < e1; ++e) o[e] = o[e] * inv;
+    for (e = et; e < e1; ++e) o[e] = o[e] * inv;
   }
 }
 
@@ -49,19 +69,35 @@ NRSLAM_MOSAIC_ROWS_FN void BlurRowsV(const kernels::BlurKernel& k, const float* 
     const float* __restrict c = in + y * W;
     float* __restrict o = out + y * W;
     if (y - R >= 0 && y + R < h) {
-      for (std::size_t e = 0; e < W; ++e) o[e] = c[e] * w0;
+      std::size_t e = 0;
+      for (; e + kBlurBlock <= W; e += kBlurBlock) {  // kBlurBlock accumulators kept in registers
+        float acc[kBlurBlock];
+        for (int t = 0; t < kBlurBlock; ++t) acc[t] = c[e + t] * w0;
+        for (int j = 1; j <= R; ++j) {
+          const float wj = k.w[j];
+          const float* __restrict up = c + e - j * W;
+          const float* __restrict dn = c + e + j * W;
+          for (int t = 0; t < kBlurBlock; ++t) {
+            acc[t] = acc[t] + wj * up[t];
+            acc[t] = acc[t] + wj * dn[t];
+          }
+        }
+        for (int t = 0; t < kBlurBlock; ++t) o[e + t] = acc[t] * inv;
+      }
+      const std::size_t et = e;
+      for (e = et; e < W; ++e) o[e] = c[e] * w0;
       for (int j = 1; j <= R; ++j) {
         const float wj = k.w[j];
         const float* __restrict up = c - j * W;
         const float* __restrict dn = c + j * W;
-        for (std::size_t e = 0; e < W; ++e) {
+        for (e = et; e < W; ++e) {
           float acc = o[e];
           acc = acc + wj * up[e];
           acc = acc + wj * dn[e];
           o[e] = acc;
         }
       }
-      for (std::size_t e = 0; e < W; ++e) o[e] = o[e] * inv;
+      for (e = et; e < W; ++e) o[e] = o[e] * inv;
       continue;
     }
     for (std::size_t e = 0; e < W; ++e) o[e] = 0.f;
@@ -147,9 +183,23 @@ NRSLAM_MOSAIC_ROWS_FN std::size_t ProjectRange(const kernels::IntegrateArgs& a, 
 NRSLAM_MOSAIC_ROWS_FN void ClassifyRows(const kernels::IntegrateArgs& a, int y0, int y1, std::size_t* cnt) {
   const int w = a.K.w;
   std::size_t nn = 0, nm = 0, nc = 0;
+  const int npix = w * a.K.h;
   for (int y = y0; y < y1; ++y)
     for (int x = 0; x < w; ++x) {
       const int i = y * w + x;
+      if (i + kPrefetchAhead < npix) {
+        // The winner kPrefetchAhead pixels on: its point data (a hint only).
+        const std::int32_t q = kernels::KeyIndex(a.zbuf[i + kPrefetchAhead]);
+        if (q != kernels::kNoPoint) {
+          __builtin_prefetch(a.proj + q);
+          __builtin_prefetch(a.xw + q);
+          __builtin_prefetch(a.p.canon + q, 1);
+          __builtin_prefetch(a.p.normal + q, 1);
+          __builtin_prefetch(a.p.cweight + q);
+          __builtin_prefetch(a.p.tweight + q, 1);
+          __builtin_prefetch(a.p.radius + q, 1);
+        }
+      }
       float Ds = 0;
       kernels::ClassifyPixelAt(a, x, y, &Ds);
       const std::uint8_t s = a.state[i];
@@ -169,7 +219,17 @@ NRSLAM_MOSAIC_ROWS_FN void ClassifyRows(const kernels::IntegrateArgs& a, int y0,
 // kernels::MergeColour of the merged pixels in [i0, i1). Returns how many changed colour.
 NRSLAM_MOSAIC_ROWS_FN std::size_t MergeColourRange(const kernels::IntegrateArgs& a, std::size_t i0, std::size_t i1) {
   std::size_t changed = 0;
+  const std::size_t npix = static_cast<std::size_t>(a.K.w) * a.K.h;
   for (std::size_t i = i0; i < i1; ++i) {
+    if (i + kPrefetchAhead < npix && a.state[i + kPrefetchAhead] == kernels::kPixMerge) {
+      // The point data of the merge kPrefetchAhead pixels on (a hint only).
+      const std::int32_t q = kernels::KeyIndex(a.zbuf[i + kPrefetchAhead]);
+      __builtin_prefetch(a.proj + q);
+      __builtin_prefetch(a.p.band0 + q, 1);
+      __builtin_prefetch(a.p.band1 + q, 1);
+      __builtin_prefetch(a.p.band2 + q, 1);
+      __builtin_prefetch(a.p.cweight + q, 1);
+    }
     if (a.state[i] != kernels::kPixMerge) continue;
     const std::int32_t p = kernels::KeyIndex(a.zbuf[i]);
     changed += kernels::MergeColour(a, static_cast<int>(i), p, a.proj[p]) ? 1 : 0;
