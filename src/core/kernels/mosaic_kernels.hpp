@@ -106,23 +106,45 @@ NRSLAM_HD float SampleDepth(const float* depth, int w, int h, float u, float v, 
   if (!DepthValid(d00, dmin, dmax) || !DepthValid(d01, dmin, dmax) || !DepthValid(d10, dmin, dmax) ||
       !DepthValid(d11, dmin, dmax))
     return dn;
-  const float lo = fminf(fminf(d00, d01), fminf(d10, d11)), hi = fmaxf(fmaxf(d00, d01), fmaxf(d10, d11));
+  // The four depths are valid (finite, >= dmin > 0), so plain comparisons give fminf / fmaxf's
+  // values exactly (and are inlined on the CPU, where fminf / fmaxf are library calls).
+  const float m0 = d00 < d01 ? d00 : d01, m1 = d10 < d11 ? d10 : d11;
+  const float M0 = d00 > d01 ? d00 : d01, M1 = d10 > d11 ? d10 : d11;
+  const float lo = m0 < m1 ? m0 : m1, hi = M0 > M1 ? M0 : M1;
   if (hi - lo > band) return dn;
   const float a = u - u0, b = v - v0;
   return (1 - b) * ((1 - a) * d00 + a * d01) + b * ((1 - a) * d10 + a * d11);
 }
 
-NRSLAM_HD Float3 SampleBilinear(const Float3* img, int w, int h, float u, float v) {
+// The four pixels and weights of a bilinear sample at (u, v), clamped to the image; SampleAt
+// applies them to an image. SampleBilinear(img, ...) = SampleAt(img, BilinearAt(...)).
+struct BilinearTaps {
+  int i00 = 0, i01 = 0, i10 = 0, i11 = 0;
+  float a = 0, b = 0;
+};
+NRSLAM_HD BilinearTaps BilinearAt(int w, int h, float u, float v) {
   float uu = u < 0 ? 0.f : (u > w - 1 ? static_cast<float>(w - 1) : u);
   float vv = v < 0 ? 0.f : (v > h - 1 ? static_cast<float>(h - 1) : v);
   int u0 = static_cast<int>(floorf(uu)), v0 = static_cast<int>(floorf(vv));
   if (u0 > w - 2) u0 = w - 2 < 0 ? 0 : w - 2;
   if (v0 > h - 2) v0 = h - 2 < 0 ? 0 : h - 2;
   const int u1 = u0 + 1 < w ? u0 + 1 : u0, v1 = v0 + 1 < h ? v0 + 1 : v0;
-  const float a = uu - u0, b = vv - v0;
-  const Float3 top = Lerp(img[v0 * w + u0], img[v0 * w + u1], a);
-  const Float3 bot = Lerp(img[v1 * w + u0], img[v1 * w + u1], a);
-  return Lerp(top, bot, b);
+  BilinearTaps t;
+  t.i00 = v0 * w + u0;
+  t.i01 = v0 * w + u1;
+  t.i10 = v1 * w + u0;
+  t.i11 = v1 * w + u1;
+  t.a = uu - u0;
+  t.b = vv - v0;
+  return t;
+}
+NRSLAM_HD Float3 SampleAt(const Float3* img, const BilinearTaps& t) {
+  const Float3 top = Lerp(img[t.i00], img[t.i01], t.a);
+  const Float3 bot = Lerp(img[t.i10], img[t.i11], t.a);
+  return Lerp(top, bot, t.b);
+}
+NRSLAM_HD Float3 SampleBilinear(const Float3* img, int w, int h, float u, float v) {
+  return SampleAt(img, BilinearAt(w, h, u, v));
 }
 
 // Per pixel: BGR8 -> float colour, camera-frame normal from the depth map (central differences,
@@ -135,9 +157,19 @@ struct PrepArgs {
   Float3* color = nullptr;
   Float3* normal = nullptr;
 };
-NRSLAM_HD void PrepPixel(const PrepArgs& a, int i) {
+// (px - cx) / fx and (py - cy) / fy of PrepPixelAt: divided here; the CPU backend reads them from
+// per-column / per-row tables of the same values.
+struct PrepDivide {
+  Pinhole K;
+  NRSLAM_HD float qx(int px) const { return (px - K.cx) / K.fx; }
+  NRSLAM_HD float qy(int py) const { return (py - K.cy) / K.fy; }
+};
+
+// Pixel (x, y), i = y * w + x.
+template <typename Q>
+NRSLAM_HD void PrepPixelAtQ(const PrepArgs& a, int x, int y, const Q& q) {
   const int w = a.K.w, h = a.K.h;
-  const int x = i % w, y = i / w;
+  const int i = y * w + x;
   a.color[i] = {static_cast<float>(a.bgr[3 * i]), static_cast<float>(a.bgr[3 * i + 1]),
                 static_cast<float>(a.bgr[3 * i + 2])};
   Float3 n{0, 0, 0};
@@ -147,9 +179,7 @@ NRSLAM_HD void PrepPixel(const PrepArgs& a, int i) {
     if (DepthValid(dl, a.dmin, a.dmax) && DepthValid(dr, a.dmin, a.dmax) && DepthValid(du, a.dmin, a.dmax) &&
         DepthValid(dd, a.dmin, a.dmax) && fabsf(dl - d) < a.band && fabsf(dr - d) < a.band &&
         fabsf(du - d) < a.band && fabsf(dd - d) < a.band) {
-      auto P = [&](int px, int py, float z) {
-        return Float3{(px - a.K.cx) / a.K.fx * z, (py - a.K.cy) / a.K.fy * z, z};
-      };
+      auto P = [&](int px, int py, float z) { return Float3{q.qx(px) * z, q.qy(py) * z, z}; };
       const Float3 gx = Sub(P(x + 1, y, dr), P(x - 1, y, dl));
       const Float3 gy = Sub(P(x, y + 1, dd), P(x, y - 1, du));
       n = Normalized(Cross(gy, gx));
@@ -159,6 +189,8 @@ NRSLAM_HD void PrepPixel(const PrepArgs& a, int i) {
   }
   a.normal[i] = n;
 }
+NRSLAM_HD void PrepPixelAt(const PrepArgs& a, int x, int y) { PrepPixelAtQ(a, x, y, PrepDivide{a.K}); }
+NRSLAM_HD void PrepPixel(const PrepArgs& a, int i) { PrepPixelAt(a, i % a.K.w, i / a.K.w); }
 
 // Separable Gaussian, normalised by the kernel mass inside the image (a constant image stays
 // constant up to the border).
@@ -268,10 +300,11 @@ NRSLAM_HD bool ProjectForZBuffer(const IntegrateArgs& a, std::size_t i, std::uin
   return true;
 }
 
-// Classifies pixel i and writes W_max (1 = the image beats the template here).
-NRSLAM_HD void ClassifyPixel(const IntegrateArgs& a, int i) {
+// Classifies pixel (x, y), i = y * w + x, and writes W_max (1 = the image beats the template here).
+// merge_depth (optional): receives the sampled depth of a merged winner (MergeGeometry's Ds).
+NRSLAM_HD void ClassifyPixelAt(const IntegrateArgs& a, int x, int y, float* merge_depth = nullptr) {
   const int w = a.K.w, h = a.K.h;
-  const int x = i % w, y = i / w;
+  const int i = y * w + x;
   const float D = a.depth[i];
   const bool has_depth = DepthValid(D, a.dmin, a.dmax);
   const float WI = BorderConfidence(static_cast<float>(x), static_cast<float>(y), w, h, a.border);
@@ -289,6 +322,7 @@ NRSLAM_HD void ClassifyPixel(const IntegrateArgs& a, int i) {
       if (fabsf(sdf) < a.trunc) {
         st = kPixMerge;
         WT = a.p.cweight[win];
+        if (merge_depth) *merge_depth = Ds;
       } else if (sdf > 0) {
         st = kPixConflict;  // template point in front of the observed surface
         WT = a.p.cweight[win];
@@ -317,14 +351,11 @@ NRSLAM_HD void ClassifyPixel(const IntegrateArgs& a, int i) {
   a.state[i] = st;
   if (a.wmax) a.wmax[i] = (st == kPixNone || st == kPixNew || WI > WT) ? 1.f : 0.f;
 }
+NRSLAM_HD void ClassifyPixel(const IntegrateArgs& a, int i) { ClassifyPixelAt(a, i % a.K.w, i / a.K.w); }
 
-// Merges the winner of pixel i (state kPixMerge). Returns true when its colour changed.
-NRSLAM_HD bool MergePixel(const IntegrateArgs& a, int i) {
-  if (a.state[i] != kPixMerge) return false;
-  const int w = a.K.w, h = a.K.h;
-  const std::int32_t p = KeyIndex(a.zbuf[i]);
-  const Float3 uvz = a.proj[p];
-  const float Ds = SampleDepth(a.depth, w, h, uvz.x, uvz.y, a.dmin, a.dmax, a.trunc);
+// Merges the geometry of point p, the winner of pixel i (projection uvz, sampled depth Ds): planar
+// TSDF, normal, TSDF weight, footprint. Touches only point p's canon / normal / tweight / radius.
+NRSLAM_HD void MergeGeometry(const IntegrateArgs& a, int i, std::int32_t p, const Float3& uvz, float Ds) {
   // Planar TSDF: move along the viewing ray to the weighted average of the signed distance.
   const Float3 xc = Apply(a.T_cw, a.xw[p]);
   const float wp = a.p.tweight[p];
@@ -340,15 +371,20 @@ NRSLAM_HD bool MergePixel(const IntegrateArgs& a, int i) {
   a.p.tweight[p] = wp + 1.f < a.weight_cap ? wp + 1.f : a.weight_cap;
   const float footprint = Ds / a.K.fx;
   if (footprint < a.p.radius[p]) a.p.radius[p] = footprint;
-  // Colour.
+}
+
+// Merges the colour of point p, the winner of pixel i (projection uvz). Returns true when it changed.
+NRSLAM_HD bool MergeColour(const IntegrateArgs& a, int i, std::int32_t p, const Float3& uvz) {
+  const int w = a.K.w, h = a.K.h;
   const float WI = BorderConfidence(uvz.x, uvz.y, w, h, a.border);
   if (a.multiband) {
     bool changed = false;
     Float3* bands[3] = {a.p.band0, a.p.band1, a.p.band2};
+    const BilinearTaps taps = BilinearAt(w, h, uvz.x, uvz.y);  // the same for the three bands
     for (int k = 0; k < 3; ++k) {
       const float Wk = a.wsig[k][i];
       if (Wk <= 0) continue;
-      const Float3 bI = SampleBilinear(a.band_img[k], w, h, uvz.x, uvz.y);
+      const Float3 bI = SampleAt(a.band_img[k], taps);
       bands[k][p] = Lerp(bands[k][p], bI, Wk);
       changed = true;
     }
@@ -362,6 +398,16 @@ NRSLAM_HD bool MergePixel(const IntegrateArgs& a, int i) {
   const float ws = wc + WI;
   a.p.cweight[p] = ws < a.weight_cap ? ws : a.weight_cap;
   return true;
+}
+
+// Merges the winner of pixel i (state kPixMerge). Returns true when its colour changed.
+NRSLAM_HD bool MergePixel(const IntegrateArgs& a, int i) {
+  if (a.state[i] != kPixMerge) return false;
+  const std::int32_t p = KeyIndex(a.zbuf[i]);
+  const Float3 uvz = a.proj[p];
+  const float Ds = SampleDepth(a.depth, a.K.w, a.K.h, uvz.x, uvz.y, a.dmin, a.dmax, a.trunc);
+  MergeGeometry(a, i, p, uvz, Ds);
+  return MergeColour(a, i, p, uvz);
 }
 
 // Writes the new point of pixel i (state kPixNew) at first_new + new_offset[i] (world position;
