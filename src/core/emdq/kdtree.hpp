@@ -64,15 +64,21 @@ class KdTree {
     const int n = static_cast<int>(idx_.size());
     if (n == 0 || k <= 0) return 0;
     k = std::min(k, n);
-    // Depth-first descent, near side first, keeping the k smallest (d2, id) pairs in a max-heap; a
-    // far side is visited unless its splitting plane is strictly farther than the current k-th pair
-    // (points on the far side are at least that far, in floating point too: subtraction, squares
-    // and sums of non-negative terms are monotonic). The result is exactly the k smallest pairs, as
-    // a range search plus selection gives, at a cost that does not depend on how well a search
-    // radius could be guessed (queries off the data, points on a surface in 3D).
-    cand.clear();
-    KnnRec(0, q, k, cand);
-    if (sorted) std::sort_heap(cand.begin(), cand.end());
+    // Range search with a radius from the mean density, grown until it holds k points; then the k
+    // smallest (d2, id) pairs, which is exactly the k-nearest set with ties broken by index.
+    double r2 = 0.3 * r2_guess_ * k;  // a little under the even-spread radius; grown below
+    for (int attempt = 0;; ++attempt) {
+      cand.clear();
+      Range(0, q, r2, cand);
+      if (static_cast<int>(cand.size()) >= k || attempt > 60) break;
+      r2 *= 1.8;
+    }
+    if (static_cast<int>(cand.size()) < k) {  // unreachable in practice: fall back to all points
+      cand.clear();
+      for (int t = 0; t < n; ++t) cand.emplace_back(Dist2Sorted(t, q), idx_[t]);
+    }
+    if (static_cast<int>(cand.size()) > k) std::nth_element(cand.begin(), cand.begin() + (k - 1), cand.end());
+    if (sorted) std::sort(cand.begin(), cand.begin() + k);
     for (int t = 0; t < k; ++t) {
       d2[t] = cand[t].first;
       ids[t] = cand[t].second;
@@ -188,28 +194,20 @@ class KdTree {
     if (diff >= 0 || diff * diff <= r2) RangeKeys(nd.right, q, r2, out);
   }
 
-  void KnnRec(std::int32_t n, const kernels::emdq::V3& q, int k, Heap& heap) const {
+  void Range(std::int32_t n, const kernels::emdq::V3& q, double r2, Heap& out) const {
     const Node& nd = nodes_[n];
     if (nd.axis < 0) {
       for (std::int32_t t = nd.begin; t < nd.end; ++t) {
-        const std::pair<double, std::int32_t> c(Dist2Sorted(t, q), idx_[t]);
-        if (static_cast<int>(heap.size()) < k) {
-          heap.push_back(c);
-          std::push_heap(heap.begin(), heap.end());
-        } else if (c < heap.front()) {
-          std::pop_heap(heap.begin(), heap.end());
-          heap.back() = c;
-          std::push_heap(heap.begin(), heap.end());
-        }
+        const double d = Dist2Sorted(t, q);
+        if (d <= r2) out.emplace_back(d, idx_[t]);
       }
       return;
     }
     const double qc = nd.axis == 0 ? q.x : (nd.axis == 1 ? q.y : q.z);
     const double diff = qc - nd.split;
-    const std::int32_t near = diff <= 0 ? nd.left : nd.right, far = diff <= 0 ? nd.right : nd.left;
-    KnnRec(near, q, k, heap);
-    // Points equal to the split may lie on either side, so the plane distance bounds the far side.
-    if (static_cast<int>(heap.size()) < k || diff * diff <= heap.front().first) KnnRec(far, q, k, heap);
+    // Points equal to the split may lie on either side: visit a side unless it is strictly out of reach.
+    if (diff <= 0 || diff * diff <= r2) Range(nd.left, q, r2, out);
+    if (diff >= 0 || diff * diff <= r2) Range(nd.right, q, r2, out);
   }
 
   const kernels::emdq::V3* pts_ = nullptr;
