@@ -4,8 +4,11 @@
 // match; block reductions for sigma^2, gamma and the stopping rule; no host round trip between
 // iterations); field queries as one kernel, a warp per query (k nearest by (d2, id) as the CPU
 // kd-tree, then the shared blend). Plain structs only; the element functions are the CPU backend's.
+#include <cooperative_groups.h>
 #include <cuda_runtime.h>
 
+#include <cstdlib>
+#include <string>
 #include <vector>
 
 #include "backends/cuda/cuda_check.cuh"
@@ -119,6 +122,86 @@ __global__ void __launch_bounds__(kEmThreads) EmLoopKernel(EmDevice a) {
     a.stats->gamma = gamma;
     *a.parity = parity;
   }
+}
+
+// The same EM loop over a cooperative grid: a thread per match (grid-stride), 32-thread blocks so
+// that the matches of an iteration spread over many SMs (the blend's gathers are bound by one SM's
+// load throughput in the single-block kernel), one grid-wide barrier per iteration. Posteriors and
+// the per-match sums ping-pong between two buffers by iteration parity; after the barrier every
+// block sums the per-match terms itself, in one fixed order (lane-strided, then a shuffle tree),
+// so all blocks get the same sigma^2, gamma and stopping decision bit for bit.
+constexpr int kEmCoopThreads = 32;
+
+struct EmCoopDevice {
+  EmDevice e;      // p: posteriors of even iterations' input, p_prev: the other buffer
+  double* terms;   // 2 x 4n: per match p, p e2, |p - p_prev|, good; by iteration parity
+};
+
+__global__ void __launch_bounds__(kEmCoopThreads) EmCoopKernel(EmCoopDevice g) {
+  const EmDevice& a = g.e;
+  cooperative_groups::grid_group grid = cooperative_groups::this_grid();
+  const int lane = threadIdx.x;
+  const int stride = gridDim.x * blockDim.x;
+  double sigma2 = a.sigma2, gamma = a.gamma;
+  int iter = 1;
+  bool converged = false;
+  for (; iter <= a.max_iter; ++iter) {
+    const int in = (iter - 1) & 1;
+    const Dq* cur = in ? a.dq1 : a.dq0;
+    Dq* nxt = in ? a.dq0 : a.dq1;
+    const double* mu_c = in ? a.mu1 : a.mu0;
+    double* mu_n = in ? a.mu0 : a.mu1;
+    const double* p_in = in ? a.p_prev : a.p;
+    double* p_out = in ? a.p : a.p_prev;
+    double* terms = g.terms + (in ? 4 * static_cast<std::size_t>(a.n) : 0);
+    const double c = OutlierTerm(a.a, sigma2, gamma, a.dims, a.authors);
+    for (int i = blockIdx.x * blockDim.x + lane; i < a.n; i += stride) {
+      const std::size_t off = static_cast<std::size_t>(i) * a.m2;
+      ke::BlendOne(a.nb_ids + off, a.nb_w + off, a.m2, p_in, cur, mu_c, a.align, &nxt[i], &mu_n[i]);
+      const V3 w = ke::Warp(nxt[i], a.x2[i]);
+      const double m = mu_n[i];
+      const V3 e{a.x1[i].x - m * w.x, a.x1[i].y - m * w.y, a.x1[i].z - m * w.z};
+      const double e2 = ke::Norm2(e);
+      const double p = ke::Posterior(e2, sigma2, c, a.p_floor);
+      a.e2[i] = e2;
+      p_out[i] = p;
+      ke::Reanchor(nxt[i], {e.x / m, e.y / m, e.z / m});
+      double* t = terms + 4 * static_cast<std::size_t>(i);
+      t[0] = p;
+      t[1] = p * e2;
+      t[2] = fabs(p - p_in[i]);
+      t[3] = (p > 0.5 && e2 < a.H2) ? 1.0 : 0.0;
+    }
+    grid.sync();
+    double acc[4] = {0, 0, 0, 0};
+    for (int i = lane; i < a.n; i += 32)
+      for (int k = 0; k < 4; ++k) acc[k] += terms[4 * static_cast<std::size_t>(i) + k];
+    for (int k = 0; k < 4; ++k) acc[k] = __shfl_sync(0xffffffffu, WarpSum(acc[k]), 0);
+    sigma2 = fmax(acc[1] / fmax(acc[0], 1e-300), 1e-12 * a.H2);
+    gamma = fmin(fmax(acc[3] / a.n, a.gamma_min), a.gamma_max);
+    if (iter >= 2 && acc[2] / a.n < a.stop_tol) {
+      converged = true;
+      break;
+    }
+  }
+  if (blockIdx.x == 0 && lane == 0) {
+    const int last = converged ? iter : a.max_iter;
+    a.stats->iterations = last;
+    a.stats->converged = converged;
+    a.stats->sigma2 = sigma2;
+    a.stats->gamma = gamma;
+    *a.parity = last & 1;  // dq/mu of the last iteration in dq1/mu1 when odd; its p in p_prev
+  }
+}
+
+// Which EM kernel runs: the cooperative grid unless NRSLAM_EMDQ_CUDA_EM=single or the device cannot
+// launch it (no cooperative launch, or the grid would not be co-resident).
+bool EmCoopWanted() {
+  static const bool want = [] {
+    const char* v = std::getenv("NRSLAM_EMDQ_CUDA_EM");
+    return !(v && std::string(v) == "single");
+  }();
+  return want;
 }
 
 // ---- warp k-selection ---------------------------------------------------------------------------
@@ -466,13 +549,39 @@ Status RunEm(const Context& ctx, const EmArgs& a, EmStats* stats) {
     d = EmDevice{a.n, a.m2, a.dims, x1, x2, ids, w, p, pp, e2, dq0, dq1, mu0, mu1, a.H2, a.outlier_density,
                  a.sigma2, a.gamma, a.gamma_min, a.gamma_max, a.p_floor, a.stop_tolerance, a.max_iterations,
                  a.authors_normaliser, a.align_signs, st, par};
-    EmLoopKernel<<<1, kEmThreads, 0, s>>>(d);
-    NRSLAM_CUDA_CHECK_LAUNCH();
+    // The cooperative grid when it can be co-resident; else the single-block loop.
+    bool coop = false;
+    if (EmCoopWanted()) {
+      int dev = 0, can = 0, sms = 0, per_sm = 0;
+      NRSLAM_CUDA_RETURN_IF_ERROR(cudaGetDevice(&dev));
+      NRSLAM_CUDA_RETURN_IF_ERROR(cudaDeviceGetAttribute(&can, cudaDevAttrCooperativeLaunch, dev));
+      NRSLAM_CUDA_RETURN_IF_ERROR(cudaDeviceGetAttribute(&sms, cudaDevAttrMultiProcessorCount, dev));
+      NRSLAM_CUDA_RETURN_IF_ERROR(
+          cudaOccupancyMaxActiveBlocksPerMultiprocessor(&per_sm, EmCoopKernel, kEmCoopThreads, 0));
+      const long long want = (static_cast<long long>(n) + kEmCoopThreads - 1) / kEmCoopThreads;
+      const long long fit = static_cast<long long>(sms) * per_sm;
+      if (can && fit > 0 && n > 0) {
+        double* terms = nullptr;
+        NRSLAM_CUDA_RETURN_IF_ERROR(sc.Alloc(&terms, 8 * n));
+        EmCoopDevice g{d, terms};
+        void* args[] = {&g};
+        const unsigned blocks = static_cast<unsigned>(want < fit ? want : fit);
+        NRSLAM_CUDA_RETURN_IF_ERROR(cudaLaunchCooperativeKernel(reinterpret_cast<const void*>(&EmCoopKernel),
+                                                                dim3(blocks), dim3(kEmCoopThreads), args, 0, s));
+        coop = true;
+      }
+    }
+    if (!coop) {
+      EmLoopKernel<<<1, kEmThreads, 0, s>>>(d);
+      NRSLAM_CUDA_CHECK_LAUNCH();
+    }
     NRSLAM_CUDA_RETURN_IF_ERROR(cudaMemcpyAsync(&host_stats, st, sizeof(EmStats), cudaMemcpyDeviceToHost, s));
     NRSLAM_CUDA_RETURN_IF_ERROR(cudaMemcpyAsync(&parity, par, sizeof(int), cudaMemcpyDeviceToHost, s));
-    NRSLAM_CUDA_RETURN_IF_ERROR(cudaMemcpyAsync(a.p, p, n * sizeof(double), cudaMemcpyDeviceToHost, s));
+    if (!coop) NRSLAM_CUDA_RETURN_IF_ERROR(cudaMemcpyAsync(a.p, p, n * sizeof(double), cudaMemcpyDeviceToHost, s));
     NRSLAM_CUDA_RETURN_IF_ERROR(cudaMemcpyAsync(a.e2, e2, n * sizeof(double), cudaMemcpyDeviceToHost, s));
     NRSLAM_CUDA_RETURN_IF_ERROR(cudaStreamSynchronize(s));
+    if (coop)  // the last iteration's posteriors: in p_prev after an odd iteration, else in p
+      NRSLAM_CUDA_RETURN_IF_ERROR(cudaMemcpyAsync(a.p, parity ? pp : p, n * sizeof(double), cudaMemcpyDeviceToHost, s));
     const Dq* dq_res = parity ? dq1 : dq0;
     const double* mu_res = parity ? mu1 : mu0;
     NRSLAM_CUDA_RETURN_IF_ERROR(cudaMemcpyAsync(a.dq, dq_res, n * sizeof(Dq), cudaMemcpyDeviceToHost, s));

@@ -669,8 +669,9 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
   std::vector<std::uint8_t> local(rho2 > 0 ? n : 0);
   const double kappa = opt.r1p_distance_tolerance;
   const double log_fail = std::log(1.0 - opt.r1p_confidence);
-  // On CUDA the trials are scored on the device in chunks, in order (32 first, then doubling: the
-  // stopping rule usually ends the loop within the first chunk); the accept/stop logic below
+  // On CUDA the trials are scored on the device in chunks, in order (64 first, then doubling: the
+  // replay reaches trial indices 32-64 at N = 500, masked trials included, and a chunk costs one
+  // round trip whatever its size below the SM count); the accept/stop logic below
   // replays them in order, exactly as the CPU path that scores each trial on demand.
   std::vector<double> g_R, g_mu, g_score, g_dist;
   std::vector<int> g_count, g_local;
@@ -686,7 +687,7 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
       g_dist.resize(static_cast<std::size_t>(trials) * n);
     }
     const int first = on_device;
-    const int last = std::min(trials, std::max(upto, first + std::max(32, first)));
+    const int last = std::min(trials, std::max(upto, first + std::max(64, first)));
     backends::emdq::R1pArgs ra;
     ra.n = n;
     ra.dims = d;
