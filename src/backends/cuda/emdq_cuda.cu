@@ -1,13 +1,17 @@
 // CUDA backend of EMDQ: R1P trial scoring (one block per trial, the trials of a chunk in one
 // launch); the neighbour graph (one warp per match and space, the host's kNN keys) and the whole EM
-// loop as one persistent single-block kernel (blending, residual, posterior and re-anchoring per
-// match; block reductions for sigma^2, gamma and the stopping rule; no host round trip between
+// loop in one launch, over a cooperative grid (a thread per match, one grid barrier per iteration)
+// or, as the fallback, one persistent block (blending, residual, posterior and re-anchoring per
+// match; reductions for sigma^2, gamma and the stopping rule; no host round trip between
 // iterations); field queries as one kernel, a warp per query (k nearest by (d2, id) as the CPU
-// kd-tree, then the shared blend). Plain structs only; the element functions are the CPU backend's.
+// kd-tree, then the shared blend). Each call uploads its inputs with one copy and downloads its
+// results with one (Staged). Plain structs only; the element functions are the CPU backend's.
 #include <cooperative_groups.h>
 #include <cuda_runtime.h>
 
+#include <algorithm>
 #include <cstdlib>
+#include <cstring>
 #include <string>
 #include <vector>
 
@@ -476,31 +480,107 @@ __global__ void __launch_bounds__(32 * kFieldWarps) FieldKernel(FieldDevice a) {
   if (lane == 0) a.ounc[t] = ke::FieldUncertainty(ids[w], dd[w], c, a.e2, a.unc_mult, a.unc_len2);
 }
 
-// Device allocations on the context's stream, freed on scope exit.
-class Scratch {
+// One device block per call: its inputs packed into one host buffer and uploaded with one copy,
+// its outputs downloaded with one copy and scattered on the host. A copy to pageable host memory
+// waits for the stream and returns when done, so one copy instead of one per array saves a round
+// trip each; the inputs' copy returns once the driver has staged them.
+class Staged {
  public:
-  explicit Scratch(cudaStream_t s) : s_(s) {}
-  ~Scratch() {
-    for (void* p : ptrs_) cudaFreeAsync(p, s_);
+  explicit Staged(cudaStream_t s) : s_(s) {}
+  ~Staged() {
+    if (!dev_) return;
+    if (!synced_) cudaStreamSynchronize(s_);  // an error path: the upload may still read in_stage_
+    cudaFreeAsync(dev_, s_);
+  }
+  Staged(const Staged&) = delete;
+  Staged& operator=(const Staged&) = delete;
+  // Reserve space (before Allocate); return offsets for Ptr.
+  template <typename T>
+  std::size_t In(const T* host, std::size_t count) {
+    const std::size_t off = Reserve(count * sizeof(T));
+    ins_.push_back({off, const_cast<T*>(host), count * sizeof(T)});
+    return off;
   }
   template <typename T>
-  cudaError_t Alloc(T** p, std::size_t count) {
-    void* v = nullptr;
-    const cudaError_t e = cudaMallocAsync(&v, count * sizeof(T) + 16, s_);
-    if (e == cudaSuccess) ptrs_.push_back(v);
-    *p = static_cast<T*>(v);
-    return e;
+  std::size_t Out(T* host, std::size_t count) {
+    const std::size_t off = Reserve(count * sizeof(T));
+    outs_.push_back({off, host, count * sizeof(T)});
+    return off;
   }
   template <typename T>
-  cudaError_t Upload(T** p, const T* host, std::size_t count) {
-    cudaError_t e = Alloc(p, count);
-    if (e == cudaSuccess && count > 0) e = cudaMemcpyAsync(*p, host, count * sizeof(T), cudaMemcpyHostToDevice, s_);
-    return e;
+  std::size_t InOut(const T* in, T* out, std::size_t count) {
+    const std::size_t off = Reserve(count * sizeof(T));
+    ins_.push_back({off, const_cast<T*>(in), count * sizeof(T)});
+    outs_.push_back({off, out, count * sizeof(T)});
+    return off;
+  }
+  template <typename T>
+  std::size_t Tmp(std::size_t count) {
+    return Reserve(count * sizeof(T));
+  }
+  // Allocates the block and uploads every input with one copy.
+  cudaError_t Allocate() {
+    cudaError_t e = cudaMallocAsync(&dev_, bytes_ > 0 ? bytes_ : 16, s_);
+    if (e != cudaSuccess) {
+      dev_ = nullptr;
+      return e;
+    }
+    std::size_t lo = bytes_, hi = 0;
+    for (const Piece& in : ins_)
+      if (in.bytes > 0) {
+        lo = std::min(lo, in.off);
+        hi = std::max(hi, in.off + in.bytes);
+      }
+    if (hi <= lo) return cudaSuccess;
+    in_stage_.assign(hi - lo, 0);  // kept until the object goes (after Download's synchronisation)
+    for (const Piece& in : ins_)
+      if (in.bytes > 0) std::memcpy(in_stage_.data() + (in.off - lo), in.host, in.bytes);
+    return cudaMemcpyAsync(static_cast<char*>(dev_) + lo, in_stage_.data(), hi - lo, cudaMemcpyHostToDevice, s_);
+  }
+  template <typename T>
+  T* Ptr(std::size_t off) const {
+    return reinterpret_cast<T*>(static_cast<char*>(dev_) + off);
+  }
+  // Downloads [lo, hi) of the block, every output, with one copy; the outputs are written on return.
+  cudaError_t Download() {
+    std::size_t lo = bytes_, hi = 0;
+    for (const Piece& o : outs_)
+      if (o.bytes > 0) {
+        lo = std::min(lo, o.off);
+        hi = std::max(hi, o.off + o.bytes);
+      }
+    if (hi <= lo) {
+      const cudaError_t e = cudaStreamSynchronize(s_);
+      synced_ = e == cudaSuccess;
+      return e;
+    }
+    out_stage_.resize(hi - lo);
+    cudaError_t e = cudaMemcpyAsync(out_stage_.data(), static_cast<char*>(dev_) + lo, hi - lo, cudaMemcpyDeviceToHost, s_);
+    if (e == cudaSuccess) e = cudaStreamSynchronize(s_);
+    if (e != cudaSuccess) return e;
+    synced_ = true;
+    for (const Piece& o : outs_)
+      if (o.bytes > 0) std::memcpy(o.host, out_stage_.data() + (o.off - lo), o.bytes);
+    return cudaSuccess;
   }
 
  private:
+  struct Piece {
+    std::size_t off;
+    void* host;
+    std::size_t bytes;
+  };
+  std::size_t Reserve(std::size_t bytes) {
+    const std::size_t off = (bytes_ + 15) & ~static_cast<std::size_t>(15);
+    bytes_ = off + bytes;
+    return off;
+  }
   cudaStream_t s_;
-  std::vector<void*> ptrs_;
+  void* dev_ = nullptr;
+  bool synced_ = false;
+  std::size_t bytes_ = 0;
+  std::vector<Piece> ins_, outs_;
+  std::vector<unsigned char> in_stage_, out_stage_;
 };
 
 }  // namespace
@@ -509,86 +589,85 @@ Status RunEm(const Context& ctx, const EmArgs& a, EmStats* stats) {
   NRSLAM_CUDA_RETURN_IF_ERROR(cudaSetDevice(ctx.cuda_device()));
   cudaStream_t s = StreamOf(ctx);
   const std::size_t n = static_cast<std::size_t>(a.n), nm = n * static_cast<std::size_t>(a.m2);
-  EmDevice d{};
+  const bool device_graph = a.nb_ids == nullptr;
+  if (device_graph && (a.m_nb < 1 || a.m_nb > a.n || 2 * a.m_nb != a.m2))
+    return InternalError("emdq cuda::RunEm: bad neighbour count m_nb = " + std::to_string(a.m_nb));
+  // One block: the inputs first (one upload), then the results (one download: both ping-pong
+  // buffers of p, dq and mu, the one the last iteration wrote is picked on the host), then scratch.
+  std::vector<double> h_p[2], h_mu[2];
+  std::vector<Dq> h_dq[2];
+  for (int k = 0; k < 2; ++k) {
+    h_p[k].resize(n);
+    h_mu[k].resize(n);
+    h_dq[k].resize(n);
+  }
   EmStats host_stats{};
   int parity = 0;
-  {
-    Scratch sc(s);
-    V3 *x1 = nullptr, *x2 = nullptr;
-    std::int32_t* ids = nullptr;
-    double *w = nullptr, *p = nullptr, *pp = nullptr, *e2 = nullptr, *mu0 = nullptr, *mu1 = nullptr;
-    Dq *dq0 = nullptr, *dq1 = nullptr;
-    EmStats* st = nullptr;
-    int* par = nullptr;
-    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Upload(&x1, a.x1, n));
-    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Upload(&x2, a.x2, n));
-    if (a.nb_ids != nullptr) {
-      NRSLAM_CUDA_RETURN_IF_ERROR(sc.Upload(&ids, a.nb_ids, nm));
-      NRSLAM_CUDA_RETURN_IF_ERROR(sc.Upload(&w, a.nb_w, nm));
-    } else {
-      if (a.m_nb < 1 || a.m_nb > a.n || 2 * a.m_nb != a.m2)
-        return InternalError("emdq cuda::RunEm: bad neighbour count m_nb = " + std::to_string(a.m_nb));
-      NRSLAM_CUDA_RETURN_IF_ERROR(sc.Alloc(&ids, nm));
-      NRSLAM_CUDA_RETURN_IF_ERROR(sc.Alloc(&w, nm));
-      std::uint8_t* mask = nullptr;
-      if (a.weight_by_mask) NRSLAM_CUDA_RETURN_IF_ERROR(sc.Upload(&mask, a.r1p_mask, n));
-      const KnnDevice kd{a.n, a.m_nb, a.m2, x1, x2, a.beta, a.leave_one_out, a.weight_by_mask, mask, ids, w};
-      const unsigned blocks = static_cast<unsigned>((2 * n + kKnnWarps - 1) / kKnnWarps);
-      KnnGraphKernel<<<blocks, 32 * kKnnWarps, 0, s>>>(kd);
-      NRSLAM_CUDA_CHECK_LAUNCH();
-    }
-    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Upload(&p, a.p, n));
-    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Alloc(&pp, n));
-    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Alloc(&e2, n));
-    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Upload(&dq0, a.dq, n));
-    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Alloc(&dq1, n));
-    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Upload(&mu0, a.mu, n));
-    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Alloc(&mu1, n));
-    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Alloc(&st, 1));
-    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Alloc(&par, 1));
-    d = EmDevice{a.n, a.m2, a.dims, x1, x2, ids, w, p, pp, e2, dq0, dq1, mu0, mu1, a.H2, a.outlier_density,
-                 a.sigma2, a.gamma, a.gamma_min, a.gamma_max, a.p_floor, a.stop_tolerance, a.max_iterations,
-                 a.authors_normaliser, a.align_signs, st, par};
-    // The cooperative grid when it can be co-resident; else the single-block loop.
-    bool coop = false;
-    if (EmCoopWanted()) {
-      int dev = 0, can = 0, sms = 0, per_sm = 0;
-      NRSLAM_CUDA_RETURN_IF_ERROR(cudaGetDevice(&dev));
-      NRSLAM_CUDA_RETURN_IF_ERROR(cudaDeviceGetAttribute(&can, cudaDevAttrCooperativeLaunch, dev));
-      NRSLAM_CUDA_RETURN_IF_ERROR(cudaDeviceGetAttribute(&sms, cudaDevAttrMultiProcessorCount, dev));
-      NRSLAM_CUDA_RETURN_IF_ERROR(
-          cudaOccupancyMaxActiveBlocksPerMultiprocessor(&per_sm, EmCoopKernel, kEmCoopThreads, 0));
-      const long long want = (static_cast<long long>(n) + kEmCoopThreads - 1) / kEmCoopThreads;
-      const long long fit = static_cast<long long>(sms) * per_sm;
-      if (can && fit > 0 && n > 0) {
-        double* terms = nullptr;
-        NRSLAM_CUDA_RETURN_IF_ERROR(sc.Alloc(&terms, 8 * n));
-        EmCoopDevice g{d, terms};
-        void* args[] = {&g};
-        const unsigned blocks = static_cast<unsigned>(want < fit ? want : fit);
-        NRSLAM_CUDA_RETURN_IF_ERROR(cudaLaunchCooperativeKernel(reinterpret_cast<const void*>(&EmCoopKernel),
-                                                                dim3(blocks), dim3(kEmCoopThreads), args, 0, s));
-        coop = true;
-      }
-    }
-    if (!coop) {
-      EmLoopKernel<<<1, kEmThreads, 0, s>>>(d);
-      NRSLAM_CUDA_CHECK_LAUNCH();
-    }
-    NRSLAM_CUDA_RETURN_IF_ERROR(cudaMemcpyAsync(&host_stats, st, sizeof(EmStats), cudaMemcpyDeviceToHost, s));
-    NRSLAM_CUDA_RETURN_IF_ERROR(cudaMemcpyAsync(&parity, par, sizeof(int), cudaMemcpyDeviceToHost, s));
-    if (!coop) NRSLAM_CUDA_RETURN_IF_ERROR(cudaMemcpyAsync(a.p, p, n * sizeof(double), cudaMemcpyDeviceToHost, s));
-    NRSLAM_CUDA_RETURN_IF_ERROR(cudaMemcpyAsync(a.e2, e2, n * sizeof(double), cudaMemcpyDeviceToHost, s));
-    NRSLAM_CUDA_RETURN_IF_ERROR(cudaStreamSynchronize(s));
-    if (coop)  // the last iteration's posteriors: in p_prev after an odd iteration, else in p
-      NRSLAM_CUDA_RETURN_IF_ERROR(cudaMemcpyAsync(a.p, parity ? pp : p, n * sizeof(double), cudaMemcpyDeviceToHost, s));
-    const Dq* dq_res = parity ? dq1 : dq0;
-    const double* mu_res = parity ? mu1 : mu0;
-    NRSLAM_CUDA_RETURN_IF_ERROR(cudaMemcpyAsync(a.dq, dq_res, n * sizeof(Dq), cudaMemcpyDeviceToHost, s));
-    NRSLAM_CUDA_RETURN_IF_ERROR(cudaMemcpyAsync(a.mu, mu_res, n * sizeof(double), cudaMemcpyDeviceToHost, s));
-    NRSLAM_CUDA_RETURN_IF_ERROR(cudaStreamSynchronize(s));
+  Staged sb(s);
+  const std::size_t o_x1 = sb.In(a.x1, n), o_x2 = sb.In(a.x2, n);
+  std::size_t o_ids = 0, o_w = 0, o_mask = 0;
+  if (!device_graph) {
+    o_ids = sb.In(a.nb_ids, nm);
+    o_w = sb.In(a.nb_w, nm);
+  } else if (a.weight_by_mask) {
+    o_mask = sb.In(a.r1p_mask, n);
   }
-  NRSLAM_CUDA_RETURN_IF_ERROR(cudaStreamSynchronize(s));
+  const std::size_t o_p0 = sb.InOut(a.p, h_p[0].data(), n), o_dq0 = sb.InOut(a.dq, h_dq[0].data(), n);
+  const std::size_t o_mu0 = sb.InOut(a.mu, h_mu[0].data(), n);
+  const std::size_t o_p1 = sb.Out(h_p[1].data(), n), o_dq1 = sb.Out(h_dq[1].data(), n), o_mu1 = sb.Out(h_mu[1].data(), n);
+  const std::size_t o_e2 = sb.Out(a.e2, n), o_st = sb.Out(&host_stats, 1), o_par = sb.Out(&parity, 1);
+  if (device_graph) {
+    o_ids = sb.Tmp<std::int32_t>(nm);
+    o_w = sb.Tmp<double>(nm);
+  }
+  const std::size_t o_terms = sb.Tmp<double>(8 * n);
+  NRSLAM_CUDA_RETURN_IF_ERROR(sb.Allocate());
+  V3* x1 = sb.Ptr<V3>(o_x1);
+  V3* x2 = sb.Ptr<V3>(o_x2);
+  std::int32_t* ids = sb.Ptr<std::int32_t>(o_ids);
+  double* w = sb.Ptr<double>(o_w);
+  if (device_graph) {
+    const std::uint8_t* mask = a.weight_by_mask ? sb.Ptr<std::uint8_t>(o_mask) : nullptr;
+    const KnnDevice kd{a.n, a.m_nb, a.m2, x1, x2, a.beta, a.leave_one_out, a.weight_by_mask, mask, ids, w};
+    const unsigned blocks = static_cast<unsigned>((2 * n + kKnnWarps - 1) / kKnnWarps);
+    KnnGraphKernel<<<blocks, 32 * kKnnWarps, 0, s>>>(kd);
+    NRSLAM_CUDA_CHECK_LAUNCH();
+  }
+  const EmDevice d{a.n, a.m2, a.dims, x1, x2, ids, w, sb.Ptr<double>(o_p0), sb.Ptr<double>(o_p1),
+                   sb.Ptr<double>(o_e2), sb.Ptr<Dq>(o_dq0), sb.Ptr<Dq>(o_dq1), sb.Ptr<double>(o_mu0),
+                   sb.Ptr<double>(o_mu1), a.H2, a.outlier_density, a.sigma2, a.gamma, a.gamma_min, a.gamma_max,
+                   a.p_floor, a.stop_tolerance, a.max_iterations, a.authors_normaliser, a.align_signs,
+                   sb.Ptr<EmStats>(o_st), sb.Ptr<int>(o_par)};
+  // The cooperative grid when it can be co-resident; else the single-block loop.
+  bool coop = false;
+  if (EmCoopWanted() && n > 0) {
+    int dev = 0, can = 0, sms = 0, per_sm = 0;
+    NRSLAM_CUDA_RETURN_IF_ERROR(cudaGetDevice(&dev));
+    NRSLAM_CUDA_RETURN_IF_ERROR(cudaDeviceGetAttribute(&can, cudaDevAttrCooperativeLaunch, dev));
+    NRSLAM_CUDA_RETURN_IF_ERROR(cudaDeviceGetAttribute(&sms, cudaDevAttrMultiProcessorCount, dev));
+    NRSLAM_CUDA_RETURN_IF_ERROR(cudaOccupancyMaxActiveBlocksPerMultiprocessor(&per_sm, EmCoopKernel, kEmCoopThreads, 0));
+    const long long want = (static_cast<long long>(n) + kEmCoopThreads - 1) / kEmCoopThreads;
+    const long long fit = static_cast<long long>(sms) * per_sm;
+    if (can && fit > 0) {
+      EmCoopDevice g{d, sb.Ptr<double>(o_terms)};
+      void* args[] = {&g};
+      const unsigned blocks = static_cast<unsigned>(want < fit ? want : fit);
+      NRSLAM_CUDA_RETURN_IF_ERROR(cudaLaunchCooperativeKernel(reinterpret_cast<const void*>(&EmCoopKernel),
+                                                              dim3(blocks), dim3(kEmCoopThreads), args, 0, s));
+      coop = true;
+    }
+  }
+  if (!coop) {
+    EmLoopKernel<<<1, kEmThreads, 0, s>>>(d);
+    NRSLAM_CUDA_CHECK_LAUNCH();
+  }
+  NRSLAM_CUDA_RETURN_IF_ERROR(sb.Download());
+  // dq/mu: in the buffer of the last iteration's parity. p: the single-block loop keeps it in p
+  // (p_prev holds the copy it started the iteration from); the cooperative grid ping-pongs it.
+  const int pp = coop ? (parity ? 1 : 0) : 0;
+  std::copy(h_p[pp].begin(), h_p[pp].end(), a.p);
+  std::copy(h_dq[parity ? 1 : 0].begin(), h_dq[parity ? 1 : 0].end(), a.dq);
+  std::copy(h_mu[parity ? 1 : 0].begin(), h_mu[parity ? 1 : 0].end(), a.mu);
   *stats = host_stats;
   return Status::Ok();
 }
@@ -598,34 +677,18 @@ Status ScoreR1pTrials(const Context& ctx, const R1pArgs& a) {
   NRSLAM_CUDA_RETURN_IF_ERROR(cudaSetDevice(ctx.cuda_device()));
   cudaStream_t s = StreamOf(ctx);
   const std::size_t n = static_cast<std::size_t>(a.n), t = static_cast<std::size_t>(a.num_trials);
-  {
-    Scratch sc(s);
-    V3 *x1 = nullptr, *x2 = nullptr;
-    std::int32_t* anchors = nullptr;
-    double *R = nullptr, *mu = nullptr, *score = nullptr, *dist = nullptr;
-    int *count = nullptr, *local = nullptr;
-    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Upload(&x1, a.x1, n));
-    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Upload(&x2, a.x2, n));
-    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Upload(&anchors, a.anchors, t));
-    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Alloc(&R, t * 9));
-    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Alloc(&mu, t));
-    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Alloc(&count, t));
-    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Alloc(&local, t));
-    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Alloc(&score, t));
-    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Alloc(&dist, t * n));
-    const R1pDevice d{a.n, a.dims, a.irls_iterations, x1, x2, anchors, a.H, a.kappa, a.support_radius2,
-                      R, mu, local, count, score, dist};
-    R1pTrialsKernel<<<static_cast<unsigned>(t), kR1pThreads, 0, s>>>(d);
-    NRSLAM_CUDA_CHECK_LAUNCH();
-    NRSLAM_CUDA_RETURN_IF_ERROR(cudaMemcpyAsync(a.out_R, R, t * 9 * sizeof(double), cudaMemcpyDeviceToHost, s));
-    NRSLAM_CUDA_RETURN_IF_ERROR(cudaMemcpyAsync(a.out_mu, mu, t * sizeof(double), cudaMemcpyDeviceToHost, s));
-    NRSLAM_CUDA_RETURN_IF_ERROR(cudaMemcpyAsync(a.out_count, count, t * sizeof(int), cudaMemcpyDeviceToHost, s));
-    if (a.out_local)
-      NRSLAM_CUDA_RETURN_IF_ERROR(cudaMemcpyAsync(a.out_local, local, t * sizeof(int), cudaMemcpyDeviceToHost, s));
-    NRSLAM_CUDA_RETURN_IF_ERROR(cudaMemcpyAsync(a.out_score, score, t * sizeof(double), cudaMemcpyDeviceToHost, s));
-    NRSLAM_CUDA_RETURN_IF_ERROR(cudaMemcpyAsync(a.out_dist, dist, t * n * sizeof(double), cudaMemcpyDeviceToHost, s));
-  }
-  NRSLAM_CUDA_RETURN_IF_ERROR(cudaStreamSynchronize(s));
+  Staged st(s);
+  const std::size_t o_x1 = st.In(a.x1, n), o_x2 = st.In(a.x2, n), o_anchors = st.In(a.anchors, t);
+  const std::size_t o_R = st.Out(a.out_R, t * 9), o_mu = st.Out(a.out_mu, t), o_count = st.Out(a.out_count, t);
+  const std::size_t o_local = a.out_local ? st.Out(a.out_local, t) : st.Tmp<int>(t);
+  const std::size_t o_score = st.Out(a.out_score, t), o_dist = st.Out(a.out_dist, t * n);
+  NRSLAM_CUDA_RETURN_IF_ERROR(st.Allocate());
+  const R1pDevice d{a.n, a.dims, a.irls_iterations, st.Ptr<V3>(o_x1), st.Ptr<V3>(o_x2), st.Ptr<std::int32_t>(o_anchors),
+                    a.H, a.kappa, a.support_radius2, st.Ptr<double>(o_R), st.Ptr<double>(o_mu), st.Ptr<int>(o_local),
+                    st.Ptr<int>(o_count), st.Ptr<double>(o_score), st.Ptr<double>(o_dist)};
+  R1pTrialsKernel<<<static_cast<unsigned>(t), kR1pThreads, 0, s>>>(d);
+  NRSLAM_CUDA_CHECK_LAUNCH();
+  NRSLAM_CUDA_RETURN_IF_ERROR(st.Download());
   return Status::Ok();
 }
 
@@ -637,33 +700,19 @@ Status EvaluateField(const Context& ctx, const FieldArgs& a) {
   NRSLAM_CUDA_RETURN_IF_ERROR(cudaSetDevice(ctx.cuda_device()));
   cudaStream_t s = StreamOf(ctx);
   const std::size_t nq = a.num_queries, n = static_cast<std::size_t>(a.n), ni = static_cast<std::size_t>(a.num_inliers);
-  {
-    Scratch sc(s);
-    V3 *q = nullptr, *x2i = nullptr, *x2 = nullptr, *ox = nullptr;
-    std::int32_t* inl = nullptr;
-    Dq *dq = nullptr, *odq = nullptr;
-    double *mu = nullptr, *e2 = nullptr, *omu = nullptr, *ounc = nullptr;
-    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Upload(&q, a.queries, nq));
-    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Upload(&x2i, a.x2_inliers, ni));
-    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Upload(&inl, a.inlier_ids, ni));
-    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Upload(&x2, a.x2, n));
-    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Upload(&dq, a.dq, n));
-    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Upload(&mu, a.mu, n));
-    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Upload(&e2, a.e2, n));
-    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Alloc(&ox, nq));
-    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Alloc(&odq, nq));
-    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Alloc(&omu, nq));
-    NRSLAM_CUDA_RETURN_IF_ERROR(sc.Alloc(&ounc, nq));
-    const FieldDevice d{nq, q, a.num_inliers, x2i, inl, a.n, x2, dq, mu, e2, a.dims, a.k_field, a.k_unc,
-                        a.beta2, a.unc_mult, a.unc_len2, a.align_signs, ox, odq, omu, ounc};
-    FieldKernel<<<static_cast<unsigned>((nq + kFieldWarps - 1) / kFieldWarps), 32 * kFieldWarps, 0, s>>>(d);
-    NRSLAM_CUDA_CHECK_LAUNCH();
-    NRSLAM_CUDA_RETURN_IF_ERROR(cudaMemcpyAsync(a.out_x, ox, nq * sizeof(V3), cudaMemcpyDeviceToHost, s));
-    NRSLAM_CUDA_RETURN_IF_ERROR(cudaMemcpyAsync(a.out_dq, odq, nq * sizeof(Dq), cudaMemcpyDeviceToHost, s));
-    NRSLAM_CUDA_RETURN_IF_ERROR(cudaMemcpyAsync(a.out_mu, omu, nq * sizeof(double), cudaMemcpyDeviceToHost, s));
-    NRSLAM_CUDA_RETURN_IF_ERROR(cudaMemcpyAsync(a.out_unc, ounc, nq * sizeof(double), cudaMemcpyDeviceToHost, s));
-  }
-  NRSLAM_CUDA_RETURN_IF_ERROR(cudaStreamSynchronize(s));
+  Staged st(s);
+  const std::size_t o_q = st.In(a.queries, nq), o_x2i = st.In(a.x2_inliers, ni), o_inl = st.In(a.inlier_ids, ni);
+  const std::size_t o_x2 = st.In(a.x2, n), o_dq = st.In(a.dq, n), o_mu = st.In(a.mu, n), o_e2 = st.In(a.e2, n);
+  const std::size_t o_ox = st.Out(a.out_x, nq), o_odq = st.Out(a.out_dq, nq), o_omu = st.Out(a.out_mu, nq);
+  const std::size_t o_ounc = st.Out(a.out_unc, nq);
+  NRSLAM_CUDA_RETURN_IF_ERROR(st.Allocate());
+  const FieldDevice d{nq, st.Ptr<V3>(o_q), a.num_inliers, st.Ptr<V3>(o_x2i), st.Ptr<std::int32_t>(o_inl), a.n,
+                      st.Ptr<V3>(o_x2), st.Ptr<Dq>(o_dq), st.Ptr<double>(o_mu), st.Ptr<double>(o_e2), a.dims,
+                      a.k_field, a.k_unc, a.beta2, a.unc_mult, a.unc_len2, a.align_signs, st.Ptr<V3>(o_ox),
+                      st.Ptr<Dq>(o_odq), st.Ptr<double>(o_omu), st.Ptr<double>(o_ounc)};
+  FieldKernel<<<static_cast<unsigned>((nq + kFieldWarps - 1) / kFieldWarps), 32 * kFieldWarps, 0, s>>>(d);
+  NRSLAM_CUDA_CHECK_LAUNCH();
+  NRSLAM_CUDA_RETURN_IF_ERROR(st.Download());
   return Status::Ok();
 }
 
