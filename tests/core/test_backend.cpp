@@ -4,27 +4,12 @@
 #include <string>
 
 #include "nrslam/nrslam.hpp"
+#include "support/test_support.hpp"
 
 using namespace nrslam;
 
 namespace {
-// Sets an environment variable for the scope of a test.
-class ScopedEnv {
- public:
-  ScopedEnv(const char* name, const char* value) : name_(name) {
-    if (const char* old = std::getenv(name)) old_ = old;
-    if (value) setenv(name, value, 1);
-    else unsetenv(name);
-  }
-  ~ScopedEnv() {
-    if (old_) setenv(name_, old_->c_str(), 1);
-    else unsetenv(name_);
-  }
-
- private:
-  const char* name_;
-  std::optional<std::string> old_;
-};
+using test::ScopedEnv;
 bool HaveGpu() { return !ListCudaDevices().empty(); }
 }  // namespace
 

@@ -310,6 +310,10 @@ TEST_CASE("emdq dense field follows the true warp and its uncertainty grows away
   CHECK(g[0].uncertainty < 50);
   CHECK(g[1].uncertainty > 1e6);
   CHECK(std::isfinite(g[1].x_mapped.x()));
+  // No queries: no samples, not an error (StereoSlam asks with the nodes in view, possibly none).
+  auto none = e.EvaluateField(std::vector<Eigen::Vector3d>{});
+  REQUIRE(none.ok());
+  CHECK(none->empty());
 }
 
 TEST_CASE("emdq bad inputs give typed errors", "[emdq]") {

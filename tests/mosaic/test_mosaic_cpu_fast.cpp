@@ -23,28 +23,6 @@ using namespace nrslam::test::mosaic;
 
 namespace {
 
-// Sets (value != nullptr) or clears an environment variable for its lifetime, restores it after.
-class ScopedEnv {
- public:
-  ScopedEnv(const char* name, const char* value) : name_(name) {
-    if (const char* old = std::getenv(name)) old_ = old;
-    if (value)
-      setenv(name, value, 1);
-    else
-      unsetenv(name);
-  }
-  ~ScopedEnv() {
-    if (old_)
-      setenv(name_, old_->c_str(), 1);
-    else
-      unsetenv(name_);
-  }
-
- private:
-  const char* name_;
-  std::optional<std::string> old_;
-};
-
 // The CPU paths: the element functions pixel by pixel, the row kernels on the baseline
 // instruction set, and on the best one this CPU has (AVX2 where present).
 enum class Path { kReference, kGeneric, kBest };
@@ -73,8 +51,8 @@ struct Input {
 };
 
 Snapshot Run(Path path, const Input& in, const TemplateMapOptions& o) {
-  ScopedEnv ref("NRSLAM_MOSAIC_CPU_REFERENCE", path == Path::kReference ? "1" : nullptr);
-  ScopedEnv isa("NRSLAM_MOSAIC_CPU_ISA", path == Path::kGeneric ? "generic" : nullptr);
+  test::ScopedEnv ref("NRSLAM_MOSAIC_CPU_REFERENCE", path == Path::kReference ? "1" : nullptr);
+  test::ScopedEnv isa("NRSLAM_MOSAIC_CPU_ISA", path == Path::kGeneric ? "generic" : nullptr);
   auto m = TemplateMap::Create(test::CpuContext(), o);
   REQUIRE(m.ok());
   for (std::size_t f = 0; f < in.frames.size(); ++f) {

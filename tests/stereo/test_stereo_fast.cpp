@@ -23,22 +23,8 @@ using backends::cpu::StereoCpuKernel;
 namespace {
 
 // Sets NRSLAM_STEREO_CPU_KERNEL for its lifetime, restores the previous value after.
-class KernelEnv {
- public:
-  explicit KernelEnv(const char* value) {
-    if (const char* old = std::getenv(kName)) old_ = old;
-    setenv(kName, value, 1);
-  }
-  ~KernelEnv() {
-    if (old_)
-      setenv(kName, old_->c_str(), 1);
-    else
-      unsetenv(kName);
-  }
-
- private:
-  static constexpr const char* kName = "NRSLAM_STEREO_CPU_KERNEL";
-  std::optional<std::string> old_;
+struct KernelEnv : test::ScopedEnv {
+  explicit KernelEnv(const char* value) : test::ScopedEnv("NRSLAM_STEREO_CPU_KERNEL", value) {}
 };
 
 StereoResult RunWith(const char* kernel, const cv::Mat& l, const cv::Mat& r, const StereoOptions& o) {

@@ -2,6 +2,7 @@
 #pragma once
 
 #include <Eigen/Core>
+#include <cstdlib>
 #include <optional>
 #include <random>
 #include <string>
@@ -10,6 +11,30 @@
 #include "nrslam/nrslam.hpp"
 
 namespace nrslam::test {
+
+// Sets (value != nullptr) or clears an environment variable for its lifetime, restores it after.
+class ScopedEnv {
+ public:
+  ScopedEnv(const char* name, const char* value) : name_(name) {
+    if (const char* old = std::getenv(name)) old_ = old;
+    if (value)
+      setenv(name, value, 1);
+    else
+      unsetenv(name);
+  }
+  ~ScopedEnv() {
+    if (old_)
+      setenv(name_, old_->c_str(), 1);
+    else
+      unsetenv(name_);
+  }
+  ScopedEnv(const ScopedEnv&) = delete;
+  ScopedEnv& operator=(const ScopedEnv&) = delete;
+
+ private:
+  const char* name_;
+  std::optional<std::string> old_;
+};
 
 // NRSLAM_DATA_DIR (environment) or the configured default; nullopt when the folder is absent.
 std::optional<std::string> DataDir();

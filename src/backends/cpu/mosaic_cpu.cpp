@@ -19,6 +19,7 @@
 
 #include "backends/mosaic_ops.hpp"
 #include "context_impl.hpp"
+#include "env_flag.hpp"
 
 #if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__)
 #define NRSLAM_MOSAIC_X86 1
@@ -46,21 +47,6 @@ void ForRange(const Context& ctx, std::size_t n, std::size_t grain, F&& f) {
   });
 }
 
-template <typename F>
-std::size_t CountRange(const Context& ctx, std::size_t n, std::size_t grain, F&& f) {
-  std::size_t total = 0;
-  ctx.impl().Run([&] {
-    total = tbb::parallel_reduce(
-        tbb::blocked_range<std::size_t>(0, n, grain), std::size_t{0},
-        [&](const auto& r, std::size_t acc) {
-          for (std::size_t i = r.begin(); i < r.end(); ++i) acc += f(i) ? 1 : 0;
-          return acc;
-        },
-        [](std::size_t x, std::size_t y) { return x + y; });
-  });
-  return total;
-}
-
 // Sums f(begin, end) over a partition of [0, n) in parallel.
 template <typename F>
 std::size_t SumRanges(const Context& ctx, std::size_t n, std::size_t grain, F&& f) {
@@ -72,6 +58,16 @@ std::size_t SumRanges(const Context& ctx, std::size_t n, std::size_t grain, F&& 
         [](std::size_t x, std::size_t y) { return x + y; });
   });
   return total;
+}
+
+// How many i in [0, n) have f(i) true, in parallel.
+template <typename F>
+std::size_t CountRange(const Context& ctx, std::size_t n, std::size_t grain, F&& f) {
+  return SumRanges(ctx, n, grain, [&](std::size_t i0, std::size_t i1) {
+    std::size_t c = 0;
+    for (std::size_t i = i0; i < i1; ++i) c += f(i) ? 1 : 0;
+    return c;
+  });
 }
 
 // Rows [0, h) in blocks of `rows`, in parallel; f(y0, y1).
@@ -118,10 +114,7 @@ const RowKernels& Rows() {
   return generic::kRowKernels;
 }
 
-bool Reference() {
-  const char* v = std::getenv("NRSLAM_MOSAIC_CPU_REFERENCE");
-  return v != nullptr && v[0] != '\0' && v[0] != '0';
-}
+bool Reference() { return detail::EnvFlag("NRSLAM_MOSAIC_CPU_REFERENCE"); }
 
 template <typename T>
 void BlurReference(const Context& ctx, const kernels::BlurKernel& k, const T* in, T* tmp, T* out, int w, int h) {

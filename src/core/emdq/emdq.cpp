@@ -7,7 +7,6 @@
 #include <chrono>
 #include <cmath>
 #include <cstdio>
-#include <cstdlib>
 #include <limits>
 #include <mutex>
 #include <random>
@@ -23,6 +22,7 @@
 #include "emdq/fast_exp.hpp"
 #include "emdq/grid_knn.hpp"
 #include "emdq/kdtree.hpp"
+#include "env_flag.hpp"
 #include "validate.hpp"
 
 namespace nrslam {
@@ -550,10 +550,7 @@ void RefineAffine(const Context& ctx, const EmdqOptions& opt, const RefineArgs& 
 
 // NRSLAM_EMDQ_PROFILE=1: wall time of each stage of Run, printed to stderr per call.
 bool EmdqProfileOn() {
-  static const bool on = [] {
-    const char* v = std::getenv("NRSLAM_EMDQ_PROFILE");
-    return v != nullptr && v[0] != '\0' && v[0] != '0';
-  }();
+  static const bool on = detail::EnvFlag("NRSLAM_EMDQ_PROFILE");
   return on;
 }
 struct EmdqProfile {
@@ -670,9 +667,9 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
   const double kappa = opt.r1p_distance_tolerance;
   const double log_fail = std::log(1.0 - opt.r1p_confidence);
   // On CUDA the trials are scored on the device in chunks, in order (64 first, then doubling: the
-  // replay reaches trial indices 32-64 at N = 500, masked trials included, and a chunk costs one
-  // round trip whatever its size below the SM count); the accept/stop logic below
-  // replays them in order, exactly as the CPU path that scores each trial on demand.
+  // replay reached trial indices 32-64 at N = 500 in the benchmark, masked trials included, and
+  // each chunk is one round trip); the accept/stop logic below replays them in order, exactly as
+  // the CPU path that scores each trial on demand.
   std::vector<double> g_R, g_mu, g_score, g_dist;
   std::vector<int> g_count, g_local;
   int on_device = 0;  // trials [0, on_device) are scored in g_*

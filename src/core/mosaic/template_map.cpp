@@ -4,11 +4,11 @@
 #include <chrono>
 #include <cmath>
 #include <cstdio>
-#include <cstdlib>
 #include <opencv2/imgproc.hpp>
 
 #include "backends/mosaic_ops.hpp"
 #include "context_impl.hpp"
+#include "env_flag.hpp"
 #include "nrslam/deformation/deformation_graph.hpp"
 #include "validate.hpp"
 
@@ -106,10 +106,7 @@ kernels::BlurKernel MakeBlur(double sigma) {
 // NRSLAM_MOSAIC_PROFILE=1: wall time of each step of Integrate (after a context synchronisation),
 // printed to stderr per call.
 bool MosaicProfileOn() {
-  static const bool on = [] {
-    const char* v = std::getenv("NRSLAM_MOSAIC_PROFILE");
-    return v != nullptr && v[0] != '\0' && v[0] != '0';
-  }();
+  static const bool on = detail::EnvFlag("NRSLAM_MOSAIC_PROFILE");
   return on;
 }
 struct MosaicProfile {

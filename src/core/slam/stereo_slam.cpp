@@ -597,8 +597,7 @@ struct StereoSlam::Impl {
         xc.push_back(x);
         in_view.push_back(i);
       }
-      auto field = xc.empty() ? Expected<std::vector<EmdqFieldSample>>(std::vector<EmdqFieldSample>{})
-                              : emdq.EvaluateField(xc);
+      auto field = emdq.EvaluateField(xc);
       if (!field.ok()) return field.status();
       const double gate = opt.tracking.uncertainty_gate * er->threshold * er->threshold;
       std::vector<int> tracked;
