@@ -3,6 +3,7 @@
 // depth (the stereo stage is the stereo suite's), ~500 matches and ~270 nodes (5 mm), on every
 // backend, and the refinement with each linear solver. tracking_plus_refine = lift + emdq +
 // tracking + refine (features excluded: they are the features suite's).
+#include <algorithm>
 #include <map>
 
 #include "bench.hpp"
@@ -34,7 +35,7 @@ void Run(const SuiteEnv& env, Reporter& reporter) {
       o.mosaic_enabled = false;  // the mosaic suite measures it
       std::map<std::string, std::vector<double>> stage;
       std::map<std::string, BackendKind> stage_backend;
-      std::vector<double> total;
+      std::vector<double> total, prepare, solve;
       StereoSlamFrame last;
       for (int rep = 0; rep < repeats + 1; ++rep) {
         auto slam = Check(StereoSlam::Create(ctx, scene.rig(), o), "StereoSlam::Create");
@@ -50,6 +51,8 @@ void Run(const SuiteEnv& env, Reporter& reporter) {
           if (s.stage != "features") t += s.ms;  // the target's "tracking + refinement"
         }
         total.push_back(t);
+        prepare.push_back(last.refine.prepare_ms);
+        solve.push_back(last.refine.solve_ms);
       }
       const std::string sname(ToString(ResolveRefineSolver(solver, ctx)));
       auto add = [&](const std::string& name, std::vector<double> samples, BackendKind b) {
@@ -66,6 +69,14 @@ void Run(const SuiteEnv& env, Reporter& reporter) {
         r.Metric("solver", sname);
         r.Metric("context", std::string(ToString(ctx.backend())));
         r.Metric("refine_iterations", static_cast<double>(last.refine.iterations));
+        if (name == "stage_refine" || name.rfind("refine_", 0) == 0) {  // medians of the repeats
+          auto med = [](std::vector<double> v) {
+            std::sort(v.begin(), v.end());
+            return v.empty() ? 0.0 : v[v.size() / 2];
+          };
+          r.Metric("prepare_ms", med(prepare));
+          r.Metric("solve_ms", med(solve));
+        }
         reporter.Add(std::move(r));
       };
       if (solver == def) {

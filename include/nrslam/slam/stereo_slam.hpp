@@ -230,6 +230,10 @@ struct SlamRefineSummary {
   int iterations = 0;
   int match_edges = 0, arap_edges = 0;
   std::string solver;
+  // Where the "refine" stage's time went: host preparation (canonical positions of the matches,
+  // their skinning, the problem's edges) and the solver call (for gn-pcg on CUDA: validation,
+  // layout, upload, the solve kernel and the download).
+  double prepare_ms = 0, solve_ms = 0;
 };
 
 struct StereoSlamFrame {

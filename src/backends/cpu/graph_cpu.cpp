@@ -12,8 +12,10 @@ namespace nrslam::backends::cpu {
 Status ComputeSkinning(const Context& ctx, const SkinningArgs& a, SkinningResult* r) {
   std::atomic<std::size_t> unbound{0}, recomputed{0}, unbound_before{0};
   std::atomic<std::int64_t> first_bad{std::numeric_limits<std::int64_t>::max()};
+  // Grain 128: a SLAM frame skins a few hundred match points several times per frame; in one chunk
+  // of 2048 they ran on one thread (the result does not depend on the split).
   ctx.impl().Run([&] {
-    tbb::parallel_for(tbb::blocked_range<std::size_t>(0, a.num_points, 2048), [&](const auto& range) {
+    tbb::parallel_for(tbb::blocked_range<std::size_t>(0, a.num_points, 128), [&](const auto& range) {
       std::int32_t ids[kernels::kMaxK + 1];
       float d2[kernels::kMaxK + 1];
       std::size_t local_unbound = 0, local_recomputed = 0, local_before = 0;

@@ -694,6 +694,7 @@ struct StereoSlam::Impl {
   }
 
   Status Refine(std::vector<SlamMatch>& matches, Pose& next, std::vector<Float3>* d_next, SlamRefineSummary* rs) {
+    const auto t_prepare = Clock::now();
     // Canonical positions of the matches from the reference frame (held fixed).
     std::vector<Eigen::Vector3f> world;
     std::vector<int> which;
@@ -743,7 +744,10 @@ struct StereoSlam::Impl {
     rs->ran = true;
     rs->match_edges = static_cast<int>(p.matches.size());
     rs->arap_edges = static_cast<int>(p.arap.size());
+    const auto t_solve = Clock::now();
+    rs->prepare_ms = std::chrono::duration<double, std::milli>(t_solve - t_prepare).count();
     auto sum = solver.Solve(p, &s);
+    rs->solve_ms = MsSince(t_solve);
     if (!sum.ok()) return sum.status();
     rs->solver = sum->solver;
     refine_backend = sum->backend;
