@@ -119,6 +119,47 @@ struct R1pArgs {
 // Largest k of field queries on the CUDA backend (per-thread selection lists).
 inline constexpr int kMaxFieldK = 64;
 
+// Stages A-C in one device sequence (CUDA, device neighbour graph): the R1P trials scored at once,
+// the sequential accept / stop rule replayed on the device (the host loop's logic and arithmetic),
+// the initial posteriors, the neighbour graph and the EM loop; one upload, one download, no host
+// round trip in between. The EM stage is skipped when the replay fails the ratio check (`failed`).
+struct R1pEmArgs {
+  int n = 0;
+  int dims = 2;
+  const V3* x1 = nullptr;
+  const V3* x2 = nullptr;
+  // R1P (see R1pArgs and the host loop in emdq.cpp).
+  int num_trials = 0;                       // T = min(max_r1p_trials, n)
+  const std::int32_t* anchors = nullptr;    // the first T of the shuffled order
+  int irls_iterations = 3;
+  double H = 1, kappa = 0, support_radius2 = 0;
+  int min_inliers = 10, min_local_inliers = 2;
+  bool check_scale = false;
+  double min_scale = 0, max_scale = 0;
+  double log_fail = -1;                     // log(1 - confidence), computed on the host
+  double min_r1p_ratio = 0;
+  // EM (see EmArgs; the graph is built on the device).
+  int m_nb = 0, m2 = 0;
+  double beta = 1;
+  bool leave_one_out = true, weight_by_mask = false;
+  double H2 = 1, outlier_density = 1e-5, gamma_min = 0.05, gamma_max = 0.95, p_floor = 1e-5;
+  double stop_tolerance = 0.005;
+  int max_iterations = 15;
+  bool authors_normaliser = false, align_signs = true;
+  bool profile = false;  // print the device time of each kernel to stderr
+  // Outputs (host, n entries each).
+  std::uint8_t* mask = nullptr;
+  double* p = nullptr;
+  Dq* dq = nullptr;
+  double* mu = nullptr;
+  double* e2 = nullptr;
+};
+struct R1pSummary {
+  int scored = 0, rejected_scale = 0, rejected_count = 0, num_inliers = 0;
+  int failed = 0;  // ratio < min_r1p_ratio or no R1P inlier: the EM did not run
+  double ratio = 0;
+};
+
 namespace cpu {
 Status RunEm(const Context& ctx, const EmArgs& a, EmStats* stats);
 }  // namespace cpu
@@ -130,6 +171,9 @@ Status RunEm(const Context& ctx, const EmArgs& a, EmStats* stats);
 Status ScoreR1pTrials(const Context& ctx, const R1pArgs& a);
 // Brute-force k-nearest selection per query (ties by index, as the CPU kd-tree), then the same blend.
 Status EvaluateField(const Context& ctx, const FieldArgs& a);
+Status RunR1pEm(const Context& ctx, const R1pEmArgs& a, R1pSummary* r1p, EmStats* stats);
+// NRSLAM_EMDQ_CUDA_FUSED=0 turns RunR1pEm off (the host-replay path runs instead).
+bool R1pEmFusedWanted();
 }  // namespace cuda
 #endif
 

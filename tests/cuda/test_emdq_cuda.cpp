@@ -15,16 +15,35 @@ constexpr double kErrorTolRel = 1e-6;    // relative to H^2, on e_m^2
 constexpr double kFieldTolRel = 1e-6;    // relative to H, on mapped field points
 }  // namespace
 
+namespace {
+// The device paths of EMDQ (NRSLAM_EMDQ_CUDA_FUSED, NRSLAM_EMDQ_CUDA_EM): the default (R1P replay,
+// graph and EM fused on the device, a warp per match), the single-block EM in the fused sequence,
+// and the host-replay path with each cooperative EM kernel.
+struct DevicePath {
+  const char* name;
+  const char* fused;
+  const char* em;
+};
+constexpr DevicePath kDevicePaths[] = {{"fused, warp grid (default)", nullptr, nullptr},
+                                       {"fused, single block", nullptr, "single"},
+                                       {"host replay, thread grid", "0", "thread"},
+                                       {"host replay, warp grid", "0", "warp"}};
+}  // namespace
+
 TEST_CASE("emdq cuda matches cpu on synthetic 2D and 3D sets", "[cuda][emdq]") {
+  for (const DevicePath& path : kDevicePaths)
   for (int dims : {2, 3}) {
     for (double ratio : {0.5, 0.85}) {
       for (int n : {500, 2000}) {
+        test::ScopedEnv env_fused("NRSLAM_EMDQ_CUDA_FUSED", path.fused);
+        test::ScopedEnv env_em("NRSLAM_EMDQ_CUDA_EM", path.em);
         SyntheticMatchOptions so = dims == 3 ? SyntheticMatchOptions3D() : SyntheticMatchOptions();
         so.num_matches = n;
         so.outlier_ratio = ratio;
         so.seed = 5 + n;
         const auto m = MakeSyntheticMatches(so, dims);
-        EmdqOptions o;
+        // The authors' normaliser (another initial posterior) on one of the 2D sets.
+        EmdqOptions o = dims == 2 && n == 2000 ? EmdqOptions::AuthorsCpp() : EmdqOptions();
         o.image_width = 800;
         o.image_height = 600;
         o.seed = 3;
@@ -37,12 +56,16 @@ TEST_CASE("emdq cuda matches cpu on synthetic 2D and 3D sets", "[cuda][emdq]") {
         }
         auto rc = dims == 3 ? ecpu.Compute3D(m.x1, m.x2) : ecpu.Compute2D(a, b);
         auto rg = dims == 3 ? egpu.Compute3D(m.x1, m.x2) : egpu.Compute2D(a, b);
-        INFO("dims " << dims << " ratio " << ratio << " n " << n << " " << rc.status().ToString() << " "
-                     << rg.status().ToString());
+        INFO(path.name << ": dims " << dims << " ratio " << ratio << " n " << n << " " << rc.status().ToString()
+                       << " " << rg.status().ToString());
         REQUIRE(rc.ok());
         REQUIRE(rg.ok());
         CHECK(rg->backend == BackendKind::kCuda);
+        CHECK(rc->r1p_trials == rg->r1p_trials);
+        CHECK(rc->r1p_ratio == rg->r1p_ratio);
+        CHECK(rc->num_r1p_inliers == rg->num_r1p_inliers);
         CHECK(rc->iterations == rg->iterations);
+        CHECK(rc->converged == rg->converged);
         CHECK(rc->r1p_inlier == rg->r1p_inlier);
         CHECK(rc->inlier == rg->inlier);
         const double H2 = rc->threshold * rc->threshold;
@@ -71,18 +94,86 @@ TEST_CASE("emdq cuda matches cpu on synthetic 2D and 3D sets", "[cuda][emdq]") {
 }
 
 TEST_CASE("emdq cuda reports the same typed failures", "[cuda][emdq]") {
-  auto e = Emdq::Create(test::CudaContext()).value();
-  SyntheticMatchOptions so;
-  so.outlier_ratio = 1.0;
-  const auto m = MakeSyntheticMatches(so, 2);
-  std::vector<Eigen::Vector2d> a, b;
-  for (std::size_t i = 0; i < m.x1.size(); ++i) {
-    a.push_back(m.x1[i].head<2>());
-    b.push_back(m.x2[i].head<2>());
+  for (const DevicePath& path : kDevicePaths) {
+    test::ScopedEnv env_fused("NRSLAM_EMDQ_CUDA_FUSED", path.fused);
+    test::ScopedEnv env_em("NRSLAM_EMDQ_CUDA_EM", path.em);
+    INFO(path.name);
+    auto e = Emdq::Create(test::CudaContext()).value();
+    auto ec = Emdq::Create(test::CpuContext()).value();
+    SyntheticMatchOptions so;
+    so.outlier_ratio = 1.0;
+    const auto m = MakeSyntheticMatches(so, 2);
+    std::vector<Eigen::Vector2d> a, b;
+    for (std::size_t i = 0; i < m.x1.size(); ++i) {
+      a.push_back(m.x1[i].head<2>());
+      b.push_back(m.x2[i].head<2>());
+    }
+    auto r = e.Compute2D(a, b);
+    auto rc = ec.Compute2D(a, b);
+    REQUIRE(!r.ok());
+    CHECK(r.status().code() == StatusCode::kNotConverged);
+    // The same reason, with the same trial and rejection counts in the message.
+    CHECK(r.status().message() == rc.status().message());
+    // After a failure the object computes again (no state left on the device).
+    SyntheticMatchOptions good;
+    const auto g = MakeSyntheticMatches(good, 2);
+    std::vector<Eigen::Vector2d> ga, gb;
+    for (std::size_t i = 0; i < g.x1.size(); ++i) {
+      ga.push_back(g.x1[i].head<2>());
+      gb.push_back(g.x2[i].head<2>());
+    }
+    auto r2 = e.Compute2D(ga, gb);
+    auto rc2 = ec.Compute2D(ga, gb);
+    REQUIRE(r2.ok());
+    REQUIRE(rc2.ok());
+    CHECK(r2->inlier == rc2->inlier);
   }
-  auto r = e.Compute2D(a, b);
-  REQUIRE(!r.ok());
-  CHECK(r.status().code() == StatusCode::kNotConverged);
+}
+
+TEST_CASE("emdq cuda fused path: support window, scale check and small sets", "[cuda][emdq]") {
+  // The replay's other branches: the local support window (n_req from the window's share) with
+  // the distance-relative tolerance, trials rejected by the scale check (a strong global scaling
+  // of the outliers' targets), and fewer matches than R1P trials (T = N).
+  for (int variant = 0; variant < 3; ++variant) {
+    SyntheticMatchOptions so;
+    so.num_matches = variant == 2 ? 40 : 600;
+    so.outlier_ratio = variant == 1 ? 0.7 : 0.6;
+    so.seed = 11 + variant;
+    auto m = MakeSyntheticMatches(so, 2);
+    std::vector<Eigen::Vector2d> a, b;
+    for (std::size_t i = 0; i < m.x1.size(); ++i) {
+      a.push_back(m.x1[i].head<2>());
+      Eigen::Vector2d q = m.x2[i].head<2>();
+      if (variant == 1 && !m.inlier[i]) q = 8.0 * q;  // anchors among these fail the scale check
+      b.push_back(q);
+    }
+    EmdqOptions o;
+    o.image_width = 800;
+    o.image_height = 600;
+    if (variant == 0) {
+      o.r1p_support_radius_px = 150;
+      o.r1p_distance_tolerance = 0.05;
+    }
+    if (variant == 2) o.min_inliers = 5;
+    INFO("variant " << variant);
+    auto rc = Emdq::Create(test::CpuContext(), o).value().Compute2D(a, b);
+    auto rg = Emdq::Create(test::CudaContext(), o).value().Compute2D(a, b);
+    INFO(rc.status().ToString() << " / " << rg.status().ToString());
+    REQUIRE(rc.ok() == rg.ok());
+    if (!rc.ok()) {
+      CHECK(rc.status().message() == rg.status().message());
+      continue;
+    }
+    CHECK(rc->r1p_trials == rg->r1p_trials);
+    CHECK(rc->r1p_inlier == rg->r1p_inlier);
+    CHECK(rc->iterations == rg->iterations);
+    CHECK(rc->inlier == rg->inlier);
+    const double H2 = rc->threshold * rc->threshold;
+    for (std::size_t i = 0; i < a.size(); ++i) {
+      REQUIRE(std::abs(rc->p[i] - rg->p[i]) < kPosteriorTol);
+      REQUIRE(std::abs(rc->error2[i] - rg->error2[i]) < kErrorTolRel * H2);
+    }
+  }
 }
 
 TEST_CASE("emdq cuda neighbour graph: tied distances and fewer matches than neighbours", "[cuda][emdq]") {

@@ -8,8 +8,10 @@
 // results with one (Staged). Plain structs only; the element functions are the CPU backend's.
 #include <cooperative_groups.h>
 #include <cuda_runtime.h>
+#include <math_constants.h>
 
 #include <algorithm>
+#include <cstdio>
 #include <cstdlib>
 #include <cstring>
 #include <string>
@@ -46,7 +48,23 @@ struct EmDevice {
   bool authors, align;
   EmStats* stats;
   int* parity;  // 0: result in dq0/mu0, 1: in dq1/mu1
+  // Fused path (RunR1pEm): the replay's verdict and initial gamma, read on the device; null otherwise.
+  const struct R1pState* r1p;
 };
+
+// What R1pReplayKernel leaves for the host and for the kernels after it.
+struct R1pState {
+  R1pSummary s;
+  double gamma;  // the EM's initial gamma, clamp(ratio)
+};
+
+// The fused path's EM starts from the replay's gamma and does nothing when the replay failed.
+__device__ __forceinline__ bool EmSkipped(const EmDevice& a, double* gamma) {
+  if (a.r1p == nullptr) return false;
+  if (a.r1p->s.failed) return true;
+  *gamma = a.r1p->gamma;
+  return false;
+}
 
 __device__ double WarpSum(double v) {
   for (int o = 16; o > 0; o >>= 1) v += __shfl_down_sync(0xffffffffu, v, o);
@@ -76,6 +94,7 @@ __device__ void BlockSum4(double* v, double (*scratch)[32]) {
 __global__ void __launch_bounds__(kEmThreads) EmLoopKernel(EmDevice a) {
   __shared__ double scratch[4][32];
   double sigma2 = a.sigma2, gamma = a.gamma;
+  if (EmSkipped(a, &gamma)) return;
   Dq* cur = a.dq0;
   Dq* nxt = a.dq1;
   double* mu_c = a.mu0;
@@ -147,6 +166,7 @@ __global__ void __launch_bounds__(kEmCoopThreads) EmCoopKernel(EmCoopDevice g) {
   const int lane = threadIdx.x;
   const int stride = gridDim.x * blockDim.x;
   double sigma2 = a.sigma2, gamma = a.gamma;
+  if (EmSkipped(a, &gamma)) return;  // every block alike: no barrier is left waiting
   int iter = 1;
   bool converged = false;
   for (; iter <= a.max_iter; ++iter) {
@@ -198,14 +218,187 @@ __global__ void __launch_bounds__(kEmCoopThreads) EmCoopKernel(EmCoopDevice g) {
   }
 }
 
-// Which EM kernel runs: the cooperative grid unless NRSLAM_EMDQ_CUDA_EM=single or the device cannot
-// launch it (no cooperative launch, or the grid would not be co-resident).
-bool EmCoopWanted() {
-  static const bool want = [] {
-    const char* v = std::getenv("NRSLAM_EMDQ_CUDA_EM");
-    return !(v && std::string(v) == "single");
-  }();
-  return want;
+// The blend of one match by a whole warp: BlendOne's two passes (weight sum and the reference of
+// largest weight, first slot on ties; then the sign-aligned weighted sums), with the slots split
+// over the lanes and the partial sums combined by an xor butterfly, so every lane ends with the
+// same totals. Only the order of the additions differs from BlendOne's (rounding level); the
+// reference is the same slot.
+__device__ void BlendWarp(const std::int32_t* ids, const double* kraw, int m2, const double* p, const Dq* dq,
+                          const double* mu, bool align, Dq* out, double* out_mu) {
+  const int lane = threadIdx.x & 31;
+  double wsum = 0, wmax = -1;
+  int kref = 0x7fffffff, ref = -1;
+  for (int k = lane; k < m2; k += 32) {
+    const int j = ids[k];
+    if (j < 0) continue;
+    const double w = p[j] * kraw[k];
+    wsum += w;
+    if (w > wmax) {  // slots ascend within a lane: the first of equal maxima is kept
+      wmax = w;
+      kref = k;
+      ref = j;
+    }
+  }
+  for (int o = 16; o > 0; o >>= 1) {
+    wsum += __shfl_xor_sync(0xffffffffu, wsum, o);
+    const double w2 = __shfl_xor_sync(0xffffffffu, wmax, o);
+    const int k2 = __shfl_xor_sync(0xffffffffu, kref, o);
+    const int r2 = __shfl_xor_sync(0xffffffffu, ref, o);
+    if (w2 > wmax || (w2 == wmax && k2 < kref)) {
+      wmax = w2;
+      kref = k2;
+      ref = r2;
+    }
+  }
+  const double inv = 1.0 / (wsum + 1e-9);
+  const bool test = align && ref >= 0;
+  double r0[4] = {0, 0, 0, 0};
+  if (test)
+    for (int c = 0; c < 4; ++c) r0[c] = dq[ref].v[c];
+  double m = 0, b[8] = {0, 0, 0, 0, 0, 0, 0, 0};
+  for (int k = lane; k < m2; k += 32) {
+    const int j = ids[k];
+    if (j < 0) continue;
+    double w = p[j] * kraw[k] * inv;
+    m += w * mu[j];
+    const double* rj = dq[j].v;
+    if (test && r0[0] * rj[0] + r0[1] * rj[1] + r0[2] * rj[2] + r0[3] * rj[3] < 0) w = -w;
+#pragma unroll
+    for (int c = 0; c < 8; ++c) b[c] += w * rj[c];
+  }
+  for (int o = 16; o > 0; o >>= 1) {
+    m += __shfl_xor_sync(0xffffffffu, m, o);
+#pragma unroll
+    for (int c = 0; c < 8; ++c) b[c] += __shfl_xor_sync(0xffffffffu, b[c], o);
+  }
+  if (align) {
+    const double nr = sqrt(b[0] * b[0] + b[1] * b[1] + b[2] * b[2] + b[3] * b[3]);
+    if (nr > 0)
+      for (int c = 0; c < 8; ++c) b[c] /= nr;
+  }
+  for (int c = 0; c < 8; ++c) out->v[c] = b[c];
+  *out_mu = m;
+}
+
+// The EM loop over a cooperative grid with a WARP per match (grid-stride over matches): the blend's
+// 2 x m2 gathers are spread over the lanes instead of being one thread's dependent chain. One grid
+// barrier per iteration; then every block sums the per-match terms in one fixed order (warp t of
+// the block sums term t, lane-strided, then a shuffle tree), so all blocks take the same decisions.
+constexpr int kEmWarpThreads = 128;
+
+__global__ void __launch_bounds__(kEmWarpThreads) EmWarpKernel(EmCoopDevice g) {
+  const EmDevice& a = g.e;
+  cooperative_groups::grid_group grid = cooperative_groups::this_grid();
+  __shared__ double s_acc[4];
+  const int lane = threadIdx.x & 31, wib = threadIdx.x >> 5;
+  const int gw = blockIdx.x * (kEmWarpThreads / 32) + wib, nw = gridDim.x * (kEmWarpThreads / 32);
+  double sigma2 = a.sigma2, gamma = a.gamma;
+  if (EmSkipped(a, &gamma)) return;  // every block alike
+  int iter = 1;
+  bool converged = false;
+  for (; iter <= a.max_iter; ++iter) {
+    const int in = (iter - 1) & 1;
+    const Dq* cur = in ? a.dq1 : a.dq0;
+    Dq* nxt = in ? a.dq0 : a.dq1;
+    const double* mu_c = in ? a.mu1 : a.mu0;
+    double* mu_n = in ? a.mu0 : a.mu1;
+    const double* p_in = in ? a.p_prev : a.p;
+    double* p_out = in ? a.p : a.p_prev;
+    double* terms = g.terms + (in ? 4 * static_cast<std::size_t>(a.n) : 0);
+    const double c = OutlierTerm(a.a, sigma2, gamma, a.dims, a.authors);
+    for (int i = gw; i < a.n; i += nw) {
+      const std::size_t off = static_cast<std::size_t>(i) * a.m2;
+      Dq o;
+      double m;
+      BlendWarp(a.nb_ids + off, a.nb_w + off, a.m2, p_in, cur, mu_c, a.align, &o, &m);
+      const V3 w = ke::Warp(o, a.x2[i]);
+      const V3 e{a.x1[i].x - m * w.x, a.x1[i].y - m * w.y, a.x1[i].z - m * w.z};
+      const double e2 = ke::Norm2(e);
+      const double p = ke::Posterior(e2, sigma2, c, a.p_floor);
+      ke::Reanchor(o, {e.x / m, e.y / m, e.z / m});
+      if (lane == 0) {
+        nxt[i] = o;
+        mu_n[i] = m;
+        a.e2[i] = e2;
+        p_out[i] = p;
+        double* t = terms + 4 * static_cast<std::size_t>(i);
+        t[0] = p;
+        t[1] = p * e2;
+        t[2] = fabs(p - p_in[i]);
+        t[3] = (p > 0.5 && e2 < a.H2) ? 1.0 : 0.0;
+      }
+    }
+    grid.sync();
+    if (wib < 4) {
+      double acc = 0;
+      for (int i = lane; i < a.n; i += 32) acc += terms[4 * static_cast<std::size_t>(i) + wib];
+      acc = WarpSum(acc);
+      if (lane == 0) s_acc[wib] = acc;
+    }
+    __syncthreads();
+    const double acc0 = s_acc[0], acc1 = s_acc[1], acc2 = s_acc[2], acc3 = s_acc[3];
+    __syncthreads();  // read before the next iteration writes s_acc
+    sigma2 = fmax(acc1 / fmax(acc0, 1e-300), 1e-12 * a.H2);
+    gamma = fmin(fmax(acc3 / a.n, a.gamma_min), a.gamma_max);
+    if (iter >= 2 && acc2 / a.n < a.stop_tol) {
+      converged = true;
+      break;
+    }
+  }
+  if (blockIdx.x == 0 && threadIdx.x == 0) {
+    const int last = converged ? iter : a.max_iter;
+    a.stats->iterations = last;
+    a.stats->converged = converged;
+    a.stats->sigma2 = sigma2;
+    a.stats->gamma = gamma;
+    *a.parity = last & 1;
+  }
+}
+
+// Which EM kernel runs (NRSLAM_EMDQ_CUDA_EM): "warp" (default, EmWarpKernel), "thread" (EmCoopKernel,
+// a thread per match) or "single" (EmLoopKernel); the single block also whenever the device cannot
+// launch the cooperative grid (no cooperative launch, or the grid would not be co-resident).
+enum class EmKernel { kWarp, kThread, kSingle };
+EmKernel EmKernelWanted() {  // read per call (cheap), so that a test can switch it
+  const char* v = std::getenv("NRSLAM_EMDQ_CUDA_EM");
+  const std::string s = v ? v : "";
+  if (s == "single") return EmKernel::kSingle;
+  if (s == "thread") return EmKernel::kThread;
+  return EmKernel::kWarp;
+}
+
+// Launches the EM loop on `s` (after the graph); returns whether a cooperative kernel ran (the
+// posteriors then ping-pong between p and p_prev).
+Status LaunchEm(cudaStream_t s, const EmDevice& d, double* terms, bool* coop) {
+  *coop = false;
+  const EmKernel want = EmKernelWanted();
+  if (want != EmKernel::kSingle && d.n > 0) {
+    int dev = 0, can = 0, sms = 0, per_sm = 0;
+    const bool warp = want == EmKernel::kWarp;
+    const int threads = warp ? kEmWarpThreads : kEmCoopThreads;
+    const int per_block = warp ? kEmWarpThreads / 32 : kEmCoopThreads;  // matches per block and pass
+    const void* fn = warp ? reinterpret_cast<const void*>(&EmWarpKernel) : reinterpret_cast<const void*>(&EmCoopKernel);
+    NRSLAM_CUDA_RETURN_IF_ERROR(cudaGetDevice(&dev));
+    NRSLAM_CUDA_RETURN_IF_ERROR(cudaDeviceGetAttribute(&can, cudaDevAttrCooperativeLaunch, dev));
+    NRSLAM_CUDA_RETURN_IF_ERROR(cudaDeviceGetAttribute(&sms, cudaDevAttrMultiProcessorCount, dev));
+    if (warp)
+      NRSLAM_CUDA_RETURN_IF_ERROR(cudaOccupancyMaxActiveBlocksPerMultiprocessor(&per_sm, EmWarpKernel, threads, 0));
+    else
+      NRSLAM_CUDA_RETURN_IF_ERROR(cudaOccupancyMaxActiveBlocksPerMultiprocessor(&per_sm, EmCoopKernel, threads, 0));
+    const long long want_blocks = (static_cast<long long>(d.n) + per_block - 1) / per_block;
+    const long long fit = static_cast<long long>(sms) * per_sm;
+    if (can && fit > 0) {
+      EmCoopDevice g{d, terms};
+      void* args[] = {&g};
+      const unsigned blocks = static_cast<unsigned>(want_blocks < fit ? want_blocks : fit);
+      NRSLAM_CUDA_RETURN_IF_ERROR(cudaLaunchCooperativeKernel(fn, dim3(blocks), dim3(threads), args, 0, s));
+      *coop = true;
+      return Status::Ok();
+    }
+  }
+  EmLoopKernel<<<1, kEmThreads, 0, s>>>(d);
+  NRSLAM_CUDA_CHECK_LAUNCH();
+  return Status::Ok();
 }
 
 // ---- warp k-selection ---------------------------------------------------------------------------
@@ -275,6 +468,7 @@ struct KnnDevice {
   const std::uint8_t* mask;
   std::int32_t* ids;
   double* w;
+  const R1pState* r1p;  // fused path: nothing to do when the replay failed; null otherwise
 };
 
 __device__ __forceinline__ double D2Exact(const V3& a, const V3& b) {
@@ -285,6 +479,7 @@ __device__ __forceinline__ double D2Exact(const V3& a, const V3& b) {
 __global__ void __launch_bounds__(32 * kKnnWarps) KnnGraphKernel(KnnDevice a) {
   const int task = blockIdx.x * kKnnWarps + (threadIdx.x >> 5);
   if (task >= 2 * a.n) return;  // whole warps leave together
+  if (a.r1p != nullptr && a.r1p->s.failed) return;
   const int i = task >> 1, space = task & 1;
   const V3* P = space == 0 ? a.x1 : a.x2;
   const V3 q = P[i];
@@ -407,6 +602,162 @@ __global__ void __launch_bounds__(kR1pThreads) R1pTrialsKernel(R1pDevice a) {
     a.count[k] = static_cast<int>(cs[0] + 0.5);
     a.score[k] = cs[1];
     a.local[k] = a.support_radius2 > 0 ? static_cast<int>(cs[2] + 0.5) : a.n;
+  }
+}
+
+// ---- R1P accept / stop rule on the device (fused path) ----------------------------------------
+// The host loop of emdq.cpp (Stage A, device-scored trials) replayed by one block: thread 0 takes
+// each trial's decision (already in the consensus, stop rule, scale and support checks; the trial's
+// dual quaternion from its R, mu and anchor), the block applies an accepted trial to every match and
+// counts the mask, thread 0 updates the ratio and the stopping trial count. The arithmetic is the
+// host's, without FMA contraction where the host has none (the stop count's division by log(qf)
+// uses the device log, within an ulp of the host's). Then the initial posteriors for the EM.
+constexpr int kReplayThreads = 1024;
+constexpr double kBigDistanceDevice = 1e8;  // emdq.cpp's kBigDistance
+
+struct ReplayDevice {
+  int n, T, dims;
+  const V3* x1;
+  const V3* x2;
+  const std::int32_t* anchors;
+  const double* R;
+  const double* mu_t;
+  const int* count;
+  const double* score;
+  const int* local;
+  const double* dist;
+  double H;
+  bool window;  // the local support window is on (support_radius2 > 0)
+  int min_inliers, min_local;
+  bool check_scale;
+  double min_scale, max_scale, log_fail, min_ratio;
+  double H2, a, gamma_min, gamma_max, p_floor;
+  bool authors;
+  std::uint8_t* mask;
+  double* best_d;
+  double* consensus;
+  Dq* dq;
+  double* mu;
+  double* p;
+  R1pState* state;
+};
+
+__global__ void __launch_bounds__(kReplayThreads) R1pReplayKernel(ReplayDevice r) {
+  __shared__ int s_action[2];  // by trial parity: 0 apply, 1 skip, 2 stop
+  __shared__ double s_trial[8], s_m, s_score, s_stop_t, s_ratio;
+  __shared__ int s_count, s_scored, s_rej_scale, s_rej_count;
+  const int tid = threadIdx.x;
+  for (int i = tid; i < r.n; i += blockDim.x) {
+    r.mask[i] = 0;
+    r.best_d[i] = kBigDistanceDevice;
+    r.consensus[i] = 1.0;
+    r.mu[i] = 1.0;
+    r.dq[i] = Dq{};
+  }
+  if (tid == 0) {
+    s_stop_t = CUDART_INF;
+    s_ratio = 0;
+    s_scored = s_rej_scale = s_rej_count = 0;
+  }
+  __syncthreads();
+  for (int k = 0; k < r.T; ++k) {
+    if (tid == 0) {
+      const int b = r.anchors[k];
+      int act = 1;
+      if (!r.mask[b]) {
+        if (s_stop_t < k) {
+          act = 2;
+        } else {
+          ++s_scored;
+          const double m = r.mu_t[k];
+          const int n_req =
+              r.window ? min(r.min_inliers,
+                             max(r.min_local, static_cast<int>(ceil(double(r.min_inliers) * r.local[k] / r.n - 1e-9))))
+                       : r.min_inliers;
+          if (r.check_scale && (m < r.min_scale || m > r.max_scale)) {
+            ++s_rej_scale;
+          } else if (!isfinite(m) || m <= 0) {
+            ++s_rej_scale;
+          } else if (r.count[k] < n_req) {
+            ++s_rej_count;
+          } else {
+            const double* R = r.R + 9 * static_cast<std::size_t>(k);
+            double q[4];
+            ke::QuatFromRotation(R, q);
+            const V3 x2b = r.x2[b], x1b = r.x1[b];
+            // Rot(R, x2b) and x1b / m - Rot, each product and sum rounded as on the host.
+            const V3 rx{__dadd_rn(__dadd_rn(__dmul_rn(R[0], x2b.x), __dmul_rn(R[1], x2b.y)), __dmul_rn(R[2], x2b.z)),
+                        __dadd_rn(__dadd_rn(__dmul_rn(R[3], x2b.x), __dmul_rn(R[4], x2b.y)), __dmul_rn(R[5], x2b.z)),
+                        __dadd_rn(__dadd_rn(__dmul_rn(R[6], x2b.x), __dmul_rn(R[7], x2b.y)), __dmul_rn(R[8], x2b.z))};
+            const V3 t{x1b.x / m - rx.x, x1b.y / m - rx.y, x1b.z / m - rx.z};
+            const Dq trial = ke::DqFromRt(q, t);
+            for (int c = 0; c < 8; ++c) s_trial[c] = trial.v[c];
+            s_m = m;
+            s_score = r.score[k];
+            act = 0;
+          }
+        }
+      }
+      s_action[k & 1] = act;
+      s_count = 0;
+    }
+    __syncthreads();
+    const int act = s_action[k & 1];
+    if (act == 2) break;
+    if (act == 1) continue;
+    const double* dk = r.dist + static_cast<std::size_t>(k) * r.n;
+    int c = 0;
+    for (int j = tid; j < r.n; j += blockDim.x) {
+      const double d = dk[j];
+      if (d < r.H && d < r.best_d[j]) {
+        for (int e = 0; e < 8; ++e) r.dq[j].v[e] = s_trial[e];
+        r.mu[j] = s_m;
+        r.best_d[j] = d;
+        r.mask[j] = 1;
+        r.consensus[j] = s_score;
+      }
+      c += r.mask[j];
+    }
+    if (c) atomicAdd(&s_count, c);
+    __syncthreads();
+    if (tid == 0) {
+      s_ratio = static_cast<double>(s_count) / r.n;
+      const double denom = __dadd_rn(__dmul_rn(1.0 - s_ratio, static_cast<double>(r.n)), 1e-8);
+      const double qf = fmax(0.01, 1.0 - r.min_inliers / denom);
+      s_stop_t = r.log_fail / log(qf);
+    }
+    __syncthreads();
+  }
+  __syncthreads();
+  if (tid == 0) s_count = 0;
+  __syncthreads();
+  int c = 0;
+  for (int j = tid; j < r.n; j += blockDim.x) c += r.mask[j];
+  if (c) atomicAdd(&s_count, c);
+  __syncthreads();
+  const double ratio = s_ratio;
+  const int num = s_count;
+  const bool failed = ratio < r.min_ratio || num == 0;
+  const double gamma = fmin(fmax(ratio, r.gamma_min), r.gamma_max);
+  if (tid == 0) {
+    R1pState& st = *r.state;
+    st.s.scored = s_scored;
+    st.s.rejected_scale = s_rej_scale;
+    st.s.rejected_count = s_rej_count;
+    st.s.num_inliers = num;
+    st.s.ratio = ratio;
+    st.s.failed = failed ? 1 : 0;
+    st.gamma = gamma;
+  }
+  if (failed) return;
+  // Initial posteriors (sigma^2 = H^2); the authors' C++ uses a * sigma^2 as the normaliser here.
+  const double two_pi_s2 = 6.283185307179586 * r.H2;
+  const double norm = r.authors ? r.H2 : (r.dims == 3 ? two_pi_s2 * sqrt(two_pi_s2) : two_pi_s2);
+  const double cterm = r.a * norm * (1 - gamma) / gamma;
+  for (int i = tid; i < r.n; i += blockDim.x) {
+    const double bd = r.best_d[i];
+    const double g0 = exp(-bd * bd / (2 * r.H2));
+    r.p[i] = fmax(r.p_floor, g0 / (g0 + cterm) * r.consensus[i]);
   }
 }
 
@@ -628,7 +979,7 @@ Status RunEm(const Context& ctx, const EmArgs& a, EmStats* stats) {
   double* w = sb.Ptr<double>(o_w);
   if (device_graph) {
     const std::uint8_t* mask = a.weight_by_mask ? sb.Ptr<std::uint8_t>(o_mask) : nullptr;
-    const KnnDevice kd{a.n, a.m_nb, a.m2, x1, x2, a.beta, a.leave_one_out, a.weight_by_mask, mask, ids, w};
+    const KnnDevice kd{a.n, a.m_nb, a.m2, x1, x2, a.beta, a.leave_one_out, a.weight_by_mask, mask, ids, w, nullptr};
     const unsigned blocks = static_cast<unsigned>((2 * n + kKnnWarps - 1) / kKnnWarps);
     KnnGraphKernel<<<blocks, 32 * kKnnWarps, 0, s>>>(kd);
     NRSLAM_CUDA_CHECK_LAUNCH();
@@ -637,30 +988,10 @@ Status RunEm(const Context& ctx, const EmArgs& a, EmStats* stats) {
                    sb.Ptr<double>(o_e2), sb.Ptr<Dq>(o_dq0), sb.Ptr<Dq>(o_dq1), sb.Ptr<double>(o_mu0),
                    sb.Ptr<double>(o_mu1), a.H2, a.outlier_density, a.sigma2, a.gamma, a.gamma_min, a.gamma_max,
                    a.p_floor, a.stop_tolerance, a.max_iterations, a.authors_normaliser, a.align_signs,
-                   sb.Ptr<EmStats>(o_st), sb.Ptr<int>(o_par)};
+                   sb.Ptr<EmStats>(o_st), sb.Ptr<int>(o_par), nullptr};
   // The cooperative grid when it can be co-resident; else the single-block loop.
   bool coop = false;
-  if (EmCoopWanted() && n > 0) {
-    int dev = 0, can = 0, sms = 0, per_sm = 0;
-    NRSLAM_CUDA_RETURN_IF_ERROR(cudaGetDevice(&dev));
-    NRSLAM_CUDA_RETURN_IF_ERROR(cudaDeviceGetAttribute(&can, cudaDevAttrCooperativeLaunch, dev));
-    NRSLAM_CUDA_RETURN_IF_ERROR(cudaDeviceGetAttribute(&sms, cudaDevAttrMultiProcessorCount, dev));
-    NRSLAM_CUDA_RETURN_IF_ERROR(cudaOccupancyMaxActiveBlocksPerMultiprocessor(&per_sm, EmCoopKernel, kEmCoopThreads, 0));
-    const long long want = (static_cast<long long>(n) + kEmCoopThreads - 1) / kEmCoopThreads;
-    const long long fit = static_cast<long long>(sms) * per_sm;
-    if (can && fit > 0) {
-      EmCoopDevice g{d, sb.Ptr<double>(o_terms)};
-      void* args[] = {&g};
-      const unsigned blocks = static_cast<unsigned>(want < fit ? want : fit);
-      NRSLAM_CUDA_RETURN_IF_ERROR(cudaLaunchCooperativeKernel(reinterpret_cast<const void*>(&EmCoopKernel),
-                                                              dim3(blocks), dim3(kEmCoopThreads), args, 0, s));
-      coop = true;
-    }
-  }
-  if (!coop) {
-    EmLoopKernel<<<1, kEmThreads, 0, s>>>(d);
-    NRSLAM_CUDA_CHECK_LAUNCH();
-  }
+  NRSLAM_RETURN_IF_ERROR(LaunchEm(s, d, sb.Ptr<double>(o_terms), &coop));
   NRSLAM_CUDA_RETURN_IF_ERROR(sb.Download());
   // dq/mu: in the buffer of the last iteration's parity. p: the single-block loop keeps it in p
   // (p_prev holds the copy it started the iteration from); the cooperative grid ping-pongs it.
@@ -713,6 +1044,109 @@ Status EvaluateField(const Context& ctx, const FieldArgs& a) {
   FieldKernel<<<static_cast<unsigned>((nq + kFieldWarps - 1) / kFieldWarps), 32 * kFieldWarps, 0, s>>>(d);
   NRSLAM_CUDA_CHECK_LAUNCH();
   NRSLAM_CUDA_RETURN_IF_ERROR(st.Download());
+  return Status::Ok();
+}
+
+bool R1pEmFusedWanted() {  // read per call, as EmKernelWanted
+  const char* v = std::getenv("NRSLAM_EMDQ_CUDA_FUSED");
+  return !(v && std::string(v) == "0");
+}
+
+Status RunR1pEm(const Context& ctx, const R1pEmArgs& a, R1pSummary* r1p, EmStats* stats) {
+  if (a.n <= 0 || a.num_trials <= 0 || a.num_trials > a.n)
+    return InternalError("emdq cuda::RunR1pEm: bad sizes n = " + std::to_string(a.n) + ", trials = " +
+                         std::to_string(a.num_trials));
+  if (a.m_nb < 1 || a.m_nb > a.n || 2 * a.m_nb != a.m2)
+    return InternalError("emdq cuda::RunR1pEm: bad neighbour count m_nb = " + std::to_string(a.m_nb));
+  NRSLAM_CUDA_RETURN_IF_ERROR(cudaSetDevice(ctx.cuda_device()));
+  cudaStream_t s = StreamOf(ctx);
+  const std::size_t n = static_cast<std::size_t>(a.n), T = static_cast<std::size_t>(a.num_trials);
+  const std::size_t nm = n * static_cast<std::size_t>(a.m2);
+  std::vector<double> h_p[2], h_mu[2];
+  std::vector<Dq> h_dq[2];
+  for (int k = 0; k < 2; ++k) {
+    h_p[k].resize(n);
+    h_mu[k].resize(n);
+    h_dq[k].resize(n);
+  }
+  EmStats host_stats{};
+  R1pState host_state{};
+  int parity = 0;
+  Staged sb(s);
+  const std::size_t o_x1 = sb.In(a.x1, n), o_x2 = sb.In(a.x2, n), o_anc = sb.In(a.anchors, T);
+  // Outputs, one contiguous download.
+  const std::size_t o_state = sb.Out(&host_state, 1), o_mask = sb.Out(a.mask, n);
+  const std::size_t o_p0 = sb.Out(h_p[0].data(), n), o_dq0 = sb.Out(h_dq[0].data(), n), o_mu0 = sb.Out(h_mu[0].data(), n);
+  const std::size_t o_p1 = sb.Out(h_p[1].data(), n), o_dq1 = sb.Out(h_dq[1].data(), n), o_mu1 = sb.Out(h_mu[1].data(), n);
+  const std::size_t o_e2 = sb.Out(a.e2, n), o_st = sb.Out(&host_stats, 1), o_par = sb.Out(&parity, 1);
+  // Device-only.
+  const std::size_t o_R = sb.Tmp<double>(9 * T), o_mut = sb.Tmp<double>(T), o_count = sb.Tmp<int>(T);
+  const std::size_t o_score = sb.Tmp<double>(T), o_local = sb.Tmp<int>(T), o_dist = sb.Tmp<double>(T * n);
+  const std::size_t o_best = sb.Tmp<double>(n), o_cons = sb.Tmp<double>(n);
+  const std::size_t o_ids = sb.Tmp<std::int32_t>(nm), o_w = sb.Tmp<double>(nm), o_terms = sb.Tmp<double>(8 * n);
+
+  cudaEvent_t ev[6] = {};
+  if (a.profile)
+    for (auto& e : ev) cudaEventCreate(&e);
+  auto mark = [&](int i) {
+    if (a.profile) cudaEventRecord(ev[i], s);
+  };
+  mark(0);
+  NRSLAM_CUDA_RETURN_IF_ERROR(sb.Allocate());
+  mark(1);
+  V3* x1 = sb.Ptr<V3>(o_x1);
+  V3* x2 = sb.Ptr<V3>(o_x2);
+  const R1pDevice rd{a.n, a.dims, a.irls_iterations, x1, x2, sb.Ptr<std::int32_t>(o_anc), a.H, a.kappa,
+                     a.support_radius2, sb.Ptr<double>(o_R), sb.Ptr<double>(o_mut), sb.Ptr<int>(o_local),
+                     sb.Ptr<int>(o_count), sb.Ptr<double>(o_score), sb.Ptr<double>(o_dist)};
+  R1pTrialsKernel<<<static_cast<unsigned>(T), kR1pThreads, 0, s>>>(rd);
+  NRSLAM_CUDA_CHECK_LAUNCH();
+  mark(2);
+  R1pState* state = sb.Ptr<R1pState>(o_state);
+  std::uint8_t* mask = sb.Ptr<std::uint8_t>(o_mask);
+  const ReplayDevice rp{a.n, a.num_trials, a.dims, x1, x2, sb.Ptr<std::int32_t>(o_anc), sb.Ptr<double>(o_R),
+                        sb.Ptr<double>(o_mut), sb.Ptr<int>(o_count), sb.Ptr<double>(o_score), sb.Ptr<int>(o_local),
+                        sb.Ptr<double>(o_dist), a.H, a.support_radius2 > 0, a.min_inliers, a.min_local_inliers,
+                        a.check_scale, a.min_scale, a.max_scale, a.log_fail, a.min_r1p_ratio, a.H2,
+                        a.outlier_density, a.gamma_min, a.gamma_max, a.p_floor, a.authors_normaliser, mask,
+                        sb.Ptr<double>(o_best), sb.Ptr<double>(o_cons), sb.Ptr<Dq>(o_dq0), sb.Ptr<double>(o_mu0),
+                        sb.Ptr<double>(o_p0), state};
+  R1pReplayKernel<<<1, kReplayThreads, 0, s>>>(rp);
+  NRSLAM_CUDA_CHECK_LAUNCH();
+  mark(3);
+  std::int32_t* ids = sb.Ptr<std::int32_t>(o_ids);
+  double* w = sb.Ptr<double>(o_w);
+  const KnnDevice kd{a.n, a.m_nb, a.m2, x1, x2, a.beta, a.leave_one_out, a.weight_by_mask, mask, ids, w, state};
+  KnnGraphKernel<<<static_cast<unsigned>((2 * n + kKnnWarps - 1) / kKnnWarps), 32 * kKnnWarps, 0, s>>>(kd);
+  NRSLAM_CUDA_CHECK_LAUNCH();
+  mark(4);
+  const EmDevice d{a.n, a.m2, a.dims, x1, x2, ids, w, sb.Ptr<double>(o_p0), sb.Ptr<double>(o_p1),
+                   sb.Ptr<double>(o_e2), sb.Ptr<Dq>(o_dq0), sb.Ptr<Dq>(o_dq1), sb.Ptr<double>(o_mu0),
+                   sb.Ptr<double>(o_mu1), a.H2, a.outlier_density, a.H2, 0.5, a.gamma_min, a.gamma_max,
+                   a.p_floor, a.stop_tolerance, a.max_iterations, a.authors_normaliser, a.align_signs,
+                   sb.Ptr<EmStats>(o_st), sb.Ptr<int>(o_par), state};
+  bool coop = false;
+  NRSLAM_RETURN_IF_ERROR(LaunchEm(s, d, sb.Ptr<double>(o_terms), &coop));
+  mark(5);
+  NRSLAM_CUDA_RETURN_IF_ERROR(sb.Download());
+  if (a.profile) {
+    float t[5] = {0, 0, 0, 0, 0};
+    for (int i = 0; i < 5; ++i) cudaEventElapsedTime(&t[i], ev[i], ev[i + 1]);
+    std::fprintf(stderr,
+                 "emdq cuda fused (n=%d, %d trials): upload %.3f, r1p score %.3f, replay %.3f, graph %.3f, em %.3f ms "
+                 "(%s)\n",
+                 a.n, a.num_trials, t[0], t[1], t[2], t[3], t[4],
+                 coop ? (EmKernelWanted() == EmKernel::kWarp ? "warp grid" : "thread grid") : "single block");
+    for (auto& e : ev) cudaEventDestroy(e);
+  }
+  *r1p = host_state.s;
+  if (host_state.s.failed) return Status::Ok();  // the caller reports the failure; no EM ran
+  // The replay wrote p/dq/mu into buffer 0; the EM ping-pongs as in RunEm.
+  const int pp = coop ? (parity ? 1 : 0) : 0;
+  std::copy(h_p[pp].begin(), h_p[pp].end(), a.p);
+  std::copy(h_dq[parity ? 1 : 0].begin(), h_dq[parity ? 1 : 0].end(), a.dq);
+  std::copy(h_mu[parity ? 1 : 0].begin(), h_mu[parity ? 1 : 0].end(), a.mu);
+  *stats = host_stats;
   return Status::Ok();
 }
 

@@ -38,7 +38,10 @@ struct Output {
   double initial_cost, final_cost, final_lambda;
   int iterations, accepted, pcg_total, termination;  // termination: 0 max_it, 1 ftol, 2 gtol, 3 max_lambda
   int pad[4];
+  // With Args::profile: thread 0's clock cycles per phase (kPhase*), for NRSLAM_REFINE_PROFILE.
+  long long cycles[8];
 };
+enum Phase { kPhaseLinearise, kPhaseSetup, kPhaseMatchProduct, kPhaseNodeProduct, kPhaseUpdate, kPhaseStep, kPhases };
 
 struct Args {
   const MatchEdge* matches;
@@ -62,6 +65,23 @@ struct Args {
   double R0[9], t0[3];
   Output* out;
   int smem_vectors;  // 1: the PCG vectors and u_m live in dynamic shared memory
+  int profile;       // 1: time the phases (thread 0, clock64) into Output::cycles
+};
+
+// Phase timer of thread 0 (a no-op unless profiling): Lap(k) books the cycles since the last lap.
+struct PhaseClock {
+  bool on;
+  long long last = 0;
+  long long cyc[kPhases] = {};
+  __device__ explicit PhaseClock(bool profile) : on(profile && threadIdx.x == 0) {
+    if (on) last = clock64();
+  }
+  __device__ void Lap(int k) {
+    if (!on) return;
+    const long long t = clock64();
+    cyc[k] += t - last;
+    last = t;
+  }
 };
 
 struct Shared {
@@ -299,6 +319,7 @@ __global__ void __launch_bounds__(kThreads) GnSolveKernel(Args args) {
   __syncthreads();
   Float3* dcur = a.d0;
   Float3* dtry = a.d1;
+  PhaseClock clk(a.profile != 0);
   double cost = Cost(a, sh.R, sh.t, dcur, sh);
   const double initial_cost = cost;
   bool linearised = false;
@@ -306,6 +327,7 @@ __global__ void __launch_bounds__(kThreads) GnSolveKernel(Args args) {
   for (; it < a.max_it; ++it) {
     if (!linearised) {
       const double gmax = Linearise(a, dcur, sh);
+      clk.Lap(kPhaseLinearise);
       linearised = true;
       if (gmax <= a.gtol) {
         termination = 2;
@@ -370,12 +392,14 @@ __global__ void __launch_bounds__(kThreads) GnSolveKernel(Args args) {
       double rz = sh.res[0];
       const double rz0 = rz;
       const double tol2 = a.pcg_tol * a.pcg_tol * rz0;
+      clk.Lap(kPhaseSetup);
       if (solved && rz0 > 0) {
         while (iters < a.pcg_it) {
           // q = Op p.
           double dot[1];
           if (schur) {
             MatchProduct(a, a.pp, nullptr, sh);
+            clk.Lap(kPhaseMatchProduct);
             double t[6], yy[6];
             for (int k = 0; k < 6; ++k) t[k] = sh.res[k];
             kr::SymMul6(sh.Ainv, t, yy);
@@ -393,6 +417,7 @@ __global__ void __launch_bounds__(kThreads) GnSolveKernel(Args args) {
               }
           }
           BlockSum<1>(dot, sh);
+          clk.Lap(kPhaseNodeProduct);
           ++iters;
           const double pq = sh.res[0];
           if (!(pq > 0)) break;
@@ -435,10 +460,12 @@ __global__ void __launch_bounds__(kThreads) GnSolveKernel(Args args) {
           rz = rzn;
           for (int k = tid; k < nv; k += kThreads) a.pp[k] = a.pz[k] + beta * a.pp[k];
           __syncthreads();
+          clk.Lap(kPhaseUpdate);
         }
       }
     }
     pcg_total += iters;
+    clk.Lap(kPhaseUpdate);  // the last iteration's exit
     double new_cost = cost;
     bool accepted = false;
     if (solved) {
@@ -477,6 +504,7 @@ __global__ void __launch_bounds__(kThreads) GnSolveKernel(Args args) {
       const double pred = -0.5 * sh.res[0] + 0.5 * sh.res[1] + 0.5 * lambda * sh.res[2];
       new_cost = Cost(a, sh.Rn, sh.tn, dtry, sh);
       accepted = isfinite(new_cost) && new_cost < cost;
+      clk.Lap(kPhaseStep);
       if (accepted) {
         const double rho = pred > 0 ? (cost - new_cost) / pred : 0.0;
         const double tq = 2.0 * rho - 1.0;
@@ -529,6 +557,7 @@ __global__ void __launch_bounds__(kThreads) GnSolveKernel(Args args) {
     o.accepted = accepted_steps;
     o.pcg_total = pcg_total;
     o.termination = termination;
+    for (int k = 0; k < 8; ++k) o.cycles[k] = k < kPhases ? clk.cyc[k] : 0;
   }
 }
 
@@ -538,7 +567,7 @@ inline std::size_t Align(std::size_t v) { return (v + 255) & ~std::size_t(255); 
 // the kernel's own time from CUDA events.
 inline cudaError_t RunRefineSolve(cudaStream_t stream, const slam::RefineProblem& p, const RefineLayout& l,
                                   const slam::GnOptions& o, slam::RefineState* state, slam::SolveSummary* summary,
-                                  float* kernel_ms = nullptr, bool allow_smem = true) {
+                                  float* kernel_ms = nullptr, bool allow_smem = true, long long* phase_cycles = nullptr) {
   const std::size_t M = p.matches.size(), N = static_cast<std::size_t>(p.num_nodes);
   const std::size_t nnz = l.match_index.size(), nnza = l.arap_other.size();
   // Packed layout: [inputs copied up | work | outputs copied down].
@@ -633,6 +662,7 @@ inline cudaError_t RunRefineSolve(cudaStream_t stream, const slam::RefineProblem
   std::memcpy(a.R0, state->R, sizeof(a.R0));
   std::memcpy(a.t0, state->t, sizeof(a.t0));
   a.out = reinterpret_cast<Output*>(dev + o_out);
+  a.profile = phase_cycles != nullptr ? 1 : 0;
   const std::size_t smem_bytes = (5 * (3 * N + 6) + 3 * M) * sizeof(double);
   a.smem_vectors = allow_smem && smem_bytes <= 200 * 1024 ? 1 : 0;
   if (a.smem_vectors) {
@@ -676,6 +706,8 @@ inline cudaError_t RunRefineSolve(cudaStream_t stream, const slam::RefineProblem
   summary->pcg_iterations_total = out.pcg_total;
   static const char* const kTerm[] = {"max_iterations", "function_tolerance", "gradient_tolerance", "max_lambda"};
   summary->termination = kTerm[out.termination & 3];
+  if (phase_cycles != nullptr)
+    for (int k = 0; k < kPhases; ++k) phase_cycles[k] = out.cycles[k];
   std::memcpy(state->R, out.R, sizeof(out.R));
   std::memcpy(state->t, out.t, sizeof(out.t));
   std::memcpy(state->d.data(), down.data() + (o_dout - o_out), N * sizeof(Float3));

@@ -710,8 +710,68 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
     return Status::Ok();
   };
   const bool device_trials = ctx.is_cuda();
+  // Stages A-C in one device sequence (CUDA with the device graph): see RunR1pEm.
+  const int m_nb = std::min(opt.neighbours, n - 1) + 1;  // + self slot
+  const int m2 = 2 * m_nb;
+  const bool leave_one_out = opt.leave_one_out, weight_by_mask = opt.weight_by_r1p_mask;
+  const bool device_graph = ctx.is_cuda() && opt.refine_iterations == 0;
+  std::vector<double> p(n), e2(n, 0.0);
+  backends::emdq::EmStats st;
+  bool fused = false;
+#if NRSLAM_WITH_CUDA
+  fused = device_graph && backends::emdq::cuda::R1pEmFusedWanted();
+#endif
   if (prof.on) prof.ms[0] = prof.Lap();
-  for (int k = 0; k < trials; ++k) {
+#if NRSLAM_WITH_CUDA
+  if (fused) {
+    backends::emdq::R1pEmArgs fa;
+    fa.n = n;
+    fa.dims = d;
+    fa.x1 = p1.data();
+    fa.x2 = p2.data();
+    fa.num_trials = trials;
+    fa.anchors = order.data();
+    fa.irls_iterations = opt.irls_iterations;
+    fa.H = H;
+    fa.kappa = opt.r1p_distance_tolerance;
+    fa.support_radius2 = rho2;
+    fa.min_inliers = opt.min_inliers;
+    fa.min_local_inliers = opt.r1p_min_local_inliers;
+    fa.check_scale = opt.check_scale;
+    fa.min_scale = opt.min_scale;
+    fa.max_scale = opt.max_scale;
+    fa.log_fail = log_fail;
+    fa.min_r1p_ratio = opt.min_r1p_ratio;
+    fa.m_nb = m_nb;
+    fa.m2 = m2;
+    fa.beta = beta;
+    fa.leave_one_out = leave_one_out;
+    fa.weight_by_mask = weight_by_mask;
+    fa.H2 = H2;
+    fa.outlier_density = a_density;
+    fa.gamma_min = opt.gamma_min;
+    fa.gamma_max = opt.gamma_max;
+    fa.p_floor = opt.p_floor;
+    fa.stop_tolerance = opt.stop_tolerance;
+    fa.max_iterations = opt.max_iterations;
+    fa.authors_normaliser = opt.normaliser == EmdqNormaliser::kAuthorsCpp;
+    fa.align_signs = opt.align_signs;
+    fa.profile = prof.on;
+    fa.mask = mask.data();
+    fa.p = p.data();
+    fa.dq = dq_v.data();
+    fa.mu = mu_v.data();
+    fa.e2 = e2.data();
+    backends::emdq::R1pSummary rs;
+    NRSLAM_RETURN_IF_ERROR(backends::emdq::cuda::RunR1pEm(ctx, fa, &rs, &st));
+    scored = rs.scored;
+    rejected_scale = rs.rejected_scale;
+    rejected_count = rs.rejected_count;
+    ratio = rs.ratio;
+    on_device = trials;
+  }
+#endif
+  for (int k = 0; k < trials && !fused; ++k) {
     const int b = order[k];
     if (mask[b]) continue;
     if (stop_t < k) break;
@@ -836,12 +896,8 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
   }
 
   // ---- Stage B: neighbour graph ----
-  const int m_nb = std::min(opt.neighbours, n - 1) + 1;  // + self slot
-  const int m2 = 2 * m_nb;
-  const bool leave_one_out = opt.leave_one_out, weight_by_mask = opt.weight_by_r1p_mask;
   // On CUDA the graph is built on the device next to the EM loop (the same neighbour sets), unless
   // the host's local affine refinement needs it.
-  const bool device_graph = ctx.is_cuda() && opt.refine_iterations == 0;
   std::vector<std::int32_t> nb_ids(device_graph ? 0 : static_cast<std::size_t>(n) * m2, -1);
   std::vector<double> nb_w(device_graph ? 0 : static_cast<std::size_t>(n) * m2, 0.0);
   // Squared neighbour distances (in the slot's space), kept for the local affine refinement.
@@ -893,8 +949,7 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
     const double norm = authors ? s2 : std::pow(2 * M_PI * s2, D / 2);
     return a_density * norm * (1 - g) / g;
   };
-  std::vector<double> p(n), e2(n, 0.0);
-  {
+  if (!fused) {
     const double c = outlier_term(sigma2, gamma, true);
     for (int i = 0; i < n; ++i) {
       const double g0 = std::exp(-best_d[i] * best_d[i] / (2 * sigma2));
@@ -929,12 +984,14 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
   ea.max_iterations = opt.max_iterations;
   ea.authors_normaliser = authors;
   ea.align_signs = opt.align_signs;
-  backends::emdq::EmStats st;
+  if (fused) {
+    // RunR1pEm ran the EM already.
+  }
 #if NRSLAM_WITH_CUDA
-  if (ctx.is_cuda())
+  else if (ctx.is_cuda())
     NRSLAM_RETURN_IF_ERROR(backends::emdq::cuda::RunEm(ctx, ea, &st));
-  else
 #endif
+  else
     NRSLAM_RETURN_IF_ERROR(backends::emdq::cpu::RunEm(ctx, ea, &st));
   if (prof.on) prof.ms[3] = prof.Lap();
   const int iter = st.iterations;
@@ -1004,7 +1061,8 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
     std::fprintf(stderr,
                  "emdq profile (%s, %dD, n=%d): setup %.3f, r1p %.3f (%d trials scored, %d on the device), knn %.3f, "
                  "em %.3f (%d iterations), finish %.3f ms\n",
-                 ctx.is_cuda() ? "cuda" : "cpu", d, n, prof.ms[0], prof.ms[1], scored, on_device, prof.ms[2],
+                 ctx.is_cuda() ? (fused ? "cuda fused: r1p = r1p + graph + em" : "cuda") : "cpu", d, n, prof.ms[0],
+                 prof.ms[1], scored, on_device, prof.ms[2],
                  prof.ms[3], iter, prof.ms[4]);
   }
   if (res.num_inliers < opt.min_inliers)
