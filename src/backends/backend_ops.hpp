@@ -49,8 +49,18 @@ struct WarpArgs {
   Float3* out_normals = nullptr;
 };
 
+// DeformationGraph::InverseWarpOnHost: a.points are the world points (a.filter unused), a.out_ids /
+// a.out_w get the final skinning, canonical the final points.
+struct InverseWarpArgs {
+  SkinningArgs skin;
+  const Float3* displacements = nullptr;
+  int iterations = 0;
+  Float3* canonical = nullptr;
+};
+
 namespace cpu {
 Status ComputeSkinning(const Context& ctx, const SkinningArgs& a, SkinningResult* r);
+Status InverseWarp(const Context& ctx, const InverseWarpArgs& a, SkinningResult* r);
 Status WarpPoints(const Context& ctx, const WarpArgs& a);
 Status WarpDualQuaternion(const Context& ctx, const WarpArgs& a);
 }  // namespace cpu

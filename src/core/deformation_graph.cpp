@@ -507,6 +507,44 @@ Status DeformationGraph::ComputeSkinningOnHost(std::span<const Eigen::Vector3f> 
   return Status::Ok();
 }
 
+Status DeformationGraph::InverseWarpOnHost(std::span<const Eigen::Vector3f> world, std::span<const Float3> displacements,
+                                           int iterations, std::vector<Eigen::Vector3f>* canonical,
+                                           std::vector<std::int32_t>* node_index, std::vector<float>* weight) const {
+  constexpr const char* kFn = "DeformationGraph::InverseWarpOnHost";
+  const Impl& im = *impl_;
+  if (!im.ctx.valid()) return FailedPrecondition(std::string(kFn) + " on a graph that was not built");
+  if (canonical == nullptr || node_index == nullptr || weight == nullptr)
+    return InvalidArgument(std::string(kFn) + ": null output array");
+  if (iterations < 0) return InvalidArgument(std::string(kFn) + ": iterations = " + std::to_string(iterations) + " < 0");
+  if (displacements.size() != im.nodes.size())
+    return InvalidArgument(std::string(kFn) + ": " + std::to_string(displacements.size()) +
+                           " displacements for a graph of " + std::to_string(im.nodes.size()) + " nodes");
+  const int k = im.options.nodes_per_point;
+  if (k > num_nodes())
+    return InvalidArgument(std::string(kFn) + ": nodes_per_point = " + std::to_string(k) + " exceeds the " +
+                           std::to_string(num_nodes()) + " nodes of the graph");
+  std::vector<Eigen::Vector3f> x(world.size());
+  std::vector<std::int32_t> ids(world.size() * static_cast<std::size_t>(k));
+  std::vector<float> w(ids.size());
+  if (!world.empty()) {
+    backends::InverseWarpArgs a;
+    a.skin = im.SkinArgs(im.HostView(), reinterpret_cast<const Float3*>(world.data()), world.size(), k, ids.data(),
+                         w.data());
+    a.displacements = displacements.data();
+    a.iterations = iterations;
+    a.canonical = reinterpret_cast<Float3*>(x.data());
+    backends::SkinningResult r;
+    NRSLAM_RETURN_IF_ERROR(backends::cpu::InverseWarp(im.ctx, a, &r));
+    if (r.first_nonfinite >= 0)
+      return InvalidArgument(std::string(kFn) + ": point " + std::to_string(r.first_nonfinite) +
+                             " has non-finite coordinates");
+  }
+  *canonical = std::move(x);
+  *node_index = std::move(ids);
+  *weight = std::move(w);
+  return Status::Ok();
+}
+
 const Context& DeformationGraph::context() const { return impl_->ctx; }
 const DeformationGraphOptions& DeformationGraph::options() const { return impl_->options; }
 int DeformationGraph::num_nodes() const { return static_cast<int>(impl_->nodes.size()); }

@@ -151,6 +151,85 @@ TEST_CASE("host skinning equals the backend's skinning and rejects bad input", "
   CHECK(DeformationGraph{}.ComputeSkinningOnHost(pts, &ids, &w).code() == StatusCode::kFailedPrecondition);
 }
 
+TEST_CASE("InverseWarpOnHost is the fixed point of the displacement warp, one pass", "[graph]") {
+  const Context ctx = test::CpuContext();
+  const auto pts = test::SheetPoints(3000, 0.06f, 0.04f, 21);
+  auto g = DeformationGraph::Build(ctx, pts).value();
+  // A smooth displacement field of up to 2 mm on the nodes; world points = canonical + warp.
+  std::vector<Float3> d(g.num_nodes());
+  for (int i = 0; i < g.num_nodes(); ++i) {
+    const Eigen::Vector3f& n = g.nodes()[i];
+    d[i] = {0.002f * std::sin(40.f * n.x()), 0.0015f * std::cos(30.f * n.y()), 0.001f * std::sin(25.f * (n.x() + n.y()))};
+  }
+  std::vector<Eigen::Vector3f> canon(pts.begin(), pts.begin() + 700), world(canon.size());
+  {
+    std::vector<std::int32_t> ids;
+    std::vector<float> w;
+    REQUIRE(g.ComputeSkinningOnHost(canon, &ids, &w).ok());
+    const int k = g.options().nodes_per_point;
+    for (std::size_t p = 0; p < canon.size(); ++p) {
+      Eigen::Vector3d o = Eigen::Vector3d::Zero();
+      for (int s = 0; s < k; ++s)
+        if (ids[p * k + s] >= 0) {
+          const Float3 di = d[ids[p * k + s]];
+          o += static_cast<double>(w[p * k + s]) * Eigen::Vector3d(di.x, di.y, di.z);
+        }
+      world[p] = canon[p] + o.cast<float>();
+    }
+  }
+  for (int iterations : {0, 1, 3, 6}) {
+    INFO("iterations " << iterations);
+    std::vector<Eigen::Vector3f> x;
+    std::vector<std::int32_t> ids;
+    std::vector<float> w;
+    REQUIRE(g.InverseWarpOnHost(world, d, iterations, &x, &ids, &w).ok());
+    // The reference: iterations + 1 skinnings with the updates in between, point set at a time.
+    std::vector<Eigen::Vector3f> xr = world;
+    std::vector<std::int32_t> rid;
+    std::vector<float> rw;
+    const int k = g.options().nodes_per_point;
+    for (int it = 0; it <= iterations; ++it) {
+      REQUIRE(g.ComputeSkinningOnHost(xr, &rid, &rw).ok());
+      if (it == iterations) break;
+      for (std::size_t p = 0; p < xr.size(); ++p) {
+        Eigen::Vector3d o = Eigen::Vector3d::Zero();
+        for (int s = 0; s < k; ++s)
+          if (rid[p * k + s] >= 0) {
+            const Float3 di = d[rid[p * k + s]];
+            o += static_cast<double>(rw[p * k + s]) * Eigen::Vector3d(di.x, di.y, di.z);
+          }
+        xr[p] = world[p] - o.cast<float>();
+      }
+    }
+    CHECK(x == xr);  // bit for bit
+    CHECK(ids == rid);
+    CHECK(w == rw);
+    // Converges to the canonical points (the warp is a contraction here).
+    double worst = 0;
+    for (std::size_t p = 0; p < x.size(); ++p) worst = std::max(worst, static_cast<double>((x[p] - canon[p]).norm()));
+    if (iterations == 0) CHECK(worst > 5e-4);
+    if (iterations == 6) CHECK(worst < 2e-5);
+  }
+  // Bad input: named, nothing written.
+  std::vector<Eigen::Vector3f> x{{1, 2, 3}};
+  std::vector<std::int32_t> ids{7};
+  std::vector<float> w{0.5f};
+  auto bad = world;
+  bad[123].y() = std::numeric_limits<float>::quiet_NaN();
+  Status s = g.InverseWarpOnHost(bad, d, 3, &x, &ids, &w);
+  REQUIRE(s.code() == StatusCode::kInvalidArgument);
+  CHECK(s.message().find("point 123") != std::string::npos);
+  CHECK(x.size() == 1);
+  s = g.InverseWarpOnHost(world, std::span<const Float3>(d).first(d.size() - 1), 3, &x, &ids, &w);
+  CHECK(s.code() == StatusCode::kInvalidArgument);
+  CHECK(s.message().find("displacements") != std::string::npos);
+  CHECK(g.InverseWarpOnHost(world, d, -1, &x, &ids, &w).code() == StatusCode::kInvalidArgument);
+  CHECK(g.InverseWarpOnHost(world, d, 3, nullptr, &ids, &w).code() == StatusCode::kInvalidArgument);
+  CHECK(DeformationGraph{}.InverseWarpOnHost(world, d, 3, &x, &ids, &w).code() == StatusCode::kFailedPrecondition);
+  REQUIRE(g.InverseWarpOnHost({}, d, 3, &x, &ids, &w).ok());
+  CHECK(x.empty());
+}
+
 TEST_CASE("continuous weights are the Gaussian lowered by the (k+1)-th node's", "[graph]") {
   const Context ctx = test::CpuContext();
   const auto pts = test::SheetPoints(5000, 0.06f, 0.04f, 12);

@@ -119,6 +119,17 @@ class NRSLAM_EXPORT DeformationGraph {
   // is the CPU backend's, so on a CUDA context the ids and weights are the CPU backend's.
   Status ComputeSkinningOnHost(std::span<const Eigen::Vector3f> points, std::vector<std::int32_t>* node_index,
                                std::vector<float>* weight, std::size_t* num_unbound = nullptr) const;
+  // The inverse of the displacement warp, on the host like ComputeSkinningOnHost: for each world
+  // point y the canonical point x with x + sum_k w_k(x) d_k = y, by `iterations` fixed-point steps
+  // x <- y - sum_k w_k(x) d_k from x = y (weights of the skinning at the current x, the sum in
+  // double precision), then the skinning of the final x into node_index / weight (k per point).
+  // One parallel pass over the points (each point's steps are independent): the same result as
+  // `iterations` + 1 calls of ComputeSkinningOnHost with the updates in between. `displacements`
+  // has one entry per node. Errors: wrong displacement count, iterations < 0, non-finite points
+  // (the first bad index named).
+  Status InverseWarpOnHost(std::span<const Eigen::Vector3f> world, std::span<const Float3> displacements,
+                           int iterations, std::vector<Eigen::Vector3f>* canonical,
+                           std::vector<std::int32_t>* node_index, std::vector<float>* weight) const;
   // Brings `skinning` of `points` (the same points it was computed for) up to date after nodes
   // were added: only points within the support radius of a new node are recomputed, in place, so
   // the result equals ComputeSkinning(points) at a fraction of the cost. A skinning of another graph

@@ -55,6 +55,58 @@ Status ComputeSkinning(const Context& ctx, const SkinningArgs& a, SkinningResult
   return Status::Ok();
 }
 
+Status InverseWarp(const Context& ctx, const InverseWarpArgs& ia, SkinningResult* r) {
+  const SkinningArgs& a = ia.skin;
+  std::atomic<std::int64_t> first_bad{std::numeric_limits<std::int64_t>::max()};
+  std::atomic<std::size_t> unbound{0};
+  ctx.impl().Run([&] {
+    tbb::parallel_for(tbb::blocked_range<std::size_t>(0, a.num_points, 64), [&](const auto& range) {
+      std::int32_t ids[kernels::kMaxK + 1];
+      float d2[kernels::kMaxK + 1];
+      std::size_t local_unbound = 0;
+      for (std::size_t i = range.begin(); i < range.end(); ++i) {
+        const Float3 y = a.points[i];
+        std::int32_t* oi = a.out_ids + i * a.k;
+        float* ow = a.out_w + i * a.k;
+        if (!kernels::IsFinite(y.x) || !kernels::IsFinite(y.y) || !kernels::IsFinite(y.z)) {
+          std::int64_t cur = first_bad.load();
+          const auto ii = static_cast<std::int64_t>(i);
+          while (ii < cur && !first_bad.compare_exchange_weak(cur, ii)) {
+          }
+          kernels::SkinningWeights(0, a.k, d2, ids, a.inv_two_sigma2, a.min_weight, a.continuous, a.max_d2, oi, ow);
+          ia.canonical[i] = y;
+          continue;
+        }
+        Float3 x = y;
+        int c = 0;
+        for (int it = 0; it <= ia.iterations; ++it) {
+          c = kernels::KnnQuery(a.grid, x, a.continuous ? a.k + 1 : a.k, a.max_d2, -1, ids, d2);
+          kernels::SkinningWeights(c, a.k, d2, ids, a.inv_two_sigma2, a.min_weight, a.continuous, a.max_d2, oi, ow);
+          if (it == ia.iterations) break;  // the final skinning, of the final x
+          double o[3] = {0, 0, 0};
+          for (int k = 0; k < a.k; ++k) {
+            if (oi[k] < 0) continue;
+            const double w = ow[k];
+            const Float3 d = ia.displacements[oi[k]];
+            o[0] += w * static_cast<double>(d.x);
+            o[1] += w * static_cast<double>(d.y);
+            o[2] += w * static_cast<double>(d.z);
+          }
+          x = {y.x - static_cast<float>(o[0]), y.y - static_cast<float>(o[1]), y.z - static_cast<float>(o[2])};
+        }
+        if (c == 0) ++local_unbound;
+        ia.canonical[i] = x;
+      }
+      unbound += local_unbound;
+    });
+  });
+  r->num_unbound = unbound.load();
+  r->num_recomputed = a.num_points;
+  const std::int64_t fb = first_bad.load();
+  r->first_nonfinite = fb == std::numeric_limits<std::int64_t>::max() ? -1 : fb;
+  return Status::Ok();
+}
+
 Status WarpPoints(const Context& ctx, const WarpArgs& a) {
   ctx.impl().Run([&] {
     tbb::parallel_for(tbb::blocked_range<std::size_t>(0, a.num_points, 8192), [&](const auto& range) {

@@ -27,10 +27,11 @@ namespace kr = kernels::refine;
 using slam::MatchEdge;
 
 #ifndef NRSLAM_REFINE_CUDA_THREADS
-#define NRSLAM_REFINE_CUDA_THREADS 512  // threads of the one block (a multiple of 32, <= 1024)
+#define NRSLAM_REFINE_CUDA_THREADS 512  // default threads of the one block (256, 512 or 1024)
 #endif
-constexpr int kThreads = NRSLAM_REFINE_CUDA_THREADS;
-constexpr int kWarps = kThreads / 32;
+constexpr int kDefaultThreads = NRSLAM_REFINE_CUDA_THREADS;
+static_assert(kDefaultThreads == 256 || kDefaultThreads == 512 || kDefaultThreads == 1024,
+              "NRSLAM_REFINE_CUDA_THREADS must be 256, 512 or 1024");
 constexpr int kMaxReduce = 28;
 
 struct Output {
@@ -84,7 +85,9 @@ struct PhaseClock {
   }
 };
 
+template <int kThreads>
 struct Shared {
+  static constexpr int kWarps = kThreads / 32;
   double red[kWarps * kMaxReduce];
   double res[kMaxReduce];
   double R[9], t[3], Rn[9], tn[3];
@@ -95,9 +98,12 @@ struct Shared {
 
 __device__ __forceinline__ double ClampDiag(double v) { return fmin(fmax(v, 1e-6), 1e32); }
 
-// Sums v[0..K) over the block; the result is in sh.res for every thread after the call.
-template <int K>
-__device__ void BlockSum(double (&v)[K], Shared& sh) {
+// Sums v[0..K) over the block; the result is in sh.res for every thread after the call. Warp
+// shuffles, one value per warp and k in shared memory, then value k is summed by warp k % warps
+// with shuffles (a fixed tree: the same order on every run).
+template <int K, int kThreads>
+__device__ void BlockSum(double (&v)[K], Shared<kThreads>& sh) {
+  constexpr int kWarps = kThreads / 32;
   const int lane = threadIdx.x & 31, warp = threadIdx.x >> 5;
 #pragma unroll
   for (int k = 0; k < K; ++k)
@@ -106,15 +112,17 @@ __device__ void BlockSum(double (&v)[K], Shared& sh) {
 #pragma unroll
     for (int k = 0; k < K; ++k) sh.red[warp * K + k] = v[k];
   __syncthreads();
-  if (threadIdx.x < K) {
-    double s = 0;
-    for (int w = 0; w < kWarps; ++w) s += sh.red[w * K + threadIdx.x];
-    sh.res[threadIdx.x] = s;
+  for (int k = warp; k < K; k += kWarps) {
+    double x = lane < kWarps ? sh.red[lane * K + k] : 0.0;
+    for (int off = kWarps / 2; off > 0; off >>= 1) x += __shfl_down_sync(0xffffffffu, x, off);
+    if (lane == 0) sh.res[k] = x;
   }
   __syncthreads();
 }
 
-__device__ double BlockMax(double v, Shared& sh) {
+template <int kThreads>
+__device__ double BlockMax(double v, Shared<kThreads>& sh) {
+  constexpr int kWarps = kThreads / 32;
   const int lane = threadIdx.x & 31, warp = threadIdx.x >> 5;
   for (int off = 16; off > 0; off >>= 1) v = fmax(v, __shfl_down_sync(0xffffffffu, v, off));
   if (lane == 0) sh.red[warp] = v;
@@ -128,7 +136,8 @@ __device__ double BlockMax(double v, Shared& sh) {
   return sh.res[0];
 }
 
-__device__ double Cost(const Args& a, const double* R, const double* t, const Float3* d, Shared& sh) {
+template <int kThreads>
+__device__ double Cost(const Args& a, const double* R, const double* t, const Float3* d, Shared<kThreads>& sh) {
   double acc[1] = {0};
   for (int m = threadIdx.x; m < a.M; m += kThreads) {
     const MatchEdge& me = a.matches[m];
@@ -155,7 +164,8 @@ __device__ double Cost(const Args& a, const double* R, const double* t, const Fl
 }
 
 // Returns max |g|.
-__device__ double Linearise(const Args& a, const Float3* d, Shared& sh) {
+template <int kThreads>
+__device__ double Linearise(const Args& a, const Float3* d, Shared<kThreads>& sh) {
   double v[27];
 #pragma unroll
   for (int k = 0; k < 27; ++k) v[k] = 0;
@@ -221,7 +231,8 @@ __device__ double Linearise(const Args& a, const Float3* d, Shared& sh) {
 }
 
 // u_m = W_m (J_p xi - sum w v) (xi null: node part only); sum_m J_p^T u_m into sh.res[0..6).
-__device__ void MatchProduct(const Args& a, const double* v, const double* xi, Shared& sh) {
+template <int kThreads>
+__device__ void MatchProduct(const Args& a, const double* v, const double* xi, Shared<kThreads>& sh) {
   double acc[6] = {0, 0, 0, 0, 0, 0};
   for (int m = threadIdx.x; m < a.M; m += kThreads) {
     const MatchEdge& me = a.matches[m];
@@ -254,6 +265,7 @@ __device__ void MatchProduct(const Args& a, const double* v, const double* xi, S
 
 // Node part of the damped H v from u (and the Schur pose correction y, or null); returns v . out
 // (node part, block-reduced; the caller adds the pose part).
+template <int kThreads>
 __device__ double NodeProductLocal(const Args& a, const double* v, const double* y, double lambda, double* out) {
   double dot = 0;
   for (int i = threadIdx.x; i < a.N; i += kThreads) {
@@ -284,8 +296,9 @@ __device__ double NodeProductLocal(const Args& a, const double* v, const double*
   return dot;
 }
 
+template <int kThreads>
 __global__ void __launch_bounds__(kThreads) GnSolveKernel(Args args) {
-  __shared__ Shared sh;
+  __shared__ Shared<kThreads> sh;
   // The hot vectors (written and read every PCG iteration) are staged in shared memory when they
   // fit: global stores go to L2, so re-reading them from global memory costs an L2 round trip.
   extern __shared__ double smem_vectors[];
@@ -403,12 +416,12 @@ __global__ void __launch_bounds__(kThreads) GnSolveKernel(Args args) {
             double t[6], yy[6];
             for (int k = 0; k < 6; ++k) t[k] = sh.res[k];
             kr::SymMul6(sh.Ainv, t, yy);
-            dot[0] = NodeProductLocal(a, a.pp, yy, lambda, a.pq);
+            dot[0] = NodeProductLocal<kThreads>(a, a.pp, yy, lambda, a.pq);
           } else {
             MatchProduct(a, a.pp, a.pp + n3, sh);
             double t[6];
             for (int k = 0; k < 6; ++k) t[k] = sh.res[k];
-            dot[0] = NodeProductLocal(a, a.pp, nullptr, lambda, a.pq);
+            dot[0] = NodeProductLocal<kThreads>(a, a.pp, nullptr, lambda, a.pq);
             if (tid == 0)
               for (int k = 0; k < 6; ++k) {
                 const double o = t[k] + lambda * ClampDiag(sh.hpp[kr::Sym6(k, k)]) * a.pp[n3 + k];
@@ -567,7 +580,9 @@ inline std::size_t Align(std::size_t v) { return (v + 255) & ~std::size_t(255); 
 // the kernel's own time from CUDA events.
 inline cudaError_t RunRefineSolve(cudaStream_t stream, const slam::RefineProblem& p, const RefineLayout& l,
                                   const slam::GnOptions& o, slam::RefineState* state, slam::SolveSummary* summary,
-                                  float* kernel_ms = nullptr, bool allow_smem = true, long long* phase_cycles = nullptr) {
+                                  float* kernel_ms = nullptr, bool allow_smem = true, long long* phase_cycles = nullptr,
+                                  int threads = kDefaultThreads) {
+  if (threads != 256 && threads != 512 && threads != 1024) return cudaErrorInvalidValue;
   const std::size_t M = p.matches.size(), N = static_cast<std::size_t>(p.num_nodes);
   const std::size_t nnz = l.match_index.size(), nnza = l.arap_other.size();
   // Packed layout: [inputs copied up | work | outputs copied down].
@@ -665,8 +680,11 @@ inline cudaError_t RunRefineSolve(cudaStream_t stream, const slam::RefineProblem
   a.profile = phase_cycles != nullptr ? 1 : 0;
   const std::size_t smem_bytes = (5 * (3 * N + 6) + 3 * M) * sizeof(double);
   a.smem_vectors = allow_smem && smem_bytes <= 200 * 1024 ? 1 : 0;
+  const void* kernel = threads == 256   ? reinterpret_cast<const void*>(&GnSolveKernel<256>)
+                       : threads == 1024 ? reinterpret_cast<const void*>(&GnSolveKernel<1024>)
+                                         : reinterpret_cast<const void*>(&GnSolveKernel<512>);
   if (a.smem_vectors) {
-    e = cudaFuncSetAttribute(GnSolveKernel, cudaFuncAttributeMaxDynamicSharedMemorySize, static_cast<int>(smem_bytes));
+    e = cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, static_cast<int>(smem_bytes));
     if (e != cudaSuccess) {
       cudaFreeAsync(dev, stream);
       return e;
@@ -682,8 +700,8 @@ inline cudaError_t RunRefineSolve(cudaStream_t stream, const slam::RefineProblem
   e = cudaMemcpyAsync(dev, up.data(), upload_bytes, cudaMemcpyHostToDevice, stream);
   if (e == cudaSuccess) {
     if (ev[0]) cudaEventRecord(ev[0], stream);
-    GnSolveKernel<<<1, kThreads, a.smem_vectors ? smem_bytes : 0, stream>>>(a);
-    e = cudaGetLastError();
+    void* args[] = {&a};
+    e = cudaLaunchKernel(kernel, dim3(1), dim3(threads), args, a.smem_vectors ? smem_bytes : 0, stream);
     if (ev[1]) cudaEventRecord(ev[1], stream);
   }
   if (e == cudaSuccess) e = cudaMemcpyAsync(down.data(), dev + o_out, download_bytes, cudaMemcpyDeviceToHost, stream);

@@ -278,20 +278,14 @@ struct StereoSlam::Impl {
   Expected<std::vector<Eigen::Vector3f>> Canonicalise(const std::vector<Eigen::Vector3f>& world,
                                                       const std::vector<Float3>& d, int iterations,
                                                       HostSkinning* skin_out) {
-    std::vector<Eigen::Vector3f> x0 = world;
+    // x0 <- world - D(x0), `iterations` times from x0 = world, then the skinning of the final x0:
+    // one parallel pass over the points (DeformationGraph::InverseWarpOnHost).
+    std::vector<Eigen::Vector3f> x0;
     HostSkinning skin;
-    for (int it = 0; it < iterations; ++it) {
-      auto s = SkinHost(*graph, x0);
-      if (!s.ok()) return s.status();
-      skin = std::move(s).value();
-      for (std::size_t p = 0; p < world.size(); ++p)
-        x0[p] = world[p] - Displacement(skin, p, d).cast<float>();
-    }
-    if (skin_out) {
-      auto s = SkinHost(*graph, x0);
-      if (!s.ok()) return s.status();
-      *skin_out = std::move(s).value();
-    }
+    skin.k = graph->options().nodes_per_point;
+    skin.num_nodes = static_cast<std::size_t>(graph->num_nodes());
+    NRSLAM_RETURN_IF_ERROR(graph->InverseWarpOnHost(world, d, iterations, &x0, &skin.ids, &skin.w));
+    if (skin_out) *skin_out = std::move(skin);
     return x0;
   }
 
