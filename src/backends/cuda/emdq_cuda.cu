@@ -661,6 +661,9 @@ __global__ void __launch_bounds__(kReplayThreads) R1pReplayKernel(ReplayDevice r
   }
   __syncthreads();
   for (int k = 0; k < r.T; ++k) {
+    const double* dk = r.dist + static_cast<std::size_t>(k) * r.n;
+    // This thread's first distance of the trial, loaded while thread 0 decides.
+    const double d_first = tid < r.n ? dk[tid] : 0.0;
     if (tid == 0) {
       const int b = r.anchors[k];
       int act = 1;
@@ -705,10 +708,9 @@ __global__ void __launch_bounds__(kReplayThreads) R1pReplayKernel(ReplayDevice r
     const int act = s_action[k & 1];
     if (act == 2) break;
     if (act == 1) continue;
-    const double* dk = r.dist + static_cast<std::size_t>(k) * r.n;
     int c = 0;
     for (int j = tid; j < r.n; j += blockDim.x) {
-      const double d = dk[j];
+      const double d = j == tid ? d_first : dk[j];
       if (d < r.H && d < r.best_d[j]) {
         for (int e = 0; e < 8; ++e) r.dq[j].v[e] = s_trial[e];
         r.mu[j] = s_m;
