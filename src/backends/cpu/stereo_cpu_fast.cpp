@@ -61,6 +61,7 @@ struct FastGeometry {
   const std::uint16_t* pad16 = nullptr;        // dv entries: 0xFFFF on padding lanes
   alignas(64) std::uint8_t iota8[kMaxVW];      // 0, 1, 2, ...
   alignas(64) std::int16_t iota16[kMaxVW / 2];
+  std::int16_t p2_lut[256];  // kernels::EdgeP2 of every grey difference
 };
 
 struct FastBuffers {
@@ -88,14 +89,15 @@ struct RowBuffers {
 
 // Per-thread row buffers for two rows.
 struct RowScratch {
-  AlignedBytes bytes[2];
-  std::vector<std::int16_t> rk[2];
-  std::vector<kernels::WtaResult> wta[2];
-  RowBuffers rows[2];
-  RowBuffers* ptrs[2] = {nullptr, nullptr};
+  static constexpr int kRows = 4;
+  AlignedBytes bytes[kRows];
+  std::vector<std::int16_t> rk[kRows];
+  std::vector<kernels::WtaResult> wta[kRows];
+  RowBuffers rows[kRows];
+  RowBuffers* ptrs[kRows] = {};
   void Prepare(int width, int dv, int vw) {
     const std::size_t rl_bytes = static_cast<std::size_t>(width) * dv;
-    for (int i = 0; i < 2; ++i) {
+    for (int i = 0; i < kRows; ++i) {
       bytes[i].Resize(rl_bytes);
       rows[i].rl = bytes[i].ptr;
       rk[i].resize(static_cast<std::size_t>(width) + vw);
@@ -249,6 +251,7 @@ Status ComputeStereoFast(const Context& ctx, const kernels::StereoParams& p, con
   g.nblocks = (p.height + kBlockRows - 1) / kBlockRows;
   for (int l = 0; l < kMaxVW; ++l) g.iota8[l] = static_cast<std::uint8_t>(l);
   for (int l = 0; l < kMaxVW / 2; ++l) g.iota16[l] = static_cast<std::int16_t>(l);
+  for (int d = 0; d < 256; ++d) g.p2_lut[d] = static_cast<std::int16_t>(kernels::EdgeP2(p.p1, p.p2, p.p2_gamma, d, 0));
   for (int l = 0; l < kMaxVW; ++l) {
     const bool real = (g.nc - 1) * vw + l < p.num_disp;
     g.keep_last[l] = real ? 0xFF : 0;

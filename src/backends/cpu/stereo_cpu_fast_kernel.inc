@@ -20,6 +20,9 @@
 //      sum, winner-take-all, right-view disparities and the final decision of every pixel.
 
 constexpr int VW = NRSLAM_VW;
+#ifndef NRSLAM_ROWS
+#define NRSLAM_ROWS 2
+#endif
 typedef std::uint8_t VB __attribute__((vector_size(VW)));
 typedef std::uint8_t VBh __attribute__((vector_size(VW / 2)));
 typedef std::uint16_t VH __attribute__((vector_size(VW)));
@@ -136,10 +139,34 @@ NRSLAM_AI VBh HiHalfI(VB v, std::index_sequence<I...>) {
   return __builtin_shufflevector(v, v, (I + VW / 2)...);
 }
 NRSLAM_AI VH WidenLo(VB v) {
+#if NRSLAM_LEVEL == 2
+  return reinterpret_cast<VH>(_mm512_cvtepu8_epi16(_mm512_castsi512_si256(reinterpret_cast<__m512i>(v))));
+#elif NRSLAM_LEVEL == 1
+  return reinterpret_cast<VH>(_mm256_cvtepu8_epi16(_mm256_castsi256_si128(reinterpret_cast<__m256i>(v))));
+#else
   return __builtin_convertvector(LoHalfI(v, std::make_index_sequence<VW / 2>{}), VH);
+#endif
 }
 NRSLAM_AI VH WidenHi(VB v) {
+#if NRSLAM_LEVEL == 2
+  return reinterpret_cast<VH>(_mm512_cvtepu8_epi16(_mm512_extracti64x4_epi64(reinterpret_cast<__m512i>(v), 1)));
+#elif NRSLAM_LEVEL == 1
+  return reinterpret_cast<VH>(_mm256_cvtepu8_epi16(_mm256_extracti128_si256(reinterpret_cast<__m256i>(v), 1)));
+#else
   return __builtin_convertvector(HiHalfI(v, std::make_index_sequence<VW / 2>{}), VH);
+#endif
+}
+// VW / 2 bytes at p, widened to 16 bits.
+NRSLAM_AI VH LoadWiden(const std::uint8_t* p) {
+#if NRSLAM_LEVEL == 2
+  return reinterpret_cast<VH>(_mm512_cvtepu8_epi16(_mm256_loadu_si256(reinterpret_cast<const __m256i*>(p))));
+#elif NRSLAM_LEVEL == 1
+  return reinterpret_cast<VH>(_mm256_cvtepu8_epi16(_mm_loadu_si128(reinterpret_cast<const __m128i*>(p))));
+#else
+  VBh h;
+  std::memcpy(&h, p, sizeof(h));
+  return __builtin_convertvector(h, VH);
+#endif
 }
 
 // Per-byte population count.
@@ -171,6 +198,9 @@ constexpr int kMaxChunks = (1024 + VW - 1) / VW;  // num_disp <= 1024
 NRSLAM_AI int Intensity(const Frame& fr, int x, int y) {
   return fr.f->left_padded[static_cast<std::size_t>(y + kernels::kPadY) * fr.p->pitch + x + kernels::kPadX];
 }
+
+// P2' across an intensity step (kernels::EdgeP2, from the table of every grey difference).
+NRSLAM_AI int EdgeP2L(const FastGeometry& g, int ia, int ib) { return g.p2_lut[ia > ib ? ia - ib : ib - ia]; }
 
 // Census planes of row y of both images (see the file comment) and its flags.
 void CensusRow(const Frame& fr, int y, int* colsum, std::uint8_t* rtmp) {
@@ -289,7 +319,7 @@ void BottomUpCheckpointsT(const Frame& fr, int xa, int xb, std::uint8_t* cost_tm
       if (y == g.height - 1) {
         b.bu_pm[x] = StepStart<NC>(g, cost_tmp, state);
       } else {
-        const int p2 = kernels::EdgeP2(p.p1, p.p2, p.p2_gamma, Intensity(fr, x, y), Intensity(fr, x, y + 1));
+        const int p2 = EdgeP2L(g, Intensity(fr, x, y), Intensity(fr, x, y + 1));
         b.bu_pm[x] = Step<NC>(g, state, cost_tmp, state, b.bu_pm[x], p2);
       }
     }
@@ -324,7 +354,7 @@ void BlockVerticalT(const Frame& fr, int blk, int y0, int y1, int xa, int xb) {
         const std::uint8_t* prev = y == y1 - 1 ? b.ckpt + (static_cast<std::size_t>(blk + 1) * g.width + x) * dv
                                                : at(b.blk_bu, y + 1, x);
         const int pm = y == y1 - 1 ? b.ckpt_pm[static_cast<std::size_t>(blk + 1) * g.width + x] : b.bu_pm[x];
-        const int p2 = kernels::EdgeP2(p.p1, p.p2, p.p2_gamma, Intensity(fr, x, y), Intensity(fr, x, y + 1));
+        const int p2 = EdgeP2L(g, Intensity(fr, x, y), Intensity(fr, x, y + 1));
         b.bu_pm[x] = Step<NC>(g, prev, c, out, pm, p2);
       }
     }
@@ -337,7 +367,7 @@ void BlockVerticalT(const Frame& fr, int blk, int y0, int y1, int xa, int xb) {
         b.td_pm[x] = StepStart<NC>(g, c, out);
       } else {
         const std::uint8_t* prev = y == y0 ? b.td_state + static_cast<std::size_t>(x) * dv : at(b.blk_td, y - 1, x);
-        const int p2 = kernels::EdgeP2(p.p1, p.p2, p.p2_gamma, Intensity(fr, x, y), Intensity(fr, x, y - 1));
+        const int p2 = EdgeP2L(g, Intensity(fr, x, y), Intensity(fr, x, y - 1));
         b.td_pm[x] = Step<NC>(g, prev, c, out, b.td_pm[x], p2);
       }
     }
@@ -373,7 +403,7 @@ NRSLAM_AI void RowRightToLeft(const Frame& fr, RowState<NC>& r, int x) {
   if (x == g.width - 1) {
     r.pm = StepStart<NC>(g, c, l);
   } else {
-    const int p2 = kernels::EdgeP2(p.p1, p.p2, p.p2_gamma, Intensity(fr, x, r.y), Intensity(fr, x + 1, r.y));
+    const int p2 = EdgeP2L(g, Intensity(fr, x, r.y), Intensity(fr, x + 1, r.y));
     r.pm = Step<NC>(g, l, c, l, r.pm, p2);
   }
   std::uint8_t* rl = r.s->rl + x * dv;
@@ -398,7 +428,7 @@ NRSLAM_AI void RowLeftToRight(const Frame& fr, RowState<NC>& r, int x) {
   if (x == 0) {
     r.pm = StepStart<NC>(g, c, l);
   } else {
-    const int p2 = kernels::EdgeP2(p.p1, p.p2, p.p2_gamma, Intensity(fr, x, r.y), Intensity(fr, x - 1, r.y));
+    const int p2 = EdgeP2L(g, Intensity(fr, x, r.y), Intensity(fr, x - 1, r.y));
     r.pm = Step<NC>(g, l, c, l, r.pm, p2);
   }
   // The 4-path sum of pixel x; padding lanes 0xFFFF, so that no minimum below picks them.
@@ -409,27 +439,45 @@ NRSLAM_AI void RowLeftToRight(const Frame& fr, RowState<NC>& r, int x) {
     const std::uint8_t* bu = r.bu + x * dv;
     const std::uint8_t* rl = r.s->rl + x * dv;
     for (int i = 0; i < Chunks<NC>(g); ++i) {
-      const VB a = LoadB(td + i * VW), bb = LoadB(bu + i * VW), cr = LoadB(rl + i * VW), cc = LoadB(l + i * VW);
-      const VH lo = (WidenLo(a) + WidenLo(bb) + WidenLo(cr) + WidenLo(cc)) | LoadH(padmask + i * VW);
-      const VH hi = (WidenHi(a) + WidenHi(bb) + WidenHi(cr) + WidenHi(cc)) | LoadH(padmask + i * VW + HW);
+      const VB cc = LoadB(l + i * VW);
+      const VH lo = ((LoadWiden(td + i * VW) + LoadWiden(bu + i * VW)) + (LoadWiden(rl + i * VW) + WidenLo(cc))) |
+                    LoadH(padmask + i * VW);
+      const VH hi = ((LoadWiden(td + i * VW + HW) + LoadWiden(bu + i * VW + HW)) +
+                     (LoadWiden(rl + i * VW + HW) + WidenHi(cc))) |
+                    LoadH(padmask + i * VW + HW);
       StoreH(sx + i * VW, lo);
       StoreH(sx + i * VW + HW, hi);
       vm = MinH(vm, MinH(lo, hi));
     }
   }
   const int c1 = HMinH(vm);
+  // First index of c1 (branch-free with AVX-512 masks), then the minimum c2 more than one index
+  // away from it (lanes best - 1 .. best + 1 excluded: (k - (best - 1)) as uint16 <= 2).
   int best = 0;
+  VH vm2 = big16;
+#if NRSLAM_LEVEL == 2
+  {
+    const __m512i target = _mm512_set1_epi16(static_cast<short>(c1));
+    for (int j = nh - 1; j >= 0; --j) {
+      const unsigned m = _mm512_cmpeq_epi16_mask(reinterpret_cast<__m512i>(LoadH(sx + j * HW)), target);
+      best = m != 0 ? j * HW + __builtin_ctz(m) : best;
+    }
+    const __m512i lo = _mm512_set1_epi16(static_cast<short>(best - 1)), two = _mm512_set1_epi16(2);
+    const __m512i ones = _mm512_set1_epi16(-1), idx0 = reinterpret_cast<__m512i>(lane_idx);
+    __m512i acc = ones;
+    for (int j = 0; j < nh; ++j) {
+      const __m512i idx = _mm512_add_epi16(idx0, _mm512_set1_epi16(static_cast<short>(j * HW)));
+      const __mmask32 excl = _mm512_cmple_epu16_mask(_mm512_sub_epi16(idx, lo), two);
+      acc = _mm512_min_epu16(acc, _mm512_mask_mov_epi16(reinterpret_cast<__m512i>(LoadH(sx + j * HW)), excl, ones));
+    }
+    vm2 = reinterpret_cast<VH>(acc);
+  }
+#else
   {
     const VH target = SplatH(c1);
     for (int j = 0; j < nh; ++j) {
       const VH eq = reinterpret_cast<VH>(LoadH(sx + j * HW) == target);
-#if NRSLAM_LEVEL == 2
-      const unsigned m = _mm512_movepi16_mask(reinterpret_cast<__m512i>(eq));
-      if (m != 0) {
-        best = j * HW + __builtin_ctz(m);
-        break;
-      }
-#elif NRSLAM_LEVEL == 1
+#if NRSLAM_LEVEL == 1
       const unsigned m = static_cast<unsigned>(_mm256_movemask_epi8(reinterpret_cast<__m256i>(eq)));
       if (m != 0) {
         best = j * HW + __builtin_ctz(m) / 2;
@@ -444,15 +492,15 @@ NRSLAM_AI void RowLeftToRight(const Frame& fr, RowState<NC>& r, int x) {
 #endif
     }
   }
-  VH vm2 = big16;
   {
-    const VS lo = VS{} + static_cast<std::int16_t>(best - 1), hi = VS{} + static_cast<std::int16_t>(best + 1);
+    const VH lo = SplatH(best - 1);
+    const VH idx0 = reinterpret_cast<VH>(lane_idx);
     for (int j = 0; j < nh; ++j) {
-      const VS idx = lane_idx + static_cast<std::int16_t>(j * HW);
-      const VH excl = reinterpret_cast<VH>((idx >= lo) & (idx <= hi));
+      const VH excl = reinterpret_cast<VH>((idx0 + static_cast<std::uint16_t>(j * HW)) - lo <= 2);
       vm2 = MinH(vm2, LoadH(sx + j * HW) | excl);
     }
   }
+#endif
   const int m2 = HMinH(vm2);
   const int c2 = m2 == 0xFFFF ? 0x7FFFFFFF : m2;
   r.s->wta[x] = kernels::WtaFromBest(sx, best, c1, c2, p);
@@ -538,6 +586,7 @@ void BlockRowsT(const Frame& fr, int y0, int ya, RowBuffers* const* bufs) {
 template <int NC>
 void BlockRowsN(const Frame& fr, int y0, int ya, int yb, RowBuffers* const* bufs) {
   int y = ya;
+  for (; y + NRSLAM_ROWS <= yb; y += NRSLAM_ROWS) BlockRowsT<NC, NRSLAM_ROWS>(fr, y0, y, bufs);
   for (; y + 2 <= yb; y += 2) BlockRowsT<NC, 2>(fr, y0, y, bufs);
   if (y < yb) BlockRowsT<NC, 1>(fr, y0, y, bufs);
 }
