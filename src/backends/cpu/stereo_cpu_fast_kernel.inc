@@ -306,28 +306,126 @@ NRSLAM_AI int StepStart(const FastGeometry& g, const std::uint8_t* cost, std::ui
   return HMinB(vmin);
 }
 
+// Loop invariants of the vertical passes, copied out of the frame into a local object (stores
+// through byte pointers may alias anything reached through a pointer, so fields read through
+// `fr` would be loaded again after every store; a local whose address does not escape is not).
+template <int NC>
+struct VertConsts {
+  int w, h, nc, num_disp, min_disp, pitch, block_rows;
+  std::size_t dv, ls, rs, rlen;
+  int roff;
+  const std::uint8_t* lplanes;
+  const std::uint8_t* rplanes;
+  const std::uint8_t* left;  // padded left image at (0, 0)
+  VB p1v, bigv, keep, padbig, iota;
+  std::int16_t lut[256];
+  explicit VertConsts(const Frame& fr) {
+    const FastGeometry& g = *fr.g;
+    w = g.width;
+    h = g.height;
+    nc = Chunks<NC>(g);
+    num_disp = g.num_disp;
+    min_disp = g.min_disp;
+    pitch = fr.p->pitch;
+    block_rows = g.block_rows;
+    dv = static_cast<std::size_t>(g.dv);
+    ls = g.lplane_stride;
+    rs = g.rplane_stride;
+    rlen = static_cast<std::size_t>(g.rlen);
+    roff = g.roff;
+    lplanes = fr.b->lplanes;
+    rplanes = fr.b->rplanes;
+    left = fr.f->left_padded + static_cast<std::size_t>(kernels::kPadY) * pitch + kernels::kPadX;
+    p1v = SplatB(g.p1);
+    bigv = SplatB(g.big);
+    keep = LoadB(g.keep_last);
+    padbig = LoadB(g.big_last);
+    iota = LoadB(g.iota8);
+    std::memcpy(lut, g.p2_lut, sizeof(lut));
+  }
+  int P2(int ia, int ib) const { return lut[ia > ib ? ia - ib : ib - ia]; }
+  const std::uint8_t* Grey(int y) const { return left + static_cast<std::size_t>(y) * pitch; }
+};
+
+// Cost<NC> with the invariants in `k`.
+template <int NC>
+NRSLAM_AI void CostK(const VertConsts<NC>& k, int x, int y, std::uint8_t* out) {
+  const std::uint8_t* lp = k.lplanes + static_cast<std::size_t>(y) * k.w + x;
+  VB lb[8];
+  for (int b = 0; b < 8; ++b) lb[b] = SplatB(lp[b * k.ls]);
+  const std::uint8_t* rp = k.rplanes + static_cast<std::size_t>(y) * k.rlen + k.roff + (k.w - 1 - x) + k.min_disp;
+  const int khi = x - k.min_disp;
+  const int klo = x - k.min_disp - (k.w - 1);
+  const bool masked = klo > 0 || khi < k.num_disp - 1;
+  for (int i = 0; i < k.nc; ++i) {
+    VB acc = {};
+    for (int b = 0; b < 8; ++b) acc += PopCount8(LoadB(rp + b * k.rs + i * VW) ^ lb[b]);
+    if (masked) {
+      const int lo = std::clamp(klo - i * VW, 0, VW), hi = std::clamp(khi - i * VW + 1, 0, VW);
+      const VB inside = reinterpret_cast<VB>(k.iota >= SplatB(lo)) & reinterpret_cast<VB>(k.iota < SplatB(hi));
+      acc = (acc & inside) | (SplatB(kernels::kMaxCensusCost) & ~inside);
+    }
+    StoreB(out + i * VW, acc);
+  }
+}
+// Step<NC> with the invariants in `k`.
+template <int NC>
+NRSLAM_AI int StepK(const VertConsts<NC>& k, const std::uint8_t* prev, const std::uint8_t* cost, std::uint8_t* out,
+                    int pm, int p2) {
+  const VB jump = SplatB(pm + p2), pmv = SplatB(pm);
+  VB vmin = k.bigv, before = k.bigv, a = LoadB(prev);
+  for (int i = 0; i < k.nc; ++i) {
+    const VB after = i + 1 < k.nc ? LoadB(prev + (i + 1) * VW) : k.bigv;
+    const VB t = MinB(MinB(a, MinB(ShiftUp(before, a), ShiftDown(a, after)) + k.p1v), jump);
+    VB l = LoadB(cost + i * VW) + (t - pmv);
+    if (i + 1 == k.nc) l = (l & k.keep) | k.padbig;
+    StoreB(out + i * VW, l);
+    vmin = MinB(vmin, l);
+    before = a;
+    a = after;
+  }
+  return HMinB(vmin);
+}
+template <int NC>
+NRSLAM_AI int StepStartK(const VertConsts<NC>& k, const std::uint8_t* cost, std::uint8_t* out) {
+  VB vmin = k.bigv;
+  for (int i = 0; i < k.nc; ++i) {
+    VB l = LoadB(cost + i * VW);
+    if (i + 1 == k.nc) l = (l & k.keep) | k.padbig;
+    StoreB(out + i * VW, l);
+    vmin = MinB(vmin, l);
+  }
+  return HMinB(vmin);
+}
+
 // Pass 1: bottom-up path over all rows for columns [xa, xb), keeping checkpoints.
 template <int NC>
 void BottomUpCheckpointsT(const Frame& fr, int xa, int xb, std::uint8_t* cost_tmp) {
-  const FastGeometry& g = *fr.g;
-  const kernels::StereoParams& p = *fr.p;
-  FastBuffers& b = *fr.b;
-  for (int y = g.height - 1; y >= 0; --y) {
+  const VertConsts<NC> k(fr);
+  std::uint8_t* const bu_state = fr.b->bu_state;
+  int* const bu_pm = fr.b->bu_pm;
+  std::uint8_t* const ckpt = fr.b->ckpt;
+  int* const ckpt_pm = fr.b->ckpt_pm;
+  constexpr int kTmp = NC > 0 ? NC * VW : 1;
+  for (int y = k.h - 1; y >= 0; --y) {
+    const std::uint8_t* grey = k.Grey(y);
+    const std::uint8_t* grey_below = grey + k.pitch;
     for (int x = xa; x < xb; ++x) {
-      std::uint8_t* state = b.bu_state + static_cast<std::size_t>(x) * g.dv;
-      Cost<NC>(fr, x, y, cost_tmp);
-      if (y == g.height - 1) {
-        b.bu_pm[x] = StepStart<NC>(g, cost_tmp, state);
+      std::uint8_t* state = bu_state + static_cast<std::size_t>(x) * k.dv;
+      alignas(64) std::uint8_t ctmp[kTmp];  // in registers when NC is known
+      std::uint8_t* c = NC > 0 ? ctmp : cost_tmp;
+      CostK<NC>(k, x, y, c);
+      if (y == k.h - 1) {
+        bu_pm[x] = StepStartK<NC>(k, c, state);
       } else {
-        const int p2 = EdgeP2L(g, Intensity(fr, x, y), Intensity(fr, x, y + 1));
-        b.bu_pm[x] = Step<NC>(g, state, cost_tmp, state, b.bu_pm[x], p2);
+        bu_pm[x] = StepK<NC>(k, state, c, state, bu_pm[x], k.P2(grey[x], grey_below[x]));
       }
     }
-    if (y > 0 && y % g.block_rows == 0) {
-      const int blk = y / g.block_rows;
-      std::memcpy(b.ckpt + (static_cast<std::size_t>(blk) * g.width + xa) * g.dv,
-                  b.bu_state + static_cast<std::size_t>(xa) * g.dv, static_cast<std::size_t>(xb - xa) * g.dv);
-      std::memcpy(b.ckpt_pm + static_cast<std::size_t>(blk) * g.width + xa, b.bu_pm + xa,
+    if (y > 0 && y % k.block_rows == 0) {
+      const int blk = y / k.block_rows;
+      std::memcpy(ckpt + (static_cast<std::size_t>(blk) * k.w + xa) * k.dv, bu_state + static_cast<std::size_t>(xa) * k.dv,
+                  static_cast<std::size_t>(xb - xa) * k.dv);
+      std::memcpy(ckpt_pm + static_cast<std::size_t>(blk) * k.w + xa, bu_pm + xa,
                   static_cast<std::size_t>(xb - xa) * sizeof(int));
     }
   }
@@ -337,43 +435,52 @@ void BottomUpCheckpointsT(const Frame& fr, int xa, int xb, std::uint8_t* cost_tm
 // next block) and top-down paths into the block buffers.
 template <int NC>
 void BlockVerticalT(const Frame& fr, int blk, int y0, int y1, int xa, int xb) {
-  const FastGeometry& g = *fr.g;
-  const kernels::StereoParams& p = *fr.p;
-  FastBuffers& b = *fr.b;
-  const std::size_t dv = static_cast<std::size_t>(g.dv);
-  auto at = [&](std::uint8_t* base, int y, int x) { return base + (static_cast<std::size_t>(y - y0) * g.width + x) * dv; };
-  const bool last_block = y1 == g.height;
+  const VertConsts<NC> k(fr);
+  const FastBuffers& b = *fr.b;
+  std::uint8_t* const blk_cost = b.blk_cost;
+  std::uint8_t* const blk_bu = b.blk_bu;
+  std::uint8_t* const blk_td = b.blk_td;
+  int* const bu_pm = b.bu_pm;
+  int* const td_pm = b.td_pm;
+  std::uint8_t* const td_state = b.td_state;
+  const std::uint8_t* const ckpt_next = b.ckpt + static_cast<std::size_t>(blk + 1) * k.w * k.dv;
+  const int* const ckpt_pm_next = b.ckpt_pm + static_cast<std::size_t>(blk + 1) * k.w;
+  const std::size_t dv = k.dv;
+  const int w = k.w;
+  auto at = [&](std::uint8_t* base, int y, int x) { return base + (static_cast<std::size_t>(y - y0) * w + x) * dv; };
+  const bool last_block = y1 == k.h;
   for (int y = y1 - 1; y >= y0; --y) {
+    const std::uint8_t* grey = k.Grey(y);
+    const std::uint8_t* grey_below = grey + k.pitch;
     for (int x = xa; x < xb; ++x) {
-      std::uint8_t* c = at(b.blk_cost, y, x);
-      Cost<NC>(fr, x, y, c);
-      std::uint8_t* out = at(b.blk_bu, y, x);
+      std::uint8_t* c = at(blk_cost, y, x);
+      CostK<NC>(k, x, y, c);
+      std::uint8_t* out = at(blk_bu, y, x);
       if (last_block && y == y1 - 1) {
-        b.bu_pm[x] = StepStart<NC>(g, c, out);
+        bu_pm[x] = StepStartK<NC>(k, c, out);
       } else {
-        const std::uint8_t* prev = y == y1 - 1 ? b.ckpt + (static_cast<std::size_t>(blk + 1) * g.width + x) * dv
-                                               : at(b.blk_bu, y + 1, x);
-        const int pm = y == y1 - 1 ? b.ckpt_pm[static_cast<std::size_t>(blk + 1) * g.width + x] : b.bu_pm[x];
-        const int p2 = EdgeP2L(g, Intensity(fr, x, y), Intensity(fr, x, y + 1));
-        b.bu_pm[x] = Step<NC>(g, prev, c, out, pm, p2);
+        const bool first = y == y1 - 1;
+        const std::uint8_t* prev = first ? ckpt_next + static_cast<std::size_t>(x) * dv : at(blk_bu, y + 1, x);
+        const int pm = first ? ckpt_pm_next[x] : bu_pm[x];
+        bu_pm[x] = StepK<NC>(k, prev, c, out, pm, k.P2(grey[x], grey_below[x]));
       }
     }
   }
   for (int y = y0; y < y1; ++y) {
+    const std::uint8_t* grey = k.Grey(y);
+    const std::uint8_t* grey_above = grey - k.pitch;
     for (int x = xa; x < xb; ++x) {
-      const std::uint8_t* c = at(b.blk_cost, y, x);
-      std::uint8_t* out = at(b.blk_td, y, x);
+      const std::uint8_t* c = at(blk_cost, y, x);
+      std::uint8_t* out = at(blk_td, y, x);
       if (y == 0) {
-        b.td_pm[x] = StepStart<NC>(g, c, out);
+        td_pm[x] = StepStartK<NC>(k, c, out);
       } else {
-        const std::uint8_t* prev = y == y0 ? b.td_state + static_cast<std::size_t>(x) * dv : at(b.blk_td, y - 1, x);
-        const int p2 = EdgeP2L(g, Intensity(fr, x, y), Intensity(fr, x, y - 1));
-        b.td_pm[x] = Step<NC>(g, prev, c, out, b.td_pm[x], p2);
+        const std::uint8_t* prev = y == y0 ? td_state + static_cast<std::size_t>(x) * dv : at(blk_td, y - 1, x);
+        td_pm[x] = StepK<NC>(k, prev, c, out, td_pm[x], k.P2(grey[x], grey_above[x]));
       }
     }
   }
-  std::memcpy(b.td_state + static_cast<std::size_t>(xa) * dv, at(b.blk_td, y1 - 1, xa),
-              static_cast<std::size_t>(xb - xa) * dv);
+  std::memcpy(td_state + static_cast<std::size_t>(xa) * dv, at(blk_td, y1 - 1, xa), static_cast<std::size_t>(xb - xa) * dv);
 }
 
 // Pass 2b, one row: state of its horizontal paths and decisions.
