@@ -82,28 +82,41 @@ struct FastBuffers {
 
 // Work buffers of one row of pass 2b.
 struct RowBuffers {
-  std::uint8_t* rl;     // w x dv, right-to-left path costs of the row
-  std::int16_t* rk;        // w, right-view disparity index by j = (w - 1) - xr
-  kernels::WtaResult* wta;  // w
+  std::uint8_t* rl;         // w x dv, right-to-left path costs of the row
+  std::int16_t* rk;         // w, right-view disparity index by j = (w - 1) - xr
+  std::int32_t* wv;         // 5 x wv_stride: best, c1, c2 (0xFFFF = none), S(best - 1), S(best + 1)
+  std::size_t wv_stride;    // w rounded up to 16
+  float* disp;              // wv_stride each: the row's disparity, confidence, uniqueness
+  float* conf;
+  std::int32_t* uniq;
 };
 
-// Per-thread row buffers for two rows.
+// Per-thread row buffers for kRows rows.
 struct RowScratch {
-  static constexpr int kRows = 4;
+  static constexpr int kRows = 2;
   AlignedBytes bytes[kRows];
   std::vector<std::int16_t> rk[kRows];
-  std::vector<kernels::WtaResult> wta[kRows];
+  std::vector<std::int32_t> wv[kRows], uniq[kRows];
+  std::vector<float> disp[kRows], conf[kRows];
   RowBuffers rows[kRows];
   RowBuffers* ptrs[kRows] = {};
   void Prepare(int width, int dv, int vw) {
     const std::size_t rl_bytes = static_cast<std::size_t>(width) * dv;
+    const std::size_t stride = (static_cast<std::size_t>(width) + 15) / 16 * 16;
     for (int i = 0; i < kRows; ++i) {
       bytes[i].Resize(rl_bytes);
       rows[i].rl = bytes[i].ptr;
       rk[i].resize(static_cast<std::size_t>(width) + vw);
-      wta[i].resize(static_cast<std::size_t>(width));
+      wv[i].resize(5 * stride);
+      uniq[i].resize(stride);
+      disp[i].resize(stride);
+      conf[i].resize(stride);
       rows[i].rk = rk[i].data();
-      rows[i].wta = wta[i].data();
+      rows[i].wv = wv[i].data();
+      rows[i].wv_stride = stride;
+      rows[i].disp = disp[i].data();
+      rows[i].conf = conf[i].data();
+      rows[i].uniq = uniq[i].data();
       ptrs[i] = &rows[i];
     }
   }

@@ -20,9 +20,6 @@
 //      sum, winner-take-all, right-view disparities and the final decision of every pixel.
 
 constexpr int VW = NRSLAM_VW;
-#ifndef NRSLAM_ROWS
-#define NRSLAM_ROWS 2
-#endif
 typedef std::uint8_t VB __attribute__((vector_size(VW)));
 typedef std::uint8_t VBh __attribute__((vector_size(VW / 2)));
 typedef std::uint16_t VH __attribute__((vector_size(VW)));
@@ -487,57 +484,89 @@ void BlockVerticalT(const Frame& fr, int blk, int y0, int y1, int xa, int xb) {
 template <int NC>
 struct RowState {
   static constexpr int kCap = NC > 0 ? NC : kMaxChunks;
-  alignas(64) std::uint8_t path[kCap * VW];          // current horizontal path costs
-  alignas(64) std::int16_t win_cost[kCap * VW];  // right-view window (RowLeftToRight), dv lanes
-  alignas(64) std::int16_t win_k[kCap * VW];
+  VB path[kCap];             // current horizontal path costs (registers when NC is known)
+  VS win_cost[2 * kCap];     // right-view window (RowLeftToRight), dv lanes
+  VS win_k[2 * kCap];
   alignas(64) std::uint16_t sum[kCap * VW];  // 4-path sum of the current pixel
   int y = 0;
   const std::uint8_t* cost = nullptr;  // block buffers of the row
   const std::uint8_t* td = nullptr;
   const std::uint8_t* bu = nullptr;
+  const std::uint8_t* grey = nullptr;  // padded left image at (0, y)
   RowBuffers* s = nullptr;
   int pm = 0;
 };
 
-// Right-to-left path at pixel x, its costs kept (8 bits) for the left-to-right pass.
+// Invariants of the row pass (see VertConsts).
 template <int NC>
-NRSLAM_AI void RowRightToLeft(const Frame& fr, RowState<NC>& r, int x) {
-  const FastGeometry& g = *fr.g;
-  const kernels::StereoParams& p = *fr.p;
-  const std::size_t dv = static_cast<std::size_t>(g.dv);
-  std::uint8_t* l = r.path;
-  const std::uint8_t* c = r.cost + x * dv;
-  if (x == g.width - 1) {
-    r.pm = StepStart<NC>(g, c, l);
-  } else {
-    const int p2 = EdgeP2L(g, Intensity(fr, x, r.y), Intensity(fr, x + 1, r.y));
-    r.pm = Step<NC>(g, l, c, l, r.pm, p2);
+struct RowConsts : VertConsts<NC> {
+  static constexpr int kCap = NC > 0 ? NC : kMaxChunks;
+  VH padh[2 * kCap];  // 0xFFFF on padding lanes
+  VS lane_idx;
+  kernels::StereoParams p;
+  explicit RowConsts(const Frame& fr) : VertConsts<NC>(fr), p(*fr.p) {
+    std::memcpy(padh, fr.g->pad16, sizeof(VH) * 2 * this->nc);
+    std::memcpy(&lane_idx, fr.g->iota16, sizeof(lane_idx));
   }
-  std::uint8_t* rl = r.s->rl + x * dv;
-  for (int i = 0; i < Chunks<NC>(g); ++i) StoreB(rl + i * VW, LoadB(l + i * VW));
+};
+
+// One SGM step on a path state held in `st` (registers when NC is known): st = C + min(st,
+// st(k -+ 1) + P1, pm + p2) - pm, padding lanes = big. Returns min(st).
+template <int NC>
+NRSLAM_AI int StepReg(const VertConsts<NC>& k, VB* st, const std::uint8_t* cost, int pm, int p2) {
+  const VB jump = SplatB(pm + p2), pmv = SplatB(pm);
+  VB vmin = k.bigv, before = k.bigv, a = st[0];
+  for (int i = 0; i < k.nc; ++i) {
+    const VB after = i + 1 < k.nc ? st[i + 1] : k.bigv;
+    const VB t = MinB(MinB(a, MinB(ShiftUp(before, a), ShiftDown(a, after)) + k.p1v), jump);
+    VB l = LoadB(cost + i * VW) + (t - pmv);
+    if (i + 1 == k.nc) l = (l & k.keep) | k.padbig;
+    st[i] = l;
+    vmin = MinB(vmin, l);
+    before = a;
+    a = after;
+  }
+  return HMinB(vmin);
+}
+template <int NC>
+NRSLAM_AI int StepStartReg(const VertConsts<NC>& k, VB* st, const std::uint8_t* cost) {
+  VB vmin = k.bigv;
+  for (int i = 0; i < k.nc; ++i) {
+    VB l = LoadB(cost + i * VW);
+    if (i + 1 == k.nc) l = (l & k.keep) | k.padbig;
+    st[i] = l;
+    vmin = MinB(vmin, l);
+  }
+  return HMinB(vmin);
 }
 
-// Left-to-right path at pixel x, then the decisions of x with the complete sum.
+// Right-to-left path at pixel x, its costs kept (8 bits) for the left-to-right pass.
 template <int NC>
-NRSLAM_AI void RowLeftToRight(const Frame& fr, RowState<NC>& r, int x) {
-  const FastGeometry& g = *fr.g;
-  const kernels::StereoParams& p = *fr.p;
-  const std::size_t dv = static_cast<std::size_t>(g.dv);
+NRSLAM_AI void RowRightToLeft(const RowConsts<NC>& k, RowState<NC>& r, int x) {
+  const std::uint8_t* c = r.cost + x * k.dv;
+  if (x == k.w - 1)
+    r.pm = StepStartReg<NC>(k, r.path, c);
+  else
+    r.pm = StepReg<NC>(k, r.path, c, r.pm, k.P2(r.grey[x], r.grey[x + 1]));
+  std::uint8_t* rl = r.s->rl + x * k.dv;
+  for (int i = 0; i < k.nc; ++i) StoreB(rl + i * VW, r.path[i]);
+}
+
+// Left-to-right path at pixel x, the complete sum, its winner (stored for FinishRow) and the
+// right-view window.
+template <int NC>
+NRSLAM_AI void RowLeftToRight(const RowConsts<NC>& k, RowState<NC>& r, int x) {
+  const std::size_t dv = k.dv;
   constexpr int HW = VW / 2;
-  VS lane_idx;
-  std::memcpy(&lane_idx, g.iota16, sizeof(lane_idx));
+  const VS lane_idx = k.lane_idx;
   const VH big16 = SplatH(0xFFFF);
-  const std::uint16_t* padmask = g.pad16;  // 0xFFFF on padding lanes
-  const int w = g.width;
-  const int nh = Chunks<NC>(g) * 2;  // 16-bit vectors per pixel
-  std::uint8_t* l = r.path;
+  const int w = k.w;
+  const int nh = k.nc * 2;  // 16-bit vectors per pixel
   const std::uint8_t* c = r.cost + x * dv;
-  if (x == 0) {
-    r.pm = StepStart<NC>(g, c, l);
-  } else {
-    const int p2 = EdgeP2L(g, Intensity(fr, x, r.y), Intensity(fr, x - 1, r.y));
-    r.pm = Step<NC>(g, l, c, l, r.pm, p2);
-  }
+  if (x == 0)
+    r.pm = StepStartReg<NC>(k, r.path, c);
+  else
+    r.pm = StepReg<NC>(k, r.path, c, r.pm, k.P2(r.grey[x], r.grey[x - 1]));
   // The 4-path sum of pixel x; padding lanes 0xFFFF, so that no minimum below picks them.
   std::uint16_t* sx = r.sum;
   VH vm = big16;
@@ -545,13 +574,13 @@ NRSLAM_AI void RowLeftToRight(const Frame& fr, RowState<NC>& r, int x) {
     const std::uint8_t* td = r.td + x * dv;
     const std::uint8_t* bu = r.bu + x * dv;
     const std::uint8_t* rl = r.s->rl + x * dv;
-    for (int i = 0; i < Chunks<NC>(g); ++i) {
-      const VB cc = LoadB(l + i * VW);
+    for (int i = 0; i < k.nc; ++i) {
+      const VB cc = r.path[i];
       const VH lo = ((LoadWiden(td + i * VW) + LoadWiden(bu + i * VW)) + (LoadWiden(rl + i * VW) + WidenLo(cc))) |
-                    LoadH(padmask + i * VW);
+                    k.padh[2 * i];
       const VH hi = ((LoadWiden(td + i * VW + HW) + LoadWiden(bu + i * VW + HW)) +
                      (LoadWiden(rl + i * VW + HW) + WidenHi(cc))) |
-                    LoadH(padmask + i * VW + HW);
+                    k.padh[2 * i + 1];
       StoreH(sx + i * VW, lo);
       StoreH(sx + i * VW + HW, hi);
       vm = MinH(vm, MinH(lo, hi));
@@ -608,18 +637,26 @@ NRSLAM_AI void RowLeftToRight(const Frame& fr, RowState<NC>& r, int x) {
     }
   }
 #endif
-  const int m2 = HMinH(vm2);
-  const int c2 = m2 == 0xFFFF ? 0x7FFFFFFF : m2;
-  r.s->wta[x] = kernels::WtaFromBest(sx, best, c1, c2, p);
+  {
+    // The winner's values, decided per row by FinishRow (vectors); cm/cp are read only for an
+    // inner best (any value otherwise).
+    std::int32_t* wv = r.s->wv;
+    const std::size_t ws = r.s->wv_stride;
+    wv[x] = best;
+    wv[ws + x] = c1;
+    wv[2 * ws + x] = HMinH(vm2);  // 0xFFFF: none
+    wv[3 * ws + x] = sx[best > 0 ? best - 1 : 0];
+    wv[4 * ws + x] = sx[best + 1 < static_cast<int>(dv) ? best + 1 : best];
+  }
   // Right view: left pixel x at index k matches right pixel xr = x - min_disp - k, i.e. j =
   // (w - 1) - xr = j0 + k. A window of num_disp slots, slot k = lineage j0 + k, holds the
   // running first minimum over k (ascending x is ascending k within a lineage); moving to x + 1
   // shifts every lineage up one slot and evicts slot num_disp - 1, whose minimum is then final.
   // Slots of lineages outside the image (j < 0 or j >= w) and padding slots are never read out.
-  // (Kept in registers/aligned memory: no reloads of partially overlapping stores.)
-  const int j0 = (w - 1) - x + p.min_disp;
-  VS* wc = reinterpret_cast<VS*>(r.win_cost);
-  VS* wk = reinterpret_cast<VS*>(r.win_k);
+  const int nd = k.num_disp;
+  const int j0 = (w - 1) - x + k.min_disp;
+  VS* wc = r.win_cost;
+  VS* wk = r.win_k;
   const VS fresh_c = VS{} + static_cast<std::int16_t>(0x7FFF), fresh_k = VS{} + static_cast<std::int16_t>(-1);
   if (x == 0) {
     for (int j = 0; j < nh; ++j) {
@@ -627,8 +664,8 @@ NRSLAM_AI void RowLeftToRight(const Frame& fr, RowState<NC>& r, int x) {
       wk[j] = fresh_k;
     }
   } else {
-    const int jev = j0 + 1 + (p.num_disp - 1);  // lineage of slot num_disp - 1 at x - 1
-    if (jev >= 0 && jev < w) r.s->rk[jev] = r.win_k[p.num_disp - 1];
+    const int jev = j0 + 1 + (nd - 1);  // lineage of slot num_disp - 1 at x - 1
+    if (jev >= 0 && jev < w) r.s->rk[jev] = wk[(nd - 1) / HW][(nd - 1) % HW];
     VS bc = fresh_c, bk = fresh_k;
     for (int j = 0; j < nh; ++j) {
       const VS ac = wc[j], ak = wk[j];
@@ -645,19 +682,63 @@ NRSLAM_AI void RowLeftToRight(const Frame& fr, RowState<NC>& r, int x) {
     wk[j] = upd ? lane_idx + static_cast<std::int16_t>(j * HW) : wk[j];
   }
   if (x == w - 1)
-    for (int k = 0; k < p.num_disp; ++k)
-      if (j0 + k >= 0 && j0 + k < w) r.s->rk[j0 + k] = r.win_k[k];
+    for (int kk = 0; kk < nd; ++kk)
+      if (j0 + kk >= 0 && j0 + kk < w) r.s->rk[j0 + kk] = wk[kk / HW][kk % HW];
+}
+
+typedef float VF __attribute__((vector_size(VW)));
+typedef std::int32_t VI __attribute__((vector_size(VW)));
+
+// kernels::WtaFromValues for VW / 4 pixels at a time (the same float operations in the same
+// order, so the same bits): disparity, confidence and uniqueness (-1 / 0) of the row from the
+// stored winners.
+NRSLAM_AI void FinishRowValues(const kernels::StereoParams& p, RowBuffers* s, int w, float* disp, float* conf,
+                               std::int32_t* uniq) {
+  constexpr int FL = VW / 4;
+  const std::size_t ws = s->wv_stride;
+  const std::int32_t* wv = s->wv;
+  const VI none = VI{} + 0xFFFF;
+  for (int x = 0; x < w; x += FL) {  // the arrays are padded to a multiple of FL
+    VI best, c1, m2, cm, cp;
+    std::memcpy(&best, wv + x, sizeof(VI));
+    std::memcpy(&c1, wv + ws + x, sizeof(VI));
+    std::memcpy(&m2, wv + 2 * ws + x, sizeof(VI));
+    std::memcpy(&cm, wv + 3 * ws + x, sizeof(VI));
+    std::memcpy(&cp, wv + 4 * ws + x, sizeof(VI));
+    const VI has2 = m2 != none;
+    const VI unique = ~has2 | (m2 * (100 - p.uniqueness) >= c1 * 100);
+    const VF c2f = __builtin_convertvector(m2, VF);
+    const VF q = __builtin_convertvector(m2 - c1, VF) / c2f;
+    const VF zero = VF{} + 0.0f, one = VF{} + 1.0f, half = VF{} + 0.5f, mhalf = VF{} - 0.5f;
+    const VF confv = has2 ? (m2 > 0 ? q : zero) : one;
+    VF off = zero;
+    const VI inner = (best > 0) & (best + 1 < p.num_disp);
+    if (p.subpixel == 1) {
+      const VI den = cm - 2 * c1 + cp;
+      VF o = __builtin_convertvector(cm - cp, VF) / __builtin_convertvector(2 * den, VF);
+      o = o < mhalf ? mhalf : (o > half ? half : o);
+      off = (inner & (den > 0)) ? o : zero;
+    } else if (p.subpixel == 2) {
+      const VI den = cm > cp ? cm - c1 : cp - c1;
+      VF o = half * __builtin_convertvector(cm - cp, VF) / __builtin_convertvector(den, VF);
+      o = o < mhalf ? mhalf : (o > half ? half : o);
+      off = (inner & (den > 0)) ? o : zero;
+    }
+    const VF d = __builtin_convertvector(best + p.min_disp, VF) + off;
+    std::memcpy(disp + x, &d, sizeof(VF));
+    std::memcpy(conf + x, &confv, sizeof(VF));
+    std::memcpy(uniq + x, &unique, sizeof(VI));
+  }
 }
 
 // Pass 2b: rows [ya, ya + R) of the block [y0, ...): horizontal paths, sum, winner-take-all,
 // right view, decision. The R rows are interleaved so that their dependency chains overlap.
 template <int NC, int R>
 void BlockRowsT(const Frame& fr, int y0, int ya, RowBuffers* const* bufs) {
-  const FastGeometry& g = *fr.g;
-  const kernels::StereoParams& p = *fr.p;
+  const RowConsts<NC> k(fr);
   const FastBuffers& b = *fr.b;
-  const int w = g.width;
-  const std::size_t dv = static_cast<std::size_t>(g.dv);
+  const int w = k.w;
+  const std::size_t dv = k.dv;
   RowState<NC> rs[R];
   for (int i = 0; i < R; ++i) {
     const std::size_t rbase = static_cast<std::size_t>(ya + i - y0) * w;
@@ -665,26 +746,36 @@ void BlockRowsT(const Frame& fr, int y0, int ya, RowBuffers* const* bufs) {
     rs[i].cost = b.blk_cost + rbase * dv;
     rs[i].td = b.blk_td + rbase * dv;
     rs[i].bu = b.blk_bu + rbase * dv;
+    rs[i].grey = k.Grey(ya + i);
     rs[i].s = bufs[i];
     std::fill(bufs[i]->rk, bufs[i]->rk + w, static_cast<std::int16_t>(-1));
   }
   for (int x = w - 1; x >= 0; --x)
-    for (int i = 0; i < R; ++i) RowRightToLeft<NC>(fr, rs[i], x);
+    for (int i = 0; i < R; ++i) RowRightToLeft<NC>(k, rs[i], x);
   for (int x = 0; x < w; ++x)
-    for (int i = 0; i < R; ++i) RowLeftToRight<NC>(fr, rs[i], x);
+    for (int i = 0; i < R; ++i) RowLeftToRight<NC>(k, rs[i], x);
+  const kernels::StereoParams& p = k.p;
   for (int i = 0; i < R; ++i) {
+    RowBuffers* s = bufs[i];
     const std::size_t row = static_cast<std::size_t>(ya + i) * w;
     std::int16_t* rrow = b.right_disp + row;
-    const std::int16_t* rk = bufs[i]->rk;
+    const std::int16_t* rk = s->rk;
     for (int xr = 0; xr < w; ++xr) rrow[xr] = rk[(w - 1) - xr];
+    FinishRowValues(p, s, w, s->disp, s->conf, s->uniq);
     const std::uint8_t* flags = b.flags + row;
-    const kernels::WtaResult* wta = bufs[i]->wta;
+    float* out_d = fr.f->out_disparity + row;
+    float* out_c = fr.f->out_confidence + row;
+    std::uint8_t* out_v = fr.f->out_valid + row;
     for (int x = 0; x < w; ++x) {
-      const std::size_t j = row + x;
-      const bool ok = kernels::FinalizePixel(wta[x], x, flags, rrow, p);
-      fr.f->out_disparity[j] = ok ? wta[x].disparity : std::numeric_limits<float>::quiet_NaN();
-      fr.f->out_confidence[j] = ok ? wta[x].confidence : 0.0f;
-      fr.f->out_valid[j] = ok ? 255 : 0;
+      kernels::WtaResult wr;
+      wr.disparity = s->disp[x];
+      wr.confidence = s->conf[x];
+      wr.best = s->wv[x];
+      wr.unique = s->uniq[x] != 0;
+      const bool ok = kernels::FinalizePixel(wr, x, flags, rrow, p);
+      out_d[x] = ok ? wr.disparity : std::numeric_limits<float>::quiet_NaN();
+      out_c[x] = ok ? wr.confidence : 0.0f;
+      out_v[x] = ok ? 255 : 0;
     }
   }
 }
@@ -693,7 +784,6 @@ void BlockRowsT(const Frame& fr, int y0, int ya, RowBuffers* const* bufs) {
 template <int NC>
 void BlockRowsN(const Frame& fr, int y0, int ya, int yb, RowBuffers* const* bufs) {
   int y = ya;
-  for (; y + NRSLAM_ROWS <= yb; y += NRSLAM_ROWS) BlockRowsT<NC, NRSLAM_ROWS>(fr, y0, y, bufs);
   for (; y + 2 <= yb; y += 2) BlockRowsT<NC, 2>(fr, y0, y, bufs);
   if (y < yb) BlockRowsT<NC, 1>(fr, y0, y, bufs);
 }
