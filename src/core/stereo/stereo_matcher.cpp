@@ -19,6 +19,7 @@
 #include "backends/stereo_ops.hpp"
 #include "context_impl.hpp"
 #include "pinned_mat.hpp"
+#include "stereo/speckle_filter.hpp"
 #include "validate.hpp"
 
 namespace nrslam {
@@ -70,53 +71,6 @@ Status StereoOptions::Validate() const {
 }
 
 namespace {
-
-// Invalidates 4-connected regions of similar disparity smaller than `window` pixels. The work
-// vectors are kept by the caller between frames.
-struct SpeckleBuffers {
-  std::vector<std::int32_t> label, stack, members;
-};
-void SpeckleFilter(float* disp, float* conf, std::uint8_t* valid, int w, int h, int window, float range,
-                   SpeckleBuffers* buf) {
-  if (window <= 0) return;
-  const std::size_t n = static_cast<std::size_t>(w) * h;
-  std::vector<std::int32_t>& label = buf->label;
-  std::vector<std::int32_t>& stack = buf->stack;
-  std::vector<std::int32_t>& members = buf->members;
-  label.assign(n, 0);
-  std::int32_t next = 0;
-  for (std::size_t s = 0; s < n; ++s) {
-    if (!valid[s] || label[s] != 0) continue;
-    ++next;
-    members.clear();
-    stack.clear();
-    stack.push_back(static_cast<std::int32_t>(s));
-    label[s] = next;
-    while (!stack.empty()) {
-      const std::int32_t i = stack.back();
-      stack.pop_back();
-      members.push_back(i);
-      const int x = i % w, y = i / w;
-      const float d = disp[i];
-      auto visit = [&](int j) {
-        if (valid[j] && label[j] == 0 && kernels::SpeckleLinked(d, disp[j], range)) {
-          label[j] = next;
-          stack.push_back(j);
-        }
-      };
-      if (x > 0) visit(i - 1);
-      if (x + 1 < w) visit(i + 1);
-      if (y > 0) visit(i - w);
-      if (y + 1 < h) visit(i + w);
-    }
-    if (static_cast<int>(members.size()) < window)
-      for (const std::int32_t i : members) {
-        disp[i] = std::numeric_limits<float>::quiet_NaN();
-        conf[i] = 0.0f;
-        valid[i] = 0;
-      }
-  }
-}
 
 Status CheckInputs(const ImageView& left, const ImageView& right, const StereoOptions& o) {
   if (left.empty()) return InvalidArgument("StereoMatcher::Compute: left image is empty");
@@ -177,7 +131,7 @@ struct StereoMatcher::Impl {
   // CUDA backend the grey images and the result images are page-locked (PinnedMatAllocator).
   cv::Mat grey[2], padded[2];
   cv::MatAllocator* transfer_allocator = nullptr;
-  SpeckleBuffers speckle;
+  detail::SpeckleWorkspace speckle;
   // Two sets of result images: a set is written again only when the caller no longer holds it
   // (its cv::Mat reference count is back to 1), else a new set is allocated.
   struct ResultSet {
@@ -308,8 +262,8 @@ Expected<StereoResult> StereoMatcher::Compute(const ImageView& left, const Image
   } else {
     s = backends::cpu::ComputeStereo(impl_->ctx, p, o.num_paths, frame, &impl_->ws);
     if (!s.ok()) return s.Prepend("StereoMatcher::Compute");
-    SpeckleFilter(frame.out_disparity, frame.out_confidence, frame.out_valid, p.width, p.height, o.speckle_window,
-                  o.speckle_range, &impl_->speckle);
+    detail::SpeckleFilter(impl_->ctx, frame.out_disparity, frame.out_confidence, frame.out_valid, p.width, p.height,
+                          o.speckle_window, o.speckle_range, &impl_->speckle);
   }
   result.backend = impl_->ctx.backend();
   result.valid_fraction = static_cast<double>(cv::countNonZero(result.valid)) / (static_cast<double>(p.width) * p.height);
