@@ -3,10 +3,9 @@
 // have fewer than `window` pixels: disparity NaN, confidence 0, valid 0.
 //
 // The regions are the connected components of a symmetric relation on the valid pixels of the
-// input, so the result does not depend on the order in which they are found. Strips of rows are
-// flood-filled in parallel (regions cut by a strip border are merged afterwards by a union-find
-// over the pieces that touch a border), which gives exactly the result of one flood fill over the
-// whole image.
+// input, so the result does not depend on the order in which they are found: here a union-find
+// over horizontal runs of linked pixels (strips of rows in parallel, then their borders), which
+// gives exactly the result of one flood fill over the whole image.
 #pragma once
 
 #include <cstdint>
@@ -20,19 +19,19 @@ namespace detail {
 
 // Work buffers kept between frames (fresh allocations cost page faults every frame).
 struct SpeckleWorkspace {
-  // One strip of rows [r0, r1) and the pieces of regions in it that touch a strip border.
-  struct Strip {
-    struct Piece {
-      std::int32_t size;       // pixels in this strip
-      std::int32_t mem_begin;  // first member in `deferred` (only when size < window), else -1
-    };
-    int r0 = 0, r1 = 0;
-    std::vector<std::int32_t> stack, members, deferred;
-    std::vector<Piece> pieces;
-    std::vector<std::int32_t> piece_of;  // local label (1-based) -> piece index, -1 = none
+  // A horizontal run [x0, x1) of row y; union-find parent (run index) and, at a root, the
+  // number of pixels of its set.
+  struct Run {
+    std::int32_t y, x0, x1, parent, size;
   };
-  std::vector<std::int32_t> label;
+  struct Strip {
+    int r0 = 0, r1 = 0;                 // rows [r0, r1)
+    std::vector<Run> runs;              // row by row
+    std::vector<std::int32_t> row_begin;  // first run of each row, and the end
+    std::vector<std::uint8_t> links;    // horizontal and vertical link masks of one row
+  };
   std::vector<Strip> strips;
+  std::vector<Run> all;
 };
 
 // `strips` <= 0: one strip per thread of the context's arena (at most one per 16 rows); else that
