@@ -199,6 +199,77 @@ NRSLAM_AI int Intensity(const Frame& fr, int x, int y) {
 // P2' across an intensity step (kernels::EdgeP2, from the table of every grey difference).
 NRSLAM_AI int EdgeP2L(const FastGeometry& g, int ia, int ib) { return g.p2_lut[ia > ib ? ia - ib : ib - ia]; }
 
+NRSLAM_AI VB MaxB(VB a, VB b) { return a > b ? a : b; }
+
+// Flags of one row (StereoFlagsRow in stereo_cpu.cpp, the same integer decisions), VW pixels at a
+// time: saturation = the 3x3 maximum >= saturation; texture = the sum over the census window of
+// |horizontal differences| (per-column sums of the 7 rows in 16 bits, then 8 adjacent columns)
+// below texture_min_sum. `c`/`r` point at pixel (0, y) of the padded images; `colsum` holds
+// width + 2 kPadX + VW 16-bit values.
+void FlagsRowV(const std::uint8_t* c, const std::uint8_t* r, int pitch, int width, int saturation, int texture_min_sum,
+               std::uint16_t* colsum, std::uint8_t* out) {
+  const bool sat_on = saturation <= 255;
+  const VB satv = SplatB(sat_on ? saturation : 0);
+  const auto sat_mask = [&](const std::uint8_t* im, int x) {
+    VB m = {};
+    for (int dy = -1; dy <= 1; ++dy)
+      for (int dx = -1; dx <= 1; ++dx) m = MaxB(m, LoadB(im + static_cast<std::ptrdiff_t>(dy) * pitch + x + dx));
+    return reinterpret_cast<VB>(m >= satv);
+  };
+  int x = 0;
+  if (sat_on) {
+    for (; x + VW <= width; x += VW) {
+      const VB f = (sat_mask(c, x) & static_cast<std::uint8_t>(kernels::kFlagSaturated)) |
+                   (sat_mask(r, x) & static_cast<std::uint8_t>(kernels::kFlagRightSaturated));
+      StoreB(out + x, f);
+    }
+  }
+  for (; x < width; ++x) {
+    std::uint8_t f = 0;
+    if (kernels::SaturatedAt(c + x, pitch, saturation)) f |= kernels::kFlagSaturated;
+    if (kernels::SaturatedAt(r + x, pitch, saturation)) f |= kernels::kFlagRightSaturated;
+    out[x] = f;
+  }
+  if (texture_min_sum <= 0) return;
+  // colsum[j] = sum over dy of |I(y + dy, j - kPadX) - I(y + dy, j - kPadX + 1)|, j in [0, width + 7).
+  constexpr int HW = VW / 2;
+  const int ncols = width + 2 * kernels::kPadX - 1;
+  const int jvec = std::min(ncols, pitch - 1 - VW) / HW * HW;  // vector loads stay inside the padded rows
+  int j = 0;
+  for (; j < jvec; j += HW) {
+    VH acc = {};
+    for (int dy = -kernels::kPadY; dy <= kernels::kPadY; ++dy) {
+      const std::uint8_t* row = c + static_cast<std::ptrdiff_t>(dy) * pitch - kernels::kPadX + j;
+      const VB a = LoadB(row), b = LoadB(row + 1);
+      acc += WidenLo(MaxB(a, b) - MinB(a, b));
+    }
+    StoreH(colsum + j, acc);
+  }
+  for (; j < ncols; ++j) {
+    int sum = 0;
+    for (int dy = -kernels::kPadY; dy <= kernels::kPadY; ++dy) {
+      const std::uint8_t* row = c + static_cast<std::ptrdiff_t>(dy) * pitch - kernels::kPadX;
+      const int a = row[j], b = row[j + 1];
+      sum += a > b ? a - b : b - a;
+    }
+    colsum[j] = static_cast<std::uint16_t>(sum);
+  }
+  // Pixel x uses columns j in [x, x + 2 kPadX) (sums <= 8 * 7 * 255 fit 16 bits).
+  const VH tmin = SplatH(std::min(texture_min_sum, 0xFFFF));
+  x = 0;
+  for (; x + HW <= width && x + HW + 2 * kernels::kPadX - 1 <= ncols; x += HW) {
+    VH sum = LoadH(colsum + x);
+    for (int k = 1; k < 2 * kernels::kPadX; ++k) sum += LoadH(colsum + x + k);
+    const VH poor = reinterpret_cast<VH>(sum < tmin);
+    for (int l = 0; l < HW; ++l) out[x + l] |= static_cast<std::uint8_t>(poor[l] & kernels::kFlagTexturePoor);
+  }
+  for (; x < width; ++x) {
+    int sum = 0;
+    for (int k = 0; k < 2 * kernels::kPadX; ++k) sum += colsum[x + k];
+    if (sum < texture_min_sum) out[x] |= kernels::kFlagTexturePoor;
+  }
+}
+
 // Census planes of row y of both images (see the file comment) and its flags.
 void CensusRow(const Frame& fr, int y, int* colsum, std::uint8_t* rtmp) {
   const FastGeometry& g = *fr.g;
@@ -239,8 +310,8 @@ void CensusRow(const Frame& fr, int y, int* colsum, std::uint8_t* rtmp) {
     for (; xr + VW <= g.width; xr += VW) StoreB(dst + g.width - VW - xr, Reverse(LoadB(src + xr)));
     for (; xr < g.width; ++xr) dst[g.width - 1 - xr] = src[xr];
   }
-  StereoFlagsRow(fr.f->left_padded + off, fr.f->right_padded + off, p.pitch, p.width, p.saturation, p.texture_min_sum,
-           colsum, fr.b->flags + static_cast<std::size_t>(y) * g.width);
+  FlagsRowV(fr.f->left_padded + off, fr.f->right_padded + off, p.pitch, p.width, p.saturation, p.texture_min_sum,
+            reinterpret_cast<std::uint16_t*>(colsum), fr.b->flags + static_cast<std::size_t>(y) * g.width);
 }
 
 // Matching costs C(x, y, k), k in [0, dv): Hamming distance of the census strings, 62 where the
