@@ -70,9 +70,8 @@ struct FastBuffers {
   std::uint8_t* rplanes;   // 8 x (h x rlen), reversed
   std::uint8_t* flags;     // h x w
   std::int16_t* right_disp;
-  std::uint8_t* bu_state;  // w x dv
   int* bu_pm;              // w
-  std::uint8_t* td_state;
+  const std::uint8_t* td_prev;  // top-down path state of the row above the block (previous block's buffer)
   int* td_pm;
   std::uint8_t* ckpt;      // nblocks x w x dv: bottom-up path at the top row of every block
   int* ckpt_pm;            // nblocks x w
@@ -131,7 +130,7 @@ struct Frame {
 };
 
 struct Workspace {
-  AlignedBytes lplanes, rplanes, bu_state, td_state, ckpt, blk_cost, pad16;
+  AlignedBytes lplanes, rplanes, ckpt, blk_cost, pad16;
   std::vector<AlignedBytes> lane_blocks;  // block buffers of each thread's loop
   std::vector<int> bu_pm, td_pm, ckpt_pm;
   tbb::enumerable_thread_specific<RowScratch> scratch;
@@ -281,8 +280,6 @@ Status ComputeStereoFast(const Context& ctx, const kernels::StereoParams& p, con
   NRSLAM_RETURN_IF_ERROR(ws->right_disp.Resize(npix));
   w.lplanes.Resize(8 * g.lplane_stride);
   w.rplanes.Resize(8 * g.rplane_stride);
-  w.bu_state.Resize(rowvol);
-  w.td_state.Resize(rowvol);
   w.ckpt.Resize(rowvol * g.nblocks);
   // Two sets (even and odd blocks, so that the rows of one block and the vertical pass of the
   // next can run at the same time) of the three block buffers in one allocation, staggered by
@@ -299,9 +296,8 @@ Status ComputeStereoFast(const Context& ctx, const kernels::StereoParams& p, con
   b.rplanes = w.rplanes.ptr;
   b.flags = ws->flags.data();
   b.right_disp = ws->right_disp.data();
-  b.bu_state = w.bu_state.ptr;
   b.bu_pm = w.bu_pm.data();
-  b.td_state = w.td_state.ptr;
+  b.td_prev = nullptr;
   b.td_pm = w.td_pm.data();
   b.ckpt = w.ckpt.ptr;
   b.ckpt_pm = w.ckpt_pm.data();
@@ -329,9 +325,10 @@ Status ComputeStereoFast(const Context& ctx, const kernels::StereoParams& p, con
   ctx.impl().Run([&] {
     auto t0 = now();
     tbb::parallel_for(tbb::blocked_range<int>(0, p.height, 4), [&](const auto& r) {
-      std::vector<int> colsum(p.width + 2 * kernels::kPadX);
-      std::vector<std::uint8_t> rtmp(8 * static_cast<std::size_t>(p.width));
-      for (int y = r.begin(); y < r.end(); ++y) kt->census_row(fr, y, colsum.data(), rtmp.data());
+      // Not zeroed (written before they are read).
+      const std::unique_ptr<int[]> colsum(new int[p.width + 2 * kernels::kPadX]);
+      const std::unique_ptr<std::uint8_t[]> rtmp(new std::uint8_t[8 * static_cast<std::size_t>(p.width)]);
+      for (int y = r.begin(); y < r.end(); ++y) kt->census_row(fr, y, colsum.get(), rtmp.get());
     });
     t_census = since(t0);
     w1 = wnow();
@@ -364,6 +361,7 @@ Status ComputeStereoFast(const Context& ctx, const kernels::StereoParams& p, con
       for (int blk = 0; blk < g.nblocks; ++blk) {
         int y0, y1;
         block_y(blk, &y0, &y1);
+        if (blk > 0) bs[blk & 1].td_prev = bs[(blk - 1) & 1].blk_td + (kBlockRows - 1) * rowvol;
         t0 = now();
         tbb::parallel_for(tbb::blocked_range<int>(0, p.width, kColumnGrain),
                           [&](const auto& r) { vertical(blk, r.begin(), r.end()); });
@@ -389,6 +387,7 @@ Status ComputeStereoFast(const Context& ctx, const kernels::StereoParams& p, con
         lane_bufs[i].blk_bu = w.lane_blocks[i].ptr + 2 * (blk_bytes + 1088);
       }
       std::atomic<int> next_block{0}, vertical_done{0};
+      const std::uint8_t* last_td = nullptr;  // the last top-down row of the latest vertical pass
       tbb::parallel_for(tbb::blocked_range<int>(0, lanes, 1), [&](const auto& r) {
         for (int lane = r.begin(); lane < r.end(); ++lane) {
           const Frame lf{&g, &p, &f, &lane_bufs[lane]};
@@ -396,7 +395,11 @@ Status ComputeStereoFast(const Context& ctx, const kernels::StereoParams& p, con
             int y0, y1;
             block_y(blk, &y0, &y1);
             while (vertical_done.load(std::memory_order_acquire) < blk) std::this_thread::yield();
+            // The previous block's buffers are not written again before this pass is done: their
+            // loop waits for it before its next vertical pass.
+            lane_bufs[lane].td_prev = last_td;
             kt->block_vertical(lf, blk, y0, y1, 0, p.width);
+            last_td = lane_bufs[lane].blk_td + (kBlockRows - 1) * rowvol;
             vertical_done.store(blk + 1, std::memory_order_release);
             RowScratch& s = w.scratch.local();
             s.Prepare(p.width, g.dv, vw);

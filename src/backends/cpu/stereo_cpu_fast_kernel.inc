@@ -466,35 +466,35 @@ NRSLAM_AI int StepStartK(const VertConsts<NC>& k, const std::uint8_t* cost, std:
   return HMinB(vmin);
 }
 
-// Pass 1: bottom-up path over all rows for columns [xa, xb), keeping checkpoints.
+// Pass 1: bottom-up path over all rows for columns [xa, xb), keeping checkpoints: the path state
+// of the rows of block b is written in place into checkpoint b (the rows of a block one after the
+// other, the first of them from checkpoint b + 1), so that the state of the block's top row
+// stays there; no copies.
 template <int NC>
 void BottomUpCheckpointsT(const Frame& fr, int xa, int xb, std::uint8_t* cost_tmp) {
   const VertConsts<NC> k(fr);
-  std::uint8_t* const bu_state = fr.b->bu_state;
-  int* const bu_pm = fr.b->bu_pm;
   std::uint8_t* const ckpt = fr.b->ckpt;
   int* const ckpt_pm = fr.b->ckpt_pm;
   constexpr int kTmp = NC > 0 ? NC * VW : 1;
   for (int y = k.h - 1; y >= 0; --y) {
     const std::uint8_t* grey = k.Grey(y);
     const std::uint8_t* grey_below = grey + k.pitch;
+    const int blk = y / k.block_rows;
+    std::uint8_t* const cur = ckpt + static_cast<std::size_t>(blk) * k.w * k.dv;
+    int* const cur_pm = ckpt_pm + static_cast<std::size_t>(blk) * k.w;
+    const bool enter = y < k.h - 1 && (y + 1) % k.block_rows == 0;  // last row of block blk, below it blk + 1
+    const std::uint8_t* const prev = enter ? cur + static_cast<std::size_t>(k.w) * k.dv : cur;
+    const int* const prev_pm = enter ? cur_pm + k.w : cur_pm;
     for (int x = xa; x < xb; ++x) {
-      std::uint8_t* state = bu_state + static_cast<std::size_t>(x) * k.dv;
+      std::uint8_t* out = cur + static_cast<std::size_t>(x) * k.dv;
       alignas(64) std::uint8_t ctmp[kTmp];  // in registers when NC is known
       std::uint8_t* c = NC > 0 ? ctmp : cost_tmp;
       CostK<NC>(k, x, y, c);
-      if (y == k.h - 1) {
-        bu_pm[x] = StepStartK<NC>(k, c, state);
-      } else {
-        bu_pm[x] = StepK<NC>(k, state, c, state, bu_pm[x], k.P2(grey[x], grey_below[x]));
-      }
-    }
-    if (y > 0 && y % k.block_rows == 0) {
-      const int blk = y / k.block_rows;
-      std::memcpy(ckpt + (static_cast<std::size_t>(blk) * k.w + xa) * k.dv, bu_state + static_cast<std::size_t>(xa) * k.dv,
-                  static_cast<std::size_t>(xb - xa) * k.dv);
-      std::memcpy(ckpt_pm + static_cast<std::size_t>(blk) * k.w + xa, bu_pm + xa,
-                  static_cast<std::size_t>(xb - xa) * sizeof(int));
+      if (y == k.h - 1)
+        cur_pm[x] = StepStartK<NC>(k, c, out);
+      else
+        cur_pm[x] = StepK<NC>(k, prev + static_cast<std::size_t>(x) * k.dv, c, out, prev_pm[x],
+                              k.P2(grey[x], grey_below[x]));
     }
   }
 }
@@ -510,7 +510,7 @@ void BlockVerticalT(const Frame& fr, int blk, int y0, int y1, int xa, int xb) {
   std::uint8_t* const blk_td = b.blk_td;
   int* const bu_pm = b.bu_pm;
   int* const td_pm = b.td_pm;
-  std::uint8_t* const td_state = b.td_state;
+  const std::uint8_t* const td_prev = b.td_prev;
   const std::uint8_t* const ckpt_next = b.ckpt + static_cast<std::size_t>(blk + 1) * k.w * k.dv;
   const int* const ckpt_pm_next = b.ckpt_pm + static_cast<std::size_t>(blk + 1) * k.w;
   const std::size_t dv = k.dv;
@@ -543,12 +543,11 @@ void BlockVerticalT(const Frame& fr, int blk, int y0, int y1, int xa, int xb) {
       if (y == 0) {
         td_pm[x] = StepStartK<NC>(k, c, out);
       } else {
-        const std::uint8_t* prev = y == y0 ? td_state + static_cast<std::size_t>(x) * dv : at(blk_td, y - 1, x);
+        const std::uint8_t* prev = y == y0 ? td_prev + static_cast<std::size_t>(x) * dv : at(blk_td, y - 1, x);
         td_pm[x] = StepK<NC>(k, prev, c, out, td_pm[x], k.P2(grey[x], grey_above[x]));
       }
     }
   }
-  std::memcpy(td_state + static_cast<std::size_t>(xa) * dv, at(blk_td, y1 - 1, xa), static_cast<std::size_t>(xb - xa) * dv);
 }
 
 // Pass 2b, one row: state of its horizontal paths and decisions.
