@@ -66,7 +66,7 @@ struct FastGeometry {
 };
 
 struct FastBuffers {
-  std::uint8_t* lplanes;   // 8 x (h x w)
+  std::uint8_t* lplanes;   // h x w x 8: the census bytes of each left pixel together
   std::uint8_t* rplanes;   // 8 x (h x rlen), reversed
   std::uint8_t* flags;     // h x w
   std::int16_t* right_disp;

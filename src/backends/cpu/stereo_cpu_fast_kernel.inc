@@ -192,13 +192,6 @@ NRSLAM_AI int Chunks(const FastGeometry& g) {
 }
 constexpr int kMaxChunks = (1024 + VW - 1) / VW;  // num_disp <= 1024
 
-NRSLAM_AI int Intensity(const Frame& fr, int x, int y) {
-  return fr.f->left_padded[static_cast<std::size_t>(y + kernels::kPadY) * fr.p->pitch + x + kernels::kPadX];
-}
-
-// P2' across an intensity step (kernels::EdgeP2, from the table of every grey difference).
-NRSLAM_AI int EdgeP2L(const FastGeometry& g, int ia, int ib) { return g.p2_lut[ia > ib ? ia - ib : ib - ia]; }
-
 NRSLAM_AI VB MaxB(VB a, VB b) { return a > b ? a : b; }
 
 // Flags of one row (StereoFlagsRow in stereo_cpu.cpp, the same integer decisions), VW pixels at a
@@ -270,6 +263,38 @@ void FlagsRowV(const std::uint8_t* c, const std::uint8_t* r, int pitch, int widt
   }
 }
 
+// Interleaving of two vectors of N lanes of `V`: the low (hi = 0) or high halves, a0 b0 a1 b1 ...
+template <class V, int N, int Hi, std::size_t... I>
+NRSLAM_AI V ZipI(V a, V b, std::index_sequence<I...>) {
+  return __builtin_shufflevector(a, b, ((I % 2) ? N + Hi * N / 2 + I / 2 : Hi * N / 2 + I / 2)...);
+}
+template <class E, int Hi>
+NRSLAM_AI VB Zip(VB a, VB b) {
+  typedef E V __attribute__((vector_size(VW)));
+  constexpr int N = VW / sizeof(E);
+  return reinterpret_cast<VB>(
+      ZipI<V, N, Hi>(reinterpret_cast<V>(a), reinterpret_cast<V>(b), std::make_index_sequence<N>{}));
+}
+// 8 planes (byte b of pixel i in p[b][i]) to pixel order (the 8 bytes of pixel i at 8 i).
+NRSLAM_AI void Transpose8(const VB* p, VB* out) {
+  VB a[8], e[8];
+  for (int k = 0; k < 4; ++k) {
+    a[2 * k] = Zip<std::uint8_t, 0>(p[2 * k], p[2 * k + 1]);
+    a[2 * k + 1] = Zip<std::uint8_t, 1>(p[2 * k], p[2 * k + 1]);
+  }
+  // a[2k + h]: pixels of half h, bytes (2k, 2k + 1).
+  for (int k = 0; k < 2; ++k)
+    for (int h = 0; h < 2; ++h) {
+      e[4 * k + 2 * h] = Zip<std::uint16_t, 0>(a[4 * k + h], a[4 * k + 2 + h]);
+      e[4 * k + 2 * h + 1] = Zip<std::uint16_t, 1>(a[4 * k + h], a[4 * k + 2 + h]);
+    }
+  // e[4k + q]: pixels of quarter q, bytes 4k .. 4k + 3.
+  for (int q = 0; q < 4; ++q) {
+    out[2 * q] = Zip<std::uint32_t, 0>(e[q], e[4 + q]);
+    out[2 * q + 1] = Zip<std::uint32_t, 1>(e[q], e[4 + q]);
+  }
+}
+
 // Census planes of row y of both images (see the file comment) and its flags.
 void CensusRow(const Frame& fr, int y, int* colsum, std::uint8_t* rtmp) {
   const FastGeometry& g = *fr.g;
@@ -282,7 +307,8 @@ void CensusRow(const Frame& fr, int y, int* colsum, std::uint8_t* rtmp) {
   const std::size_t off = static_cast<std::size_t>(y + kernels::kPadY) * p.pitch + kernels::kPadX;
   for (int img = 0; img < 2; ++img) {
     const std::uint8_t* c = (img == 0 ? fr.f->left_padded : fr.f->right_padded) + off;
-    std::uint8_t* out0 = img == 0 ? fr.b->lplanes + static_cast<std::size_t>(y) * g.width : rtmp;
+    // Left: the 8 bytes of a pixel together (CostK broadcasts them); right: 8 planes.
+    std::uint8_t* out0 = img == 0 ? fr.b->lplanes + static_cast<std::size_t>(y) * g.width * 8 : rtmp;
     const std::size_t pstride = img == 0 ? g.lplane_stride : static_cast<std::size_t>(g.width);
     int x = 0;
     for (; x + VW <= g.width; x += VW) {
@@ -292,14 +318,25 @@ void CensusRow(const Frame& fr, int y, int* colsum, std::uint8_t* rtmp) {
         const VB nb = LoadB(c + x + offs[i]);
         planes[i >> 3] |= reinterpret_cast<VB>(nb < centre) & static_cast<std::uint8_t>(1u << (i & 7));
       }
-      for (int b = 0; b < 8; ++b) StoreB(out0 + b * pstride + x, planes[b]);
+      if (img == 0) {
+        VB pix[8];
+        Transpose8(planes, pix);
+        for (int j = 0; j < 8; ++j) StoreB(out0 + 8 * static_cast<std::size_t>(x) + j * VW, pix[j]);
+      } else {
+        for (int b = 0; b < 8; ++b) StoreB(out0 + b * pstride + x, planes[b]);
+      }
     }
     for (; x < g.width; ++x) {
       const std::uint64_t bits = kernels::CensusAt(c + x, p.pitch);  // window order, first bit highest
       std::uint8_t planes[8] = {};
       for (int i = 0; i < 62; ++i)
         if ((bits >> (61 - i)) & 1u) planes[i >> 3] |= static_cast<std::uint8_t>(1u << (i & 7));
-      for (int b = 0; b < 8; ++b) out0[b * pstride + x] = planes[b];
+      for (int b = 0; b < 8; ++b) {
+        if (img == 0)
+          out0[8 * static_cast<std::size_t>(x) + b] = planes[b];
+        else
+          out0[b * pstride + x] = planes[b];
+      }
     }
   }
   // Right planes reversed: position roff + (width - 1 - xr) of the plane row.
@@ -312,66 +349,6 @@ void CensusRow(const Frame& fr, int y, int* colsum, std::uint8_t* rtmp) {
   }
   FlagsRowV(fr.f->left_padded + off, fr.f->right_padded + off, p.pitch, p.width, p.saturation, p.texture_min_sum,
             reinterpret_cast<std::uint16_t*>(colsum), fr.b->flags + static_cast<std::size_t>(y) * g.width);
-}
-
-// Matching costs C(x, y, k), k in [0, dv): Hamming distance of the census strings, 62 where the
-// right pixel x - min_disp - k is outside the image (padding lanes k >= num_disp: don't care).
-template <int NC>
-NRSLAM_AI void Cost(const Frame& fr, int x, int y, std::uint8_t* out) {
-  const FastGeometry& g = *fr.g;
-  const std::uint8_t* lp = fr.b->lplanes + static_cast<std::size_t>(y) * g.width + x;
-  VB lb[8];
-  for (int b = 0; b < 8; ++b) lb[b] = SplatB(lp[b * g.lplane_stride]);
-  const std::uint8_t* rp =
-      fr.b->rplanes + static_cast<std::size_t>(y) * g.rlen + g.roff + (g.width - 1 - x) + g.min_disp;
-  const int khi = x - g.min_disp;                   // last k inside the image
-  const int klo = x - g.min_disp - (g.width - 1);   // first k inside the image
-  const bool masked = klo > 0 || khi < g.num_disp - 1;
-  for (int i = 0; i < Chunks<NC>(g); ++i) {
-    VB acc = {};
-    for (int b = 0; b < 8; ++b) acc += PopCount8(LoadB(rp + b * g.rplane_stride + i * VW) ^ lb[b]);
-    if (masked) {
-      const VB iota = LoadB(g.iota8);
-      const int lo = std::clamp(klo - i * VW, 0, VW), hi = std::clamp(khi - i * VW + 1, 0, VW);
-      const VB inside = reinterpret_cast<VB>(iota >= SplatB(lo)) & reinterpret_cast<VB>(iota < SplatB(hi));
-      acc = (acc & inside) | (SplatB(kernels::kMaxCensusCost) & ~inside);
-    }
-    StoreB(out + i * VW, acc);
-  }
-}
-
-// One SGM step: out = C + min(prev, prev(k -+ 1) + P1, pm + p2) - pm, padding lanes = big.
-// `prev` and `out` may be the same buffer. Returns min(out).
-template <int NC>
-NRSLAM_AI int Step(const FastGeometry& g, const std::uint8_t* prev, const std::uint8_t* cost, std::uint8_t* out, int pm,
-                   int p2) {
-  const VB jump = SplatB(pm + p2), pmv = SplatB(pm), p1v = SplatB(g.p1), bigv = SplatB(g.big);
-  const VB keep = LoadB(g.keep_last), padbig = LoadB(g.big_last);
-  VB vmin = bigv, before = bigv, a = LoadB(prev);
-  for (int i = 0; i < Chunks<NC>(g); ++i) {
-    const VB after = i + 1 < Chunks<NC>(g) ? LoadB(prev + (i + 1) * VW) : bigv;
-    const VB t = MinB(MinB(a, MinB(ShiftUp(before, a), ShiftDown(a, after)) + p1v), jump);
-    VB l = LoadB(cost + i * VW) + (t - pmv);
-    if (i + 1 == Chunks<NC>(g)) l = (l & keep) | padbig;
-    StoreB(out + i * VW, l);
-    vmin = MinB(vmin, l);
-    before = a;
-    a = after;
-  }
-  return HMinB(vmin);
-}
-// The first step of a path: out = C, padding lanes = big.
-template <int NC>
-NRSLAM_AI int StepStart(const FastGeometry& g, const std::uint8_t* cost, std::uint8_t* out) {
-  const VB keep = LoadB(g.keep_last), padbig = LoadB(g.big_last);
-  VB vmin = SplatB(g.big);
-  for (int i = 0; i < Chunks<NC>(g); ++i) {
-    VB l = LoadB(cost + i * VW);
-    if (i + 1 == Chunks<NC>(g)) l = (l & keep) | padbig;
-    StoreB(out + i * VW, l);
-    vmin = MinB(vmin, l);
-  }
-  return HMinB(vmin);
 }
 
 // Loop invariants of the vertical passes, copied out of the frame into a local object (stores
@@ -415,12 +392,33 @@ struct VertConsts {
   const std::uint8_t* Grey(int y) const { return left + static_cast<std::size_t>(y) * pitch; }
 };
 
-// Cost<NC> with the invariants in `k`.
+template <std::size_t... I>
+NRSLAM_AI VB SpreadByteI(VB v, int b, std::index_sequence<I...>) {
+  switch (b) {  // constant after unrolling
+    case 0: return __builtin_shufflevector(v, v, (I * 0 + 0)...);
+    case 1: return __builtin_shufflevector(v, v, (I * 0 + 1)...);
+    case 2: return __builtin_shufflevector(v, v, (I * 0 + 2)...);
+    case 3: return __builtin_shufflevector(v, v, (I * 0 + 3)...);
+    case 4: return __builtin_shufflevector(v, v, (I * 0 + 4)...);
+    case 5: return __builtin_shufflevector(v, v, (I * 0 + 5)...);
+    case 6: return __builtin_shufflevector(v, v, (I * 0 + 6)...);
+    default: return __builtin_shufflevector(v, v, (I * 0 + 7)...);
+  }
+}
+// Byte b of v in every lane.
+NRSLAM_AI VB SpreadByte(VB v, int b) { return SpreadByteI(v, b, std::make_index_sequence<VW>{}); }
+
+// Matching costs C(x, y, k), k in [0, dv): Hamming distance of the census strings, 62 where the
+// right pixel x - min_disp - k is outside the image (padding lanes k >= num_disp: don't care).
 template <int NC>
 NRSLAM_AI void CostK(const VertConsts<NC>& k, int x, int y, std::uint8_t* out) {
-  const std::uint8_t* lp = k.lplanes + static_cast<std::size_t>(y) * k.w + x;
+  // The pixel's 8 census bytes in one 64-bit broadcast, each byte spread over the lanes.
+  std::uint64_t q8;
+  std::memcpy(&q8, k.lplanes + (static_cast<std::size_t>(y) * k.w + x) * 8, 8);
+  typedef std::uint64_t VQ __attribute__((vector_size(VW)));
+  const VB qv = reinterpret_cast<VB>(VQ{} + q8);
   VB lb[8];
-  for (int b = 0; b < 8; ++b) lb[b] = SplatB(lp[b * k.ls]);
+  for (int b = 0; b < 8; ++b) lb[b] = SpreadByte(qv, b);
   const std::uint8_t* rp = k.rplanes + static_cast<std::size_t>(y) * k.rlen + k.roff + (k.w - 1 - x) + k.min_disp;
   const int khi = x - k.min_disp;
   const int klo = x - k.min_disp - (k.w - 1);
@@ -436,7 +434,8 @@ NRSLAM_AI void CostK(const VertConsts<NC>& k, int x, int y, std::uint8_t* out) {
     StoreB(out + i * VW, acc);
   }
 }
-// Step<NC> with the invariants in `k`.
+// One SGM step: out = C + min(prev, prev(k -+ 1) + P1, pm + p2) - pm, padding lanes = big.
+// `prev` and `out` may be the same buffer. Returns min(out).
 template <int NC>
 NRSLAM_AI int StepK(const VertConsts<NC>& k, const std::uint8_t* prev, const std::uint8_t* cost, std::uint8_t* out,
                     int pm, int p2) {
@@ -454,6 +453,7 @@ NRSLAM_AI int StepK(const VertConsts<NC>& k, const std::uint8_t* prev, const std
   }
   return HMinB(vmin);
 }
+// The first step of a path: out = C, padding lanes = big.
 template <int NC>
 NRSLAM_AI int StepStartK(const VertConsts<NC>& k, const std::uint8_t* cost, std::uint8_t* out) {
   VB vmin = k.bigv;
