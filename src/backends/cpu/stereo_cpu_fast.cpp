@@ -153,8 +153,9 @@ struct KernelTable {
 #pragma GCC diagnostic push
 #pragma GCC diagnostic ignored "-Wpsabi"
 // GCC 12 reports its own AVX-512 intrinsics (_mm512_extracti64x4_epi64 and friends) as using an
-// uninitialised value once inlined here; a false positive.
+// uninitialised value once inlined here (maybe- and definitely-uninitialised); a false positive.
 #pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
+#pragma GCC diagnostic ignored "-Wuninitialized"
 
 namespace fast::generic {
 #define NRSLAM_VW 16

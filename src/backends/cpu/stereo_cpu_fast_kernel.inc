@@ -557,7 +557,8 @@ struct RowState {
   VB path[kCap];             // current horizontal path costs (registers when NC is known)
   VS win_cost[2 * kCap];     // right-view window (RowLeftToRight), dv lanes
   VS win_k[2 * kCap];
-  alignas(64) std::uint16_t sum[kCap * VW];  // 4-path sum of the current pixel
+  alignas(64) std::uint16_t sum[2][kCap * VW];  // 4-path sums of pixels x (x & 1) and x - 1
+  int c1[2] = {0, 0};                            // their minima
   int y = 0;
   const std::uint8_t* cost = nullptr;  // block buffers of the row
   const std::uint8_t* td = nullptr;
@@ -622,23 +623,20 @@ NRSLAM_AI void RowRightToLeft(const RowConsts<NC>& k, RowState<NC>& r, int x) {
   for (int i = 0; i < k.nc; ++i) StoreB(rl + i * VW, r.path[i]);
 }
 
-// Left-to-right path at pixel x, the complete sum, its winner (stored for FinishRow) and the
-// right-view window.
+// Left-to-right path at pixel x and the complete sum (kept in r.sum[x & 1] for RowDecide, which
+// runs one pixel behind, so that the two independent chains overlap).
 template <int NC>
 NRSLAM_AI void RowLeftToRight(const RowConsts<NC>& k, RowState<NC>& r, int x) {
   const std::size_t dv = k.dv;
   constexpr int HW = VW / 2;
-  const VS lane_idx = k.lane_idx;
   const VH big16 = SplatH(0xFFFF);
-  const int w = k.w;
-  const int nh = k.nc * 2;  // 16-bit vectors per pixel
   const std::uint8_t* c = r.cost + x * dv;
   if (x == 0)
     r.pm = StepStartReg<NC>(k, r.path, c);
   else
     r.pm = StepReg<NC>(k, r.path, c, r.pm, k.P2(r.grey[x], r.grey[x - 1]));
   // The 4-path sum of pixel x; padding lanes 0xFFFF, so that no minimum below picks them.
-  std::uint16_t* sx = r.sum;
+  std::uint16_t* sx = r.sum[x & 1];
   VH vm = big16;
   {
     const std::uint8_t* td = r.td + x * dv;
@@ -656,7 +654,20 @@ NRSLAM_AI void RowLeftToRight(const RowConsts<NC>& k, RowState<NC>& r, int x) {
       vm = MinH(vm, MinH(lo, hi));
     }
   }
-  const int c1 = HMinH(vm);
+  r.c1[x & 1] = HMinH(vm);
+}
+
+// The winner of pixel x (stored for FinishRowValues) and the right-view window.
+template <int NC>
+NRSLAM_AI void RowDecide(const RowConsts<NC>& k, RowState<NC>& r, int x) {
+  const std::size_t dv = k.dv;
+  constexpr int HW = VW / 2;
+  const VS lane_idx = k.lane_idx;
+  const VH big16 = SplatH(0xFFFF);
+  const int w = k.w;
+  const int nh = k.nc * 2;  // 16-bit vectors per pixel
+  const std::uint16_t* sx = r.sum[x & 1];
+  const int c1 = r.c1[x & 1];
   // First index of c1 (branch-free with AVX-512 masks), then the minimum c2 more than one index
   // away from it (lanes best - 1 .. best + 1 excluded: (k - (best - 1)) as uint16 <= 2).
   int best = 0;
@@ -823,7 +834,11 @@ void BlockRowsT(const Frame& fr, int y0, int ya, RowBuffers* const* bufs) {
   for (int x = w - 1; x >= 0; --x)
     for (int i = 0; i < R; ++i) RowRightToLeft<NC>(k, rs[i], x);
   for (int x = 0; x < w; ++x)
-    for (int i = 0; i < R; ++i) RowLeftToRight<NC>(k, rs[i], x);
+    for (int i = 0; i < R; ++i) {
+      RowLeftToRight<NC>(k, rs[i], x);
+      if (x > 0) RowDecide<NC>(k, rs[i], x - 1);
+    }
+  for (int i = 0; i < R; ++i) RowDecide<NC>(k, rs[i], w - 1);
   const kernels::StereoParams& p = k.p;
   for (int i = 0; i < R; ++i) {
     RowBuffers* s = bufs[i];
