@@ -363,6 +363,7 @@ struct VertConsts {
   const std::uint8_t* rplanes;
   const std::uint8_t* left;  // padded left image at (0, 0)
   VB p1v, bigv, keep, padbig, iota;
+  bool pad8;  // padding lanes (num_disp < dv)
   std::int16_t lut[256];
   explicit VertConsts(const Frame& fr) {
     const FastGeometry& g = *fr.g;
@@ -386,6 +387,7 @@ struct VertConsts {
     keep = LoadB(g.keep_last);
     padbig = LoadB(g.big_last);
     iota = LoadB(g.iota8);
+    pad8 = g.num_disp < g.dv;
     std::memcpy(lut, g.p2_lut, sizeof(lut));
   }
   int P2(int ia, int ib) const { return lut[ia > ib ? ia - ib : ib - ia]; }
@@ -445,7 +447,7 @@ NRSLAM_AI int StepK(const VertConsts<NC>& k, const std::uint8_t* prev, const std
     const VB after = i + 1 < k.nc ? LoadB(prev + (i + 1) * VW) : k.bigv;
     const VB t = MinB(MinB(a, MinB(ShiftUp(before, a), ShiftDown(a, after)) + k.p1v), jump);
     VB l = LoadB(cost + i * VW) + (t - pmv);
-    if (i + 1 == k.nc) l = (l & k.keep) | k.padbig;
+    if (i + 1 == k.nc && k.pad8) l = (l & k.keep) | k.padbig;
     StoreB(out + i * VW, l);
     vmin = MinB(vmin, l);
     before = a;
@@ -459,7 +461,7 @@ NRSLAM_AI int StepStartK(const VertConsts<NC>& k, const std::uint8_t* cost, std:
   VB vmin = k.bigv;
   for (int i = 0; i < k.nc; ++i) {
     VB l = LoadB(cost + i * VW);
-    if (i + 1 == k.nc) l = (l & k.keep) | k.padbig;
+    if (i + 1 == k.nc && k.pad8) l = (l & k.keep) | k.padbig;
     StoreB(out + i * VW, l);
     vmin = MinB(vmin, l);
   }
@@ -591,7 +593,7 @@ NRSLAM_AI int StepReg(const VertConsts<NC>& k, VB* st, const std::uint8_t* cost,
     const VB after = i + 1 < k.nc ? st[i + 1] : k.bigv;
     const VB t = MinB(MinB(a, MinB(ShiftUp(before, a), ShiftDown(a, after)) + k.p1v), jump);
     VB l = LoadB(cost + i * VW) + (t - pmv);
-    if (i + 1 == k.nc) l = (l & k.keep) | k.padbig;
+    if (i + 1 == k.nc && k.pad8) l = (l & k.keep) | k.padbig;
     st[i] = l;
     vmin = MinB(vmin, l);
     before = a;
@@ -604,7 +606,7 @@ NRSLAM_AI int StepStartReg(const VertConsts<NC>& k, VB* st, const std::uint8_t* 
   VB vmin = k.bigv;
   for (int i = 0; i < k.nc; ++i) {
     VB l = LoadB(cost + i * VW);
-    if (i + 1 == k.nc) l = (l & k.keep) | k.padbig;
+    if (i + 1 == k.nc && k.pad8) l = (l & k.keep) | k.padbig;
     st[i] = l;
     vmin = MinB(vmin, l);
   }
@@ -644,11 +646,12 @@ NRSLAM_AI void RowLeftToRight(const RowConsts<NC>& k, RowState<NC>& r, int x) {
     const std::uint8_t* rl = r.s->rl + x * dv;
     for (int i = 0; i < k.nc; ++i) {
       const VB cc = r.path[i];
-      const VH lo = ((LoadWiden(td + i * VW) + LoadWiden(bu + i * VW)) + (LoadWiden(rl + i * VW) + WidenLo(cc))) |
-                    k.padh[2 * i];
-      const VH hi = ((LoadWiden(td + i * VW + HW) + LoadWiden(bu + i * VW + HW)) +
-                     (LoadWiden(rl + i * VW + HW) + WidenHi(cc))) |
-                    k.padh[2 * i + 1];
+      VH lo = (LoadWiden(td + i * VW) + LoadWiden(bu + i * VW)) + (LoadWiden(rl + i * VW) + WidenLo(cc));
+      VH hi = (LoadWiden(td + i * VW + HW) + LoadWiden(bu + i * VW + HW)) + (LoadWiden(rl + i * VW + HW) + WidenHi(cc));
+      if (i + 1 == k.nc && k.pad8) {  // padding lanes only in the last vector
+        lo |= k.padh[2 * i];
+        hi |= k.padh[2 * i + 1];
+      }
       StoreH(sx + i * VW, lo);
       StoreH(sx + i * VW + HW, hi);
       vm = MinH(vm, MinH(lo, hi));
