@@ -8,7 +8,6 @@
 
 #include <algorithm>
 #include <atomic>
-#include <chrono>
 #include <thread>
 #include <ctime>
 #include <cstdio>
@@ -320,9 +319,6 @@ Status ComputeStereoFast(const Context& ctx, const kernels::StereoParams& p, con
   };
   double t_census = 0, t_bu = 0, t_vert = 0, t_rows = 0;
   auto since = [&](double t0) { return now() - t0; };
-  static const bool kWall = std::getenv("NRSLAM_STEREO_WALL") != nullptr;
-  auto wnow = [] { return std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now().time_since_epoch()).count(); };
-  double w0 = wnow(), w1 = 0, w2 = 0, w3 = 0;
   ctx.impl().Run([&] {
     auto t0 = now();
     tbb::parallel_for(tbb::blocked_range<int>(0, p.height, 4), [&](const auto& r) {
@@ -332,7 +328,6 @@ Status ComputeStereoFast(const Context& ctx, const kernels::StereoParams& p, con
       for (int y = r.begin(); y < r.end(); ++y) kt->census_row(fr, y, colsum.get(), rtmp.get());
     });
     t_census = since(t0);
-    w1 = wnow();
     t0 = now();
     constexpr int kColumnGrain = 32;
     tbb::parallel_for(tbb::blocked_range<int>(0, p.width, kColumnGrain), [&](const auto& r) {
@@ -341,7 +336,6 @@ Status ComputeStereoFast(const Context& ctx, const kernels::StereoParams& p, con
       kt->bottom_up(fr, r.begin(), r.end(), tmp.ptr);
     });
     t_bu = since(t0);
-    w2 = wnow();
     auto block_y = [&](int blk, int* y0, int* y1) {
       *y0 = blk * kBlockRows;
       *y1 = std::min(p.height, *y0 + kBlockRows);
@@ -410,8 +404,6 @@ Status ComputeStereoFast(const Context& ctx, const kernels::StereoParams& p, con
       });
     }
   });
-  w3 = wnow();
-  if (kWall) std::fprintf(stderr, "wall: census %.2f bu %.2f blocks %.2f\n", w1 - w0, w2 - w1, w3 - w2);
   if (kProfile)
     std::fprintf(stderr, "stereo fast %s: census %.2f bottom-up %.2f vertical %.2f rows %.2f ms\n",
                  std::string(ToString(level)).c_str(), t_census, t_bu, t_vert, t_rows);
