@@ -313,10 +313,16 @@ void CensusRow(const Frame& fr, int y, int* colsum, std::uint8_t* rtmp) {
     int x = 0;
     for (; x + VW <= g.width; x += VW) {
       const VB centre = LoadB(c + x);
-      VB planes[8] = {};
-      for (int i = 0; i < 62; ++i) {
-        const VB nb = LoadB(c + x + offs[i]);
-        planes[i >> 3] |= reinterpret_cast<VB>(nb < centre) & static_cast<std::uint8_t>(1u << (i & 7));
+      VB planes[8];
+      for (int b = 0; b < 8; ++b) {  // unrolled: the planes stay in registers
+        VB acc = {};
+#pragma GCC unroll 8
+        for (int j = 0; j < 8; ++j) {
+          const int i = 8 * b + j;
+          if (i < 62)
+            acc |= reinterpret_cast<VB>(LoadB(c + x + offs[i]) < centre) & static_cast<std::uint8_t>(1u << j);
+        }
+        planes[b] = acc;
       }
       if (img == 0) {
         VB pix[8];
