@@ -420,13 +420,19 @@ NRSLAM_AI VB SpreadByte(VB v, int b) { return SpreadByteI(v, b, std::make_index_
 // right pixel x - min_disp - k is outside the image (padding lanes k >= num_disp: don't care).
 template <int NC>
 NRSLAM_AI void CostK(const VertConsts<NC>& k, int x, int y, std::uint8_t* out) {
-  // The pixel's 8 census bytes in one 64-bit broadcast, each byte spread over the lanes.
+  const std::uint8_t* lp = k.lplanes + (static_cast<std::size_t>(y) * k.w + x) * 8;
+  VB lb[8];
+#if NRSLAM_LEVEL == 2
+  // The pixel's 8 census bytes in one 64-bit broadcast, each byte spread over the lanes (byte
+  // permutes; a byte broadcast from memory is two operations here).
   std::uint64_t q8;
-  std::memcpy(&q8, k.lplanes + (static_cast<std::size_t>(y) * k.w + x) * 8, 8);
+  std::memcpy(&q8, lp, 8);
   typedef std::uint64_t VQ __attribute__((vector_size(VW)));
   const VB qv = reinterpret_cast<VB>(VQ{} + q8);
-  VB lb[8];
   for (int b = 0; b < 8; ++b) lb[b] = SpreadByte(qv, b);
+#else
+  for (int b = 0; b < 8; ++b) lb[b] = SplatB(lp[b]);
+#endif
   const std::uint8_t* rp = k.rplanes + static_cast<std::size_t>(y) * k.rlen + k.roff + (k.w - 1 - x) + k.min_disp;
   const int khi = x - k.min_disp;
   const int klo = x - k.min_disp - (k.w - 1);
