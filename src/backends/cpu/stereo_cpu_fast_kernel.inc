@@ -699,8 +699,8 @@ NRSLAM_AI void RowDecide(const RowConsts<NC>& k, RowState<NC>& r, int x) {
     __m512i acc = ones;
     for (int j = 0; j < nh; ++j) {
       const __m512i idx = _mm512_add_epi16(idx0, _mm512_set1_epi16(static_cast<short>(j * HW)));
-      const __mmask32 excl = _mm512_cmple_epu16_mask(_mm512_sub_epi16(idx, lo), two);
-      acc = _mm512_min_epu16(acc, _mm512_mask_mov_epi16(reinterpret_cast<__m512i>(LoadH(sx + j * HW)), excl, ones));
+      const __mmask32 keep = _mm512_cmpgt_epu16_mask(_mm512_sub_epi16(idx, lo), two);  // not best - 1 .. best + 1
+      acc = _mm512_mask_min_epu16(acc, keep, acc, reinterpret_cast<__m512i>(LoadH(sx + j * HW)));
     }
     vm2 = reinterpret_cast<VH>(acc);
   }
