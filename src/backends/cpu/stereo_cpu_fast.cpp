@@ -61,16 +61,16 @@ struct FastGeometry {
   const std::uint16_t* pad16 = nullptr;        // dv entries: 0xFFFF on padding lanes
   alignas(64) std::uint8_t iota8[kMaxVW];      // 0, 1, 2, ...
   alignas(64) std::int16_t iota16[kMaxVW / 2];
+  std::int16_t p2_lut[256];  // kernels::EdgeP2 of every grey difference
 };
 
 struct FastBuffers {
-  std::uint8_t* lplanes;   // 8 x (h x w)
+  std::uint8_t* lplanes;   // h x w x 8: the census bytes of each left pixel together
   std::uint8_t* rplanes;   // 8 x (h x rlen), reversed
   std::uint8_t* flags;     // h x w
   std::int16_t* right_disp;
-  std::uint8_t* bu_state;  // w x dv
   int* bu_pm;              // w
-  std::uint8_t* td_state;
+  const std::uint8_t* td_prev;  // top-down path state of the row above the block (previous block's buffer)
   int* td_pm;
   std::uint8_t* ckpt;      // nblocks x w x dv: bottom-up path at the top row of every block
   int* ckpt_pm;            // nblocks x w
@@ -81,27 +81,41 @@ struct FastBuffers {
 
 // Work buffers of one row of pass 2b.
 struct RowBuffers {
-  std::uint8_t* rl;     // w x dv, right-to-left path costs of the row
-  std::int16_t* rk;        // w, right-view disparity index by j = (w - 1) - xr
-  kernels::WtaResult* wta;  // w
+  std::uint8_t* rl;         // w x dv, right-to-left path costs of the row
+  std::int16_t* rk;         // w, right-view disparity index by j = (w - 1) - xr
+  std::int32_t* wv;         // 5 x wv_stride: best, c1, c2 (0xFFFF = none), S(best - 1), S(best + 1)
+  std::size_t wv_stride;    // w rounded up to 16
+  float* disp;              // wv_stride each: the row's disparity, confidence, uniqueness
+  float* conf;
+  std::int32_t* uniq;
 };
 
-// Per-thread row buffers for two rows.
+// Per-thread row buffers for kRows rows.
 struct RowScratch {
-  AlignedBytes bytes[2];
-  std::vector<std::int16_t> rk[2];
-  std::vector<kernels::WtaResult> wta[2];
-  RowBuffers rows[2];
-  RowBuffers* ptrs[2] = {nullptr, nullptr};
+  static constexpr int kRows = 2;
+  AlignedBytes bytes[kRows];
+  std::vector<std::int16_t> rk[kRows];
+  std::vector<std::int32_t> wv[kRows], uniq[kRows];
+  std::vector<float> disp[kRows], conf[kRows];
+  RowBuffers rows[kRows];
+  RowBuffers* ptrs[kRows] = {};
   void Prepare(int width, int dv, int vw) {
     const std::size_t rl_bytes = static_cast<std::size_t>(width) * dv;
-    for (int i = 0; i < 2; ++i) {
+    const std::size_t stride = (static_cast<std::size_t>(width) + 15) / 16 * 16;
+    for (int i = 0; i < kRows; ++i) {
       bytes[i].Resize(rl_bytes);
       rows[i].rl = bytes[i].ptr;
       rk[i].resize(static_cast<std::size_t>(width) + vw);
-      wta[i].resize(static_cast<std::size_t>(width));
+      wv[i].resize(5 * stride);
+      uniq[i].resize(stride);
+      disp[i].resize(stride);
+      conf[i].resize(stride);
       rows[i].rk = rk[i].data();
-      rows[i].wta = wta[i].data();
+      rows[i].wv = wv[i].data();
+      rows[i].wv_stride = stride;
+      rows[i].disp = disp[i].data();
+      rows[i].conf = conf[i].data();
+      rows[i].uniq = uniq[i].data();
       ptrs[i] = &rows[i];
     }
   }
@@ -115,7 +129,7 @@ struct Frame {
 };
 
 struct Workspace {
-  AlignedBytes lplanes, rplanes, bu_state, td_state, ckpt, blk_cost, pad16;
+  AlignedBytes lplanes, rplanes, ckpt, blk_cost, pad16;
   std::vector<AlignedBytes> lane_blocks;  // block buffers of each thread's loop
   std::vector<int> bu_pm, td_pm, ckpt_pm;
   tbb::enumerable_thread_specific<RowScratch> scratch;
@@ -138,8 +152,9 @@ struct KernelTable {
 #pragma GCC diagnostic push
 #pragma GCC diagnostic ignored "-Wpsabi"
 // GCC 12 reports its own AVX-512 intrinsics (_mm512_extracti64x4_epi64 and friends) as using an
-// uninitialised value once inlined here; a false positive.
+// uninitialised value once inlined here (maybe- and definitely-uninitialised); a false positive.
 #pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
+#pragma GCC diagnostic ignored "-Wuninitialized"
 
 namespace fast::generic {
 #define NRSLAM_VW 16
@@ -249,6 +264,7 @@ Status ComputeStereoFast(const Context& ctx, const kernels::StereoParams& p, con
   g.nblocks = (p.height + kBlockRows - 1) / kBlockRows;
   for (int l = 0; l < kMaxVW; ++l) g.iota8[l] = static_cast<std::uint8_t>(l);
   for (int l = 0; l < kMaxVW / 2; ++l) g.iota16[l] = static_cast<std::int16_t>(l);
+  for (int d = 0; d < 256; ++d) g.p2_lut[d] = static_cast<std::int16_t>(kernels::EdgeP2(p.p1, p.p2, p.p2_gamma, d, 0));
   for (int l = 0; l < kMaxVW; ++l) {
     const bool real = (g.nc - 1) * vw + l < p.num_disp;
     g.keep_last[l] = real ? 0xFF : 0;
@@ -264,8 +280,6 @@ Status ComputeStereoFast(const Context& ctx, const kernels::StereoParams& p, con
   NRSLAM_RETURN_IF_ERROR(ws->right_disp.Resize(npix));
   w.lplanes.Resize(8 * g.lplane_stride);
   w.rplanes.Resize(8 * g.rplane_stride);
-  w.bu_state.Resize(rowvol);
-  w.td_state.Resize(rowvol);
   w.ckpt.Resize(rowvol * g.nblocks);
   // Two sets (even and odd blocks, so that the rows of one block and the vertical pass of the
   // next can run at the same time) of the three block buffers in one allocation, staggered by
@@ -282,9 +296,8 @@ Status ComputeStereoFast(const Context& ctx, const kernels::StereoParams& p, con
   b.rplanes = w.rplanes.ptr;
   b.flags = ws->flags.data();
   b.right_disp = ws->right_disp.data();
-  b.bu_state = w.bu_state.ptr;
   b.bu_pm = w.bu_pm.data();
-  b.td_state = w.td_state.ptr;
+  b.td_prev = nullptr;
   b.td_pm = w.td_pm.data();
   b.ckpt = w.ckpt.ptr;
   b.ckpt_pm = w.ckpt_pm.data();
@@ -309,9 +322,10 @@ Status ComputeStereoFast(const Context& ctx, const kernels::StereoParams& p, con
   ctx.impl().Run([&] {
     auto t0 = now();
     tbb::parallel_for(tbb::blocked_range<int>(0, p.height, 4), [&](const auto& r) {
-      std::vector<int> colsum(p.width + 2 * kernels::kPadX);
-      std::vector<std::uint8_t> rtmp(8 * static_cast<std::size_t>(p.width));
-      for (int y = r.begin(); y < r.end(); ++y) kt->census_row(fr, y, colsum.data(), rtmp.data());
+      // Not zeroed (written before they are read).
+      const std::unique_ptr<int[]> colsum(new int[p.width + 2 * kernels::kPadX]);
+      const std::unique_ptr<std::uint8_t[]> rtmp(new std::uint8_t[8 * static_cast<std::size_t>(p.width)]);
+      for (int y = r.begin(); y < r.end(); ++y) kt->census_row(fr, y, colsum.get(), rtmp.get());
     });
     t_census = since(t0);
     t0 = now();
@@ -342,6 +356,7 @@ Status ComputeStereoFast(const Context& ctx, const kernels::StereoParams& p, con
       for (int blk = 0; blk < g.nblocks; ++blk) {
         int y0, y1;
         block_y(blk, &y0, &y1);
+        if (blk > 0) bs[blk & 1].td_prev = bs[(blk - 1) & 1].blk_td + (kBlockRows - 1) * rowvol;
         t0 = now();
         tbb::parallel_for(tbb::blocked_range<int>(0, p.width, kColumnGrain),
                           [&](const auto& r) { vertical(blk, r.begin(), r.end()); });
@@ -367,6 +382,7 @@ Status ComputeStereoFast(const Context& ctx, const kernels::StereoParams& p, con
         lane_bufs[i].blk_bu = w.lane_blocks[i].ptr + 2 * (blk_bytes + 1088);
       }
       std::atomic<int> next_block{0}, vertical_done{0};
+      const std::uint8_t* last_td = nullptr;  // the last top-down row of the latest vertical pass
       tbb::parallel_for(tbb::blocked_range<int>(0, lanes, 1), [&](const auto& r) {
         for (int lane = r.begin(); lane < r.end(); ++lane) {
           const Frame lf{&g, &p, &f, &lane_bufs[lane]};
@@ -374,7 +390,11 @@ Status ComputeStereoFast(const Context& ctx, const kernels::StereoParams& p, con
             int y0, y1;
             block_y(blk, &y0, &y1);
             while (vertical_done.load(std::memory_order_acquire) < blk) std::this_thread::yield();
+            // The previous block's buffers are not written again before this pass is done: their
+            // loop waits for it before its next vertical pass.
+            lane_bufs[lane].td_prev = last_td;
             kt->block_vertical(lf, blk, y0, y1, 0, p.width);
+            last_td = lane_bufs[lane].blk_td + (kBlockRows - 1) * rowvol;
             vertical_done.store(blk + 1, std::memory_order_release);
             RowScratch& s = w.scratch.local();
             s.Prepare(p.width, g.dv, vw);
