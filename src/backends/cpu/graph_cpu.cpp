@@ -59,8 +59,9 @@ Status InverseWarp(const Context& ctx, const InverseWarpArgs& ia, SkinningResult
   const SkinningArgs& a = ia.skin;
   std::atomic<std::int64_t> first_bad{std::numeric_limits<std::int64_t>::max()};
   std::atomic<std::size_t> unbound{0};
+  // Chunks of 16 points: a frame's few hundred matches (each ~1.5 us of queries) over all threads.
   ctx.impl().Run([&] {
-    tbb::parallel_for(tbb::blocked_range<std::size_t>(0, a.num_points, 64), [&](const auto& range) {
+    tbb::parallel_for(tbb::blocked_range<std::size_t>(0, a.num_points, 16), [&](const auto& range) {
       std::int32_t ids[kernels::kMaxK + 1];
       float d2[kernels::kMaxK + 1];
       std::size_t local_unbound = 0;
