@@ -27,10 +27,11 @@ namespace kr = kernels::refine;
 using slam::MatchEdge;
 
 #ifndef NRSLAM_REFINE_CUDA_THREADS
-#define NRSLAM_REFINE_CUDA_THREADS 512  // threads of the one block (a multiple of 32, <= 1024)
+#define NRSLAM_REFINE_CUDA_THREADS 512  // default threads of the one block (256, 512 or 1024)
 #endif
-constexpr int kThreads = NRSLAM_REFINE_CUDA_THREADS;
-constexpr int kWarps = kThreads / 32;
+constexpr int kDefaultThreads = NRSLAM_REFINE_CUDA_THREADS;
+static_assert(kDefaultThreads == 256 || kDefaultThreads == 512 || kDefaultThreads == 1024,
+              "NRSLAM_REFINE_CUDA_THREADS must be 256, 512 or 1024");
 constexpr int kMaxReduce = 28;
 
 struct Output {
@@ -38,7 +39,10 @@ struct Output {
   double initial_cost, final_cost, final_lambda;
   int iterations, accepted, pcg_total, termination;  // termination: 0 max_it, 1 ftol, 2 gtol, 3 max_lambda
   int pad[4];
+  // With Args::profile: thread 0's clock cycles per phase (kPhase*), for NRSLAM_REFINE_PROFILE.
+  long long cycles[8];
 };
+enum Phase { kPhaseLinearise, kPhaseSetup, kPhaseMatchProduct, kPhaseNodeProduct, kPhaseUpdate, kPhaseStep, kPhases };
 
 struct Args {
   const MatchEdge* matches;
@@ -62,9 +66,28 @@ struct Args {
   double R0[9], t0[3];
   Output* out;
   int smem_vectors;  // 1: the PCG vectors and u_m live in dynamic shared memory
+  int profile;       // 1: time the phases (thread 0, clock64) into Output::cycles
 };
 
+// Phase timer of thread 0 (a no-op unless profiling): Lap(k) books the cycles since the last lap.
+struct PhaseClock {
+  bool on;
+  long long last = 0;
+  long long cyc[kPhases] = {};
+  __device__ explicit PhaseClock(bool profile) : on(profile && threadIdx.x == 0) {
+    if (on) last = clock64();
+  }
+  __device__ void Lap(int k) {
+    if (!on) return;
+    const long long t = clock64();
+    cyc[k] += t - last;
+    last = t;
+  }
+};
+
+template <int kThreads>
 struct Shared {
+  static constexpr int kWarps = kThreads / 32;
   double red[kWarps * kMaxReduce];
   double res[kMaxReduce];
   double R[9], t[3], Rn[9], tn[3];
@@ -75,9 +98,12 @@ struct Shared {
 
 __device__ __forceinline__ double ClampDiag(double v) { return fmin(fmax(v, 1e-6), 1e32); }
 
-// Sums v[0..K) over the block; the result is in sh.res for every thread after the call.
-template <int K>
-__device__ void BlockSum(double (&v)[K], Shared& sh) {
+// Sums v[0..K) over the block; the result is in sh.res for every thread after the call. Warp
+// shuffles, one value per warp and k in shared memory, then value k is summed by warp k % warps
+// with shuffles (a fixed tree: the same order on every run).
+template <int K, int kThreads>
+__device__ void BlockSum(double (&v)[K], Shared<kThreads>& sh) {
+  constexpr int kWarps = kThreads / 32;
   const int lane = threadIdx.x & 31, warp = threadIdx.x >> 5;
 #pragma unroll
   for (int k = 0; k < K; ++k)
@@ -86,15 +112,17 @@ __device__ void BlockSum(double (&v)[K], Shared& sh) {
 #pragma unroll
     for (int k = 0; k < K; ++k) sh.red[warp * K + k] = v[k];
   __syncthreads();
-  if (threadIdx.x < K) {
-    double s = 0;
-    for (int w = 0; w < kWarps; ++w) s += sh.red[w * K + threadIdx.x];
-    sh.res[threadIdx.x] = s;
+  for (int k = warp; k < K; k += kWarps) {
+    double x = lane < kWarps ? sh.red[lane * K + k] : 0.0;
+    for (int off = kWarps / 2; off > 0; off >>= 1) x += __shfl_down_sync(0xffffffffu, x, off);
+    if (lane == 0) sh.res[k] = x;
   }
   __syncthreads();
 }
 
-__device__ double BlockMax(double v, Shared& sh) {
+template <int kThreads>
+__device__ double BlockMax(double v, Shared<kThreads>& sh) {
+  constexpr int kWarps = kThreads / 32;
   const int lane = threadIdx.x & 31, warp = threadIdx.x >> 5;
   for (int off = 16; off > 0; off >>= 1) v = fmax(v, __shfl_down_sync(0xffffffffu, v, off));
   if (lane == 0) sh.red[warp] = v;
@@ -108,7 +136,8 @@ __device__ double BlockMax(double v, Shared& sh) {
   return sh.res[0];
 }
 
-__device__ double Cost(const Args& a, const double* R, const double* t, const Float3* d, Shared& sh) {
+template <int kThreads>
+__device__ double Cost(const Args& a, const double* R, const double* t, const Float3* d, Shared<kThreads>& sh) {
   double acc[1] = {0};
   for (int m = threadIdx.x; m < a.M; m += kThreads) {
     const MatchEdge& me = a.matches[m];
@@ -135,7 +164,8 @@ __device__ double Cost(const Args& a, const double* R, const double* t, const Fl
 }
 
 // Returns max |g|.
-__device__ double Linearise(const Args& a, const Float3* d, Shared& sh) {
+template <int kThreads>
+__device__ double Linearise(const Args& a, const Float3* d, Shared<kThreads>& sh) {
   double v[27];
 #pragma unroll
   for (int k = 0; k < 27; ++k) v[k] = 0;
@@ -201,7 +231,8 @@ __device__ double Linearise(const Args& a, const Float3* d, Shared& sh) {
 }
 
 // u_m = W_m (J_p xi - sum w v) (xi null: node part only); sum_m J_p^T u_m into sh.res[0..6).
-__device__ void MatchProduct(const Args& a, const double* v, const double* xi, Shared& sh) {
+template <int kThreads>
+__device__ void MatchProduct(const Args& a, const double* v, const double* xi, Shared<kThreads>& sh) {
   double acc[6] = {0, 0, 0, 0, 0, 0};
   for (int m = threadIdx.x; m < a.M; m += kThreads) {
     const MatchEdge& me = a.matches[m];
@@ -234,6 +265,7 @@ __device__ void MatchProduct(const Args& a, const double* v, const double* xi, S
 
 // Node part of the damped H v from u (and the Schur pose correction y, or null); returns v . out
 // (node part, block-reduced; the caller adds the pose part).
+template <int kThreads>
 __device__ double NodeProductLocal(const Args& a, const double* v, const double* y, double lambda, double* out) {
   double dot = 0;
   for (int i = threadIdx.x; i < a.N; i += kThreads) {
@@ -264,8 +296,9 @@ __device__ double NodeProductLocal(const Args& a, const double* v, const double*
   return dot;
 }
 
+template <int kThreads>
 __global__ void __launch_bounds__(kThreads) GnSolveKernel(Args args) {
-  __shared__ Shared sh;
+  __shared__ Shared<kThreads> sh;
   // The hot vectors (written and read every PCG iteration) are staged in shared memory when they
   // fit: global stores go to L2, so re-reading them from global memory costs an L2 round trip.
   extern __shared__ double smem_vectors[];
@@ -299,6 +332,7 @@ __global__ void __launch_bounds__(kThreads) GnSolveKernel(Args args) {
   __syncthreads();
   Float3* dcur = a.d0;
   Float3* dtry = a.d1;
+  PhaseClock clk(a.profile != 0);
   double cost = Cost(a, sh.R, sh.t, dcur, sh);
   const double initial_cost = cost;
   bool linearised = false;
@@ -306,6 +340,7 @@ __global__ void __launch_bounds__(kThreads) GnSolveKernel(Args args) {
   for (; it < a.max_it; ++it) {
     if (!linearised) {
       const double gmax = Linearise(a, dcur, sh);
+      clk.Lap(kPhaseLinearise);
       linearised = true;
       if (gmax <= a.gtol) {
         termination = 2;
@@ -370,21 +405,23 @@ __global__ void __launch_bounds__(kThreads) GnSolveKernel(Args args) {
       double rz = sh.res[0];
       const double rz0 = rz;
       const double tol2 = a.pcg_tol * a.pcg_tol * rz0;
+      clk.Lap(kPhaseSetup);
       if (solved && rz0 > 0) {
         while (iters < a.pcg_it) {
           // q = Op p.
           double dot[1];
           if (schur) {
             MatchProduct(a, a.pp, nullptr, sh);
+            clk.Lap(kPhaseMatchProduct);
             double t[6], yy[6];
             for (int k = 0; k < 6; ++k) t[k] = sh.res[k];
             kr::SymMul6(sh.Ainv, t, yy);
-            dot[0] = NodeProductLocal(a, a.pp, yy, lambda, a.pq);
+            dot[0] = NodeProductLocal<kThreads>(a, a.pp, yy, lambda, a.pq);
           } else {
             MatchProduct(a, a.pp, a.pp + n3, sh);
             double t[6];
             for (int k = 0; k < 6; ++k) t[k] = sh.res[k];
-            dot[0] = NodeProductLocal(a, a.pp, nullptr, lambda, a.pq);
+            dot[0] = NodeProductLocal<kThreads>(a, a.pp, nullptr, lambda, a.pq);
             if (tid == 0)
               for (int k = 0; k < 6; ++k) {
                 const double o = t[k] + lambda * ClampDiag(sh.hpp[kr::Sym6(k, k)]) * a.pp[n3 + k];
@@ -393,6 +430,7 @@ __global__ void __launch_bounds__(kThreads) GnSolveKernel(Args args) {
               }
           }
           BlockSum<1>(dot, sh);
+          clk.Lap(kPhaseNodeProduct);
           ++iters;
           const double pq = sh.res[0];
           if (!(pq > 0)) break;
@@ -435,10 +473,12 @@ __global__ void __launch_bounds__(kThreads) GnSolveKernel(Args args) {
           rz = rzn;
           for (int k = tid; k < nv; k += kThreads) a.pp[k] = a.pz[k] + beta * a.pp[k];
           __syncthreads();
+          clk.Lap(kPhaseUpdate);
         }
       }
     }
     pcg_total += iters;
+    clk.Lap(kPhaseUpdate);  // the last iteration's exit
     double new_cost = cost;
     bool accepted = false;
     if (solved) {
@@ -477,6 +517,7 @@ __global__ void __launch_bounds__(kThreads) GnSolveKernel(Args args) {
       const double pred = -0.5 * sh.res[0] + 0.5 * sh.res[1] + 0.5 * lambda * sh.res[2];
       new_cost = Cost(a, sh.Rn, sh.tn, dtry, sh);
       accepted = isfinite(new_cost) && new_cost < cost;
+      clk.Lap(kPhaseStep);
       if (accepted) {
         const double rho = pred > 0 ? (cost - new_cost) / pred : 0.0;
         const double tq = 2.0 * rho - 1.0;
@@ -529,6 +570,7 @@ __global__ void __launch_bounds__(kThreads) GnSolveKernel(Args args) {
     o.accepted = accepted_steps;
     o.pcg_total = pcg_total;
     o.termination = termination;
+    for (int k = 0; k < 8; ++k) o.cycles[k] = k < kPhases ? clk.cyc[k] : 0;
   }
 }
 
@@ -538,7 +580,9 @@ inline std::size_t Align(std::size_t v) { return (v + 255) & ~std::size_t(255); 
 // the kernel's own time from CUDA events.
 inline cudaError_t RunRefineSolve(cudaStream_t stream, const slam::RefineProblem& p, const RefineLayout& l,
                                   const slam::GnOptions& o, slam::RefineState* state, slam::SolveSummary* summary,
-                                  float* kernel_ms = nullptr, bool allow_smem = true) {
+                                  float* kernel_ms = nullptr, bool allow_smem = true, long long* phase_cycles = nullptr,
+                                  int threads = kDefaultThreads) {
+  if (threads != 256 && threads != 512 && threads != 1024) return cudaErrorInvalidValue;
   const std::size_t M = p.matches.size(), N = static_cast<std::size_t>(p.num_nodes);
   const std::size_t nnz = l.match_index.size(), nnza = l.arap_other.size();
   // Packed layout: [inputs copied up | work | outputs copied down].
@@ -633,10 +677,14 @@ inline cudaError_t RunRefineSolve(cudaStream_t stream, const slam::RefineProblem
   std::memcpy(a.R0, state->R, sizeof(a.R0));
   std::memcpy(a.t0, state->t, sizeof(a.t0));
   a.out = reinterpret_cast<Output*>(dev + o_out);
+  a.profile = phase_cycles != nullptr ? 1 : 0;
   const std::size_t smem_bytes = (5 * (3 * N + 6) + 3 * M) * sizeof(double);
   a.smem_vectors = allow_smem && smem_bytes <= 200 * 1024 ? 1 : 0;
+  const void* kernel = threads == 256   ? reinterpret_cast<const void*>(&GnSolveKernel<256>)
+                       : threads == 1024 ? reinterpret_cast<const void*>(&GnSolveKernel<1024>)
+                                         : reinterpret_cast<const void*>(&GnSolveKernel<512>);
   if (a.smem_vectors) {
-    e = cudaFuncSetAttribute(GnSolveKernel, cudaFuncAttributeMaxDynamicSharedMemorySize, static_cast<int>(smem_bytes));
+    e = cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, static_cast<int>(smem_bytes));
     if (e != cudaSuccess) {
       cudaFreeAsync(dev, stream);
       return e;
@@ -652,8 +700,8 @@ inline cudaError_t RunRefineSolve(cudaStream_t stream, const slam::RefineProblem
   e = cudaMemcpyAsync(dev, up.data(), upload_bytes, cudaMemcpyHostToDevice, stream);
   if (e == cudaSuccess) {
     if (ev[0]) cudaEventRecord(ev[0], stream);
-    GnSolveKernel<<<1, kThreads, a.smem_vectors ? smem_bytes : 0, stream>>>(a);
-    e = cudaGetLastError();
+    void* args[] = {&a};
+    e = cudaLaunchKernel(kernel, dim3(1), dim3(threads), args, a.smem_vectors ? smem_bytes : 0, stream);
     if (ev[1]) cudaEventRecord(ev[1], stream);
   }
   if (e == cudaSuccess) e = cudaMemcpyAsync(down.data(), dev + o_out, download_bytes, cudaMemcpyDeviceToHost, stream);
@@ -676,6 +724,8 @@ inline cudaError_t RunRefineSolve(cudaStream_t stream, const slam::RefineProblem
   summary->pcg_iterations_total = out.pcg_total;
   static const char* const kTerm[] = {"max_iterations", "function_tolerance", "gradient_tolerance", "max_lambda"};
   summary->termination = kTerm[out.termination & 3];
+  if (phase_cycles != nullptr)
+    for (int k = 0; k < kPhases; ++k) phase_cycles[k] = out.cycles[k];
   std::memcpy(state->R, out.R, sizeof(out.R));
   std::memcpy(state->t, out.t, sizeof(out.t));
   std::memcpy(state->d.data(), down.data() + (o_dout - o_out), N * sizeof(Float3));
