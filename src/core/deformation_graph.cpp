@@ -519,6 +519,11 @@ Status DeformationGraph::InverseWarpOnHost(std::span<const Eigen::Vector3f> worl
   if (displacements.size() != im.nodes.size())
     return InvalidArgument(std::string(kFn) + ": " + std::to_string(displacements.size()) +
                            " displacements for a graph of " + std::to_string(im.nodes.size()) + " nodes");
+  for (std::size_t i = 0; i < displacements.size(); ++i) {
+    const Float3 d = displacements[i];
+    if (!std::isfinite(d.x) || !std::isfinite(d.y) || !std::isfinite(d.z))
+      return InvalidArgument(std::string(kFn) + ": the displacement of node " + std::to_string(i) + " is not finite");
+  }
   const int k = im.options.nodes_per_point;
   if (k > num_nodes())
     return InvalidArgument(std::string(kFn) + ": nodes_per_point = " + std::to_string(k) + " exceeds the " +

@@ -224,6 +224,12 @@ TEST_CASE("InverseWarpOnHost is the fixed point of the displacement warp, one pa
   CHECK(s.code() == StatusCode::kInvalidArgument);
   CHECK(s.message().find("displacements") != std::string::npos);
   CHECK(g.InverseWarpOnHost(world, d, -1, &x, &ids, &w).code() == StatusCode::kInvalidArgument);
+  auto bad_d = d;
+  bad_d[17].z = std::numeric_limits<float>::infinity();
+  s = g.InverseWarpOnHost(world, bad_d, 3, &x, &ids, &w);
+  CHECK(s.code() == StatusCode::kInvalidArgument);
+  CHECK(s.message().find("node 17") != std::string::npos);
+  CHECK(x.size() == 1);
   CHECK(g.InverseWarpOnHost(world, d, 3, nullptr, &ids, &w).code() == StatusCode::kInvalidArgument);
   CHECK(DeformationGraph{}.InverseWarpOnHost(world, d, 3, &x, &ids, &w).code() == StatusCode::kFailedPrecondition);
   REQUIRE(g.InverseWarpOnHost({}, d, 3, &x, &ids, &w).ok());

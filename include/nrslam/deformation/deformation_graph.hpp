@@ -125,8 +125,8 @@ class NRSLAM_EXPORT DeformationGraph {
   // double precision), then the skinning of the final x into node_index / weight (k per point).
   // One parallel pass over the points (each point's steps are independent): the same result as
   // `iterations` + 1 calls of ComputeSkinningOnHost with the updates in between. `displacements`
-  // has one entry per node. Errors: wrong displacement count, iterations < 0, non-finite points
-  // (the first bad index named).
+  // has one entry per node. Errors: wrong displacement count, a non-finite displacement (node
+  // named), iterations < 0, non-finite points (the first bad index named).
   Status InverseWarpOnHost(std::span<const Eigen::Vector3f> world, std::span<const Float3> displacements,
                            int iterations, std::vector<Eigen::Vector3f>* canonical,
                            std::vector<std::int32_t>* node_index, std::vector<float>* weight) const;
