@@ -7,6 +7,7 @@
 #include <opencv2/imgcodecs.hpp>
 
 #include "nrslam/stereo/stereo_matcher.hpp"
+#include "stereo/stereo_compare.hpp"
 #include "stereo/stereo_synth.hpp"
 #include "support/test_support.hpp"
 
@@ -14,14 +15,7 @@ using namespace nrslam;
 
 namespace {
 
-StereoResult Run(const cv::Mat& l, const cv::Mat& r, const StereoOptions& o) {
-  auto m = StereoMatcher::Create(test::CpuContext(), o);
-  REQUIRE(m.ok());
-  auto res = m->Compute(l, r);
-  INFO(res.status().ToString());
-  REQUIRE(res.ok());
-  return std::move(res).value();
-}
+StereoResult Run(const cv::Mat& l, const cv::Mat& r, const StereoOptions& o) { return test::RunStereo(l, r, o); }
 
 // bad-t percentage and density over pixels with GT > 0; invalid pixels count as bad.
 void Score(const cv::Mat& disp, const cv::Mat& valid, const cv::Mat& gt, float t, double* bad, double* density) {

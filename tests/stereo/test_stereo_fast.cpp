@@ -14,28 +14,16 @@
 
 #include "backends/cpu/stereo_cpu_fast.hpp"
 #include "nrslam/stereo/stereo_matcher.hpp"
+#include "stereo/stereo_compare.hpp"
 #include "stereo/stereo_synth.hpp"
 #include "support/test_support.hpp"
 
 using namespace nrslam;
 using backends::cpu::StereoCpuKernel;
+using test::RunStereo;
+using test::StereoDifferences;
 
 namespace {
-
-// Sets NRSLAM_STEREO_CPU_KERNEL for its lifetime, restores the previous value after.
-struct KernelEnv : test::ScopedEnv {
-  explicit KernelEnv(const char* value) : test::ScopedEnv("NRSLAM_STEREO_CPU_KERNEL", value) {}
-};
-
-StereoResult RunWith(const char* kernel, const cv::Mat& l, const cv::Mat& r, const StereoOptions& o) {
-  KernelEnv env(kernel);
-  auto m = StereoMatcher::Create(test::CpuContext(), o);
-  REQUIRE(m.ok());
-  auto res = m->Compute(l, r);
-  INFO(res.status().ToString());
-  REQUIRE(res.ok());
-  return std::move(res).value();
-}
 
 kernels::StereoParams Params(const StereoOptions& o) {
   kernels::StereoParams p;
@@ -44,21 +32,6 @@ kernels::StereoParams Params(const StereoOptions& o) {
   p.min_disp = o.min_disparity;
   p.num_disp = o.max_disparity - o.min_disparity;
   return p;
-}
-
-// Counts pixels whose disparity (NaN equal to NaN), validity or confidence differ.
-long Differences(const StereoResult& a, const StereoResult& b) {
-  long n = 0;
-  for (int y = 0; y < a.disparity.rows; ++y)
-    for (int x = 0; x < a.disparity.cols; ++x) {
-      const float da = a.disparity.at<float>(y, x), db = b.disparity.at<float>(y, x);
-      const bool same_d = (std::isnan(da) && std::isnan(db)) || std::memcmp(&da, &db, sizeof(float)) == 0;
-      const float ca = a.confidence.at<float>(y, x), cb = b.confidence.at<float>(y, x);
-      if (!same_d || std::memcmp(&ca, &cb, sizeof(float)) != 0 ||
-          a.valid.at<std::uint8_t>(y, x) != b.valid.at<std::uint8_t>(y, x))
-        ++n;
-    }
-  return n;
 }
 
 }  // namespace
@@ -87,17 +60,17 @@ TEST_CASE("Fast CPU stereo kernel: every level equals the reference bit for bit"
     o.max_disparity = c.max_d;
     o.p2_edge_gamma = c.gamma;
     o.speckle_window = 0;  // compare the kernels themselves (the speckle filter is shared)
-    const StereoResult ref = RunWith("reference", pair.left, pair.right, o);
+    const StereoResult ref = RunStereo(pair.left, pair.right, o, "reference");
     for (const char* level : levels) {
-      KernelEnv env(level);
+      test::ScopedEnv env("NRSLAM_STEREO_CPU_KERNEL", level);
       const StereoCpuKernel k = backends::cpu::SelectStereoCpuKernel(Params(o), 4);
       if (std::string(backends::cpu::ToString(k)) != level) {
         WARN("level " << level << " is not supported by this CPU: not compared");
         continue;
       }
-      const StereoResult fast = RunWith(level, pair.left, pair.right, o);
+      const StereoResult fast = RunStereo(pair.left, pair.right, o, level);
       INFO("level " << level << ", " << c.w << "x" << c.h << ", range [" << c.min_d << ", " << c.max_d << ")");
-      CHECK(Differences(ref, fast) == 0);
+      CHECK(StereoDifferences(ref, fast) == 0);
       CHECK(ref.valid_fraction > (c.w < 64 ? 0.0 : 0.3));
     }
   }
@@ -106,11 +79,11 @@ TEST_CASE("Fast CPU stereo kernel: every level equals the reference bit for bit"
 TEST_CASE("Fast CPU stereo kernel: selection and the reference fallback", "[stereo]") {
   StereoOptions o;
   {
-    KernelEnv env("reference");
+    test::ScopedEnv env("NRSLAM_STEREO_CPU_KERNEL", "reference");
     CHECK(backends::cpu::SelectStereoCpuKernel(Params(o), 4) == StereoCpuKernel::kReference);
   }
   {
-    KernelEnv env("generic");
+    test::ScopedEnv env("NRSLAM_STEREO_CPU_KERNEL", "generic");
     CHECK(backends::cpu::SelectStereoCpuKernel(Params(o), 4) == StereoCpuKernel::kGeneric);
     // 8 paths and penalties beyond 8-bit path costs run the reference kernel.
     CHECK(backends::cpu::SelectStereoCpuKernel(Params(o), 8) == StereoCpuKernel::kReference);
@@ -129,9 +102,9 @@ TEST_CASE("Fast CPU stereo kernel: selection and the reference fallback", "[ster
   edge.p1 = 30;
   edge.p2 = 162;  // 30 + 162 + 62 = 254
   edge.speckle_window = 0;
-  const StereoResult ref = RunWith("reference", pair.left, pair.right, edge);
-  const StereoResult fast = RunWith("", pair.left, pair.right, edge);  // auto
-  CHECK(Differences(ref, fast) == 0);
+  const StereoResult ref = RunStereo(pair.left, pair.right, edge, "reference");
+  const StereoResult fast = RunStereo(pair.left, pair.right, edge, "");  // auto
+  CHECK(StereoDifferences(ref, fast) == 0);
 }
 
 TEST_CASE("StereoMatcher: result images are re-used only after the caller released them", "[stereo]") {

@@ -11,38 +11,14 @@
 
 #include "backends/cpu/stereo_cpu_fast.hpp"
 #include "nrslam/stereo/stereo_matcher.hpp"
+#include "stereo/stereo_compare.hpp"
 #include "stereo/stereo_synth.hpp"
 #include "support/test_support.hpp"
 
 using namespace nrslam;
 
-namespace {
-
-StereoResult Run(const char* kernel, const cv::Mat& l, const cv::Mat& r, const StereoOptions& o) {
-  test::ScopedEnv env("NRSLAM_STEREO_CPU_KERNEL", kernel);
-  auto m = StereoMatcher::Create(test::CpuContext(), o);
-  REQUIRE(m.ok());
-  auto res = m->Compute(l, r);
-  INFO(res.status().ToString());
-  REQUIRE(res.ok());
-  return std::move(res).value();
-}
-
-long Differences(const StereoResult& a, const StereoResult& b) {
-  long n = 0;
-  for (int y = 0; y < a.disparity.rows; ++y)
-    for (int x = 0; x < a.disparity.cols; ++x) {
-      const float da = a.disparity.at<float>(y, x), db = b.disparity.at<float>(y, x);
-      const bool same_d = (std::isnan(da) && std::isnan(db)) || std::memcmp(&da, &db, sizeof(float)) == 0;
-      const float ca = a.confidence.at<float>(y, x), cb = b.confidence.at<float>(y, x);
-      if (!same_d || std::memcmp(&ca, &cb, sizeof(float)) != 0 ||
-          a.valid.at<std::uint8_t>(y, x) != b.valid.at<std::uint8_t>(y, x))
-        ++n;
-    }
-  return n;
-}
-
-}  // namespace
+using test::RunStereo;
+using test::StereoDifferences;
 
 TEST_CASE("Fast CPU stereo kernel: options of the per-row decisions equal the reference bit for bit", "[stereo]") {
   struct Case {
@@ -81,7 +57,7 @@ TEST_CASE("Fast CPU stereo kernel: options of the per-row decisions equal the re
     o.saturation_level = c.saturation;
     o.min_texture = c.texture;
     o.speckle_window = c.speckle;
-    const StereoResult ref = Run("reference", pair.left, pair.right, o);
+    const StereoResult ref = RunStereo(pair.left, pair.right, o, "reference");
     for (const char* level : {"generic", "avx2", "avx512"}) {
       test::ScopedEnv env("NRSLAM_STEREO_CPU_KERNEL", level);
       kernels::StereoParams p;
@@ -89,9 +65,9 @@ TEST_CASE("Fast CPU stereo kernel: options of the per-row decisions equal the re
       p.p2 = o.p2;
       const auto k = backends::cpu::SelectStereoCpuKernel(p, 4);
       if (std::string(backends::cpu::ToString(k)) != level) continue;  // not on this CPU
-      const StereoResult fast = Run(level, pair.left, pair.right, o);
+      const StereoResult fast = RunStereo(pair.left, pair.right, o, level);
       INFO("level " << level << ", " << c.w << "x" << c.h << ", range [" << c.min_d << ", " << c.max_d << ")");
-      CHECK(Differences(ref, fast) == 0);
+      CHECK(StereoDifferences(ref, fast) == 0);
       CHECK(ref.valid_fraction > 0.2);
     }
   }
