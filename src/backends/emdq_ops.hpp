@@ -124,10 +124,6 @@ inline constexpr int kMaxFieldK = 64;
 // the initial posteriors, the neighbour graph and the EM loop; one upload, one download, no host
 // round trip in between. The EM stage is skipped when the replay fails the ratio check (`failed`).
 struct R1pEmArgs {
-  int n = 0;
-  int dims = 2;
-  const V3* x1 = nullptr;
-  const V3* x2 = nullptr;
   // R1P (see R1pArgs and the host loop in emdq.cpp).
   int num_trials = 0;                       // T = min(max_r1p_trials, n)
   const std::int32_t* anchors = nullptr;    // the first T of the shuffled order
@@ -138,21 +134,12 @@ struct R1pEmArgs {
   double min_scale = 0, max_scale = 0;
   double log_fail = -1;                     // log(1 - confidence), computed on the host
   double min_r1p_ratio = 0;
-  // EM (see EmArgs; the graph is built on the device).
-  int m_nb = 0, m2 = 0;
-  double beta = 1;
-  bool leave_one_out = true, weight_by_mask = false;
-  double H2 = 1, outlier_density = 1e-5, gamma_min = 0.05, gamma_max = 0.95, p_floor = 1e-5;
-  double stop_tolerance = 0.005;
-  int max_iterations = 15;
-  bool authors_normaliser = false, align_signs = true;
+  std::uint8_t* mask = nullptr;             // out: the R1P inlier mask (n entries, host)
+  // The EM stage as for RunEm with the graph built on the device (em.nb_ids == nullptr; em.r1p_mask
+  // is not read: the mask comes from the replay). em.p / em.dq / em.mu are outputs only: their
+  // initial values (and em.gamma) come from the replay; em.sigma2 is the initial H^2.
+  EmArgs em;
   bool profile = false;  // print the device time of each kernel to stderr
-  // Outputs (host, n entries each).
-  std::uint8_t* mask = nullptr;
-  double* p = nullptr;
-  Dq* dq = nullptr;
-  double* mu = nullptr;
-  double* e2 = nullptr;
 };
 struct R1pSummary {
   int scored = 0, rejected_scale = 0, rejected_count = 0, num_inliers = 0;

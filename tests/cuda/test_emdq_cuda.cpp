@@ -13,6 +13,14 @@ namespace {
 constexpr double kPosteriorTol = 1e-6;   // absolute, on p in [0, 1]
 constexpr double kErrorTolRel = 1e-6;    // relative to H^2, on e_m^2
 constexpr double kFieldTolRel = 1e-6;    // relative to H, on mapped field points
+
+// The 2D matches (x, y of each point) of a synthetic set.
+void Split2D(const SyntheticMatches& m, std::vector<Eigen::Vector2d>* a, std::vector<Eigen::Vector2d>* b) {
+  for (std::size_t i = 0; i < m.x1.size(); ++i) {
+    a->push_back(m.x1[i].head<2>());
+    b->push_back(m.x2[i].head<2>());
+  }
+}
 }  // namespace
 
 namespace {
@@ -50,10 +58,7 @@ TEST_CASE("emdq cuda matches cpu on synthetic 2D and 3D sets", "[cuda][emdq]") {
         auto ecpu = Emdq::Create(test::CpuContext(), o).value();
         auto egpu = Emdq::Create(test::CudaContext(), o).value();
         std::vector<Eigen::Vector2d> a, b;
-        for (std::size_t i = 0; i < m.x1.size(); ++i) {
-          a.push_back(m.x1[i].head<2>());
-          b.push_back(m.x2[i].head<2>());
-        }
+        Split2D(m, &a, &b);
         auto rc = dims == 3 ? ecpu.Compute3D(m.x1, m.x2) : ecpu.Compute2D(a, b);
         auto rg = dims == 3 ? egpu.Compute3D(m.x1, m.x2) : egpu.Compute2D(a, b);
         INFO(path.name << ": dims " << dims << " ratio " << ratio << " n " << n << " " << rc.status().ToString()
@@ -104,10 +109,7 @@ TEST_CASE("emdq cuda reports the same typed failures", "[cuda][emdq]") {
     so.outlier_ratio = 1.0;
     const auto m = MakeSyntheticMatches(so, 2);
     std::vector<Eigen::Vector2d> a, b;
-    for (std::size_t i = 0; i < m.x1.size(); ++i) {
-      a.push_back(m.x1[i].head<2>());
-      b.push_back(m.x2[i].head<2>());
-    }
+    Split2D(m, &a, &b);
     auto r = e.Compute2D(a, b);
     auto rc = ec.Compute2D(a, b);
     REQUIRE(!r.ok());
@@ -118,10 +120,7 @@ TEST_CASE("emdq cuda reports the same typed failures", "[cuda][emdq]") {
     SyntheticMatchOptions good;
     const auto g = MakeSyntheticMatches(good, 2);
     std::vector<Eigen::Vector2d> ga, gb;
-    for (std::size_t i = 0; i < g.x1.size(); ++i) {
-      ga.push_back(g.x1[i].head<2>());
-      gb.push_back(g.x2[i].head<2>());
-    }
+    Split2D(g, &ga, &gb);
     auto r2 = e.Compute2D(ga, gb);
     auto rc2 = ec.Compute2D(ga, gb);
     REQUIRE(r2.ok());

@@ -91,6 +91,36 @@ __device__ void BlockSum4(double* v, double (*scratch)[32]) {
   __syncthreads();
 }
 
+// The per-match EM step after the blend (o, m): residual of the warped x2 against x1, its
+// posterior, and o re-anchored on the residual. Shared by the three EM kernels.
+struct EmStep {
+  double e2, p;
+};
+__device__ __forceinline__ EmStep EmResidual(const EmDevice& a, int i, Dq& o, double m, double sigma2, double c) {
+  const V3 w = ke::Warp(o, a.x2[i]);
+  const V3 e{a.x1[i].x - m * w.x, a.x1[i].y - m * w.y, a.x1[i].z - m * w.z};
+  const double e2 = ke::Norm2(e);
+  const double p = ke::Posterior(e2, sigma2, c, a.p_floor);
+  ke::Reanchor(o, {e.x / m, e.y / m, e.z / m});
+  return {e2, p};
+}
+
+// The terms of the iteration's sums for one match: p, p e2, |p - p_prev|, good.
+__device__ __forceinline__ void EmTerms(const EmDevice& a, EmStep st, double p_prev, double* t) {
+  t[0] = st.p;
+  t[1] = st.p * st.e2;
+  t[2] = fabs(st.p - p_prev);
+  t[3] = (st.p > 0.5 && st.e2 < a.H2) ? 1.0 : 0.0;
+}
+
+// sigma^2 and gamma from the iteration's sums; true when the stopping rule holds.
+__device__ __forceinline__ bool EmUpdate(const EmDevice& a, const double* acc, int iter, double* sigma2,
+                                         double* gamma) {
+  *sigma2 = fmax(acc[1] / fmax(acc[0], 1e-300), 1e-12 * a.H2);
+  *gamma = fmin(fmax(acc[3] / a.n, a.gamma_min), a.gamma_max);
+  return iter >= 2 && acc[2] / a.n < a.stop_tol;
+}
+
 __global__ void __launch_bounds__(kEmThreads) EmLoopKernel(EmDevice a) {
   __shared__ double scratch[4][32];
   double sigma2 = a.sigma2, gamma = a.gamma;
@@ -110,22 +140,15 @@ __global__ void __launch_bounds__(kEmThreads) EmLoopKernel(EmDevice a) {
     for (int i = threadIdx.x; i < a.n; i += blockDim.x) {
       const std::size_t off = static_cast<std::size_t>(i) * a.m2;
       ke::BlendOne(a.nb_ids + off, a.nb_w + off, a.m2, a.p_prev, cur, mu_c, a.align, &nxt[i], &mu_n[i]);
-      const V3 w = ke::Warp(nxt[i], a.x2[i]);
-      const double m = mu_n[i];
-      const V3 e{a.x1[i].x - m * w.x, a.x1[i].y - m * w.y, a.x1[i].z - m * w.z};
-      const double e2 = ke::Norm2(e);
-      const double p = ke::Posterior(e2, sigma2, c, a.p_floor);
-      a.e2[i] = e2;
-      a.p[i] = p;
-      ke::Reanchor(nxt[i], {e.x / m, e.y / m, e.z / m});
-      acc[0] += p;
-      acc[1] += p * e2;
-      acc[2] += fabs(p - a.p_prev[i]);
-      acc[3] += (p > 0.5 && e2 < a.H2) ? 1.0 : 0.0;
+      const EmStep st = EmResidual(a, i, nxt[i], mu_n[i], sigma2, c);
+      a.e2[i] = st.e2;
+      a.p[i] = st.p;
+      double t[4];
+      EmTerms(a, st, a.p_prev[i], t);
+      for (int k = 0; k < 4; ++k) acc[k] += t[k];
     }
     BlockSum4(acc, scratch);
-    sigma2 = fmax(acc[1] / fmax(acc[0], 1e-300), 1e-12 * a.H2);
-    gamma = fmin(fmax(acc[3] / a.n, a.gamma_min), a.gamma_max);
+    const bool stop = EmUpdate(a, acc, iter, &sigma2, &gamma);
     Dq* t = cur;
     cur = nxt;
     nxt = t;
@@ -133,7 +156,7 @@ __global__ void __launch_bounds__(kEmThreads) EmLoopKernel(EmDevice a) {
     mu_c = mu_n;
     mu_n = tm;
     parity ^= 1;
-    if (iter >= 2 && acc[2] / a.n < a.stop_tol) {
+    if (stop) {
       converged = true;
       break;
     }
@@ -160,6 +183,24 @@ struct EmCoopDevice {
   double* terms;   // 2 x 4n: per match p, p e2, |p - p_prev|, good; by iteration parity
 };
 
+// The buffers of iteration `iter` of the cooperative kernels (by parity: the input of odd
+// iterations is dq0 / mu0 / p, of even ones dq1 / mu1 / p_prev).
+struct EmPingPong {
+  const Dq* cur;
+  Dq* nxt;
+  const double* mu_c;
+  double* mu_n;
+  const double* p_in;
+  double* p_out;
+  double* terms;
+};
+__device__ __forceinline__ EmPingPong EmBuffers(const EmCoopDevice& g, int iter) {
+  const EmDevice& a = g.e;
+  const bool in = ((iter - 1) & 1) != 0;
+  return {in ? a.dq1 : a.dq0, in ? a.dq0 : a.dq1, in ? a.mu1 : a.mu0,        in ? a.mu0 : a.mu1,
+          in ? a.p_prev : a.p, in ? a.p : a.p_prev, g.terms + (in ? 4 * static_cast<std::size_t>(a.n) : 0)};
+}
+
 __global__ void __launch_bounds__(kEmCoopThreads) EmCoopKernel(EmCoopDevice g) {
   const EmDevice& a = g.e;
   cooperative_groups::grid_group grid = cooperative_groups::this_grid();
@@ -170,40 +211,23 @@ __global__ void __launch_bounds__(kEmCoopThreads) EmCoopKernel(EmCoopDevice g) {
   int iter = 1;
   bool converged = false;
   for (; iter <= a.max_iter; ++iter) {
-    const int in = (iter - 1) & 1;
-    const Dq* cur = in ? a.dq1 : a.dq0;
-    Dq* nxt = in ? a.dq0 : a.dq1;
-    const double* mu_c = in ? a.mu1 : a.mu0;
-    double* mu_n = in ? a.mu0 : a.mu1;
-    const double* p_in = in ? a.p_prev : a.p;
-    double* p_out = in ? a.p : a.p_prev;
-    double* terms = g.terms + (in ? 4 * static_cast<std::size_t>(a.n) : 0);
+    const EmPingPong b = EmBuffers(g, iter);
     const double c = OutlierTerm(a.a, sigma2, gamma, a.dims, a.authors);
     for (int i = blockIdx.x * blockDim.x + lane; i < a.n; i += stride) {
       const std::size_t off = static_cast<std::size_t>(i) * a.m2;
-      ke::BlendOne(a.nb_ids + off, a.nb_w + off, a.m2, p_in, cur, mu_c, a.align, &nxt[i], &mu_n[i]);
-      const V3 w = ke::Warp(nxt[i], a.x2[i]);
-      const double m = mu_n[i];
-      const V3 e{a.x1[i].x - m * w.x, a.x1[i].y - m * w.y, a.x1[i].z - m * w.z};
-      const double e2 = ke::Norm2(e);
-      const double p = ke::Posterior(e2, sigma2, c, a.p_floor);
-      a.e2[i] = e2;
-      p_out[i] = p;
-      ke::Reanchor(nxt[i], {e.x / m, e.y / m, e.z / m});
-      double* t = terms + 4 * static_cast<std::size_t>(i);
-      t[0] = p;
-      t[1] = p * e2;
-      t[2] = fabs(p - p_in[i]);
-      t[3] = (p > 0.5 && e2 < a.H2) ? 1.0 : 0.0;
+      ke::BlendOne(a.nb_ids + off, a.nb_w + off, a.m2, b.p_in, b.cur, b.mu_c, a.align, &b.nxt[i], &b.mu_n[i]);
+      const EmStep st = EmResidual(a, i, b.nxt[i], b.mu_n[i], sigma2, c);
+      a.e2[i] = st.e2;
+      b.p_out[i] = st.p;
+      EmTerms(a, st, b.p_in[i], b.terms + 4 * static_cast<std::size_t>(i));
     }
     grid.sync();
+    const double* terms = b.terms;
     double acc[4] = {0, 0, 0, 0};
     for (int i = lane; i < a.n; i += 32)
       for (int k = 0; k < 4; ++k) acc[k] += terms[4 * static_cast<std::size_t>(i) + k];
     for (int k = 0; k < 4; ++k) acc[k] = __shfl_sync(0xffffffffu, WarpSum(acc[k]), 0);
-    sigma2 = fmax(acc[1] / fmax(acc[0], 1e-300), 1e-12 * a.H2);
-    gamma = fmin(fmax(acc[3] / a.n, a.gamma_min), a.gamma_max);
-    if (iter >= 2 && acc[2] / a.n < a.stop_tol) {
+    if (EmUpdate(a, acc, iter, &sigma2, &gamma)) {
       converged = true;
       break;
     }
@@ -297,50 +321,33 @@ __global__ void __launch_bounds__(kEmWarpThreads) EmWarpKernel(EmCoopDevice g) {
   int iter = 1;
   bool converged = false;
   for (; iter <= a.max_iter; ++iter) {
-    const int in = (iter - 1) & 1;
-    const Dq* cur = in ? a.dq1 : a.dq0;
-    Dq* nxt = in ? a.dq0 : a.dq1;
-    const double* mu_c = in ? a.mu1 : a.mu0;
-    double* mu_n = in ? a.mu0 : a.mu1;
-    const double* p_in = in ? a.p_prev : a.p;
-    double* p_out = in ? a.p : a.p_prev;
-    double* terms = g.terms + (in ? 4 * static_cast<std::size_t>(a.n) : 0);
+    const EmPingPong b = EmBuffers(g, iter);
     const double c = OutlierTerm(a.a, sigma2, gamma, a.dims, a.authors);
     for (int i = gw; i < a.n; i += nw) {
       const std::size_t off = static_cast<std::size_t>(i) * a.m2;
       Dq o;
       double m;
-      BlendWarp(a.nb_ids + off, a.nb_w + off, a.m2, p_in, cur, mu_c, a.align, &o, &m);
-      const V3 w = ke::Warp(o, a.x2[i]);
-      const V3 e{a.x1[i].x - m * w.x, a.x1[i].y - m * w.y, a.x1[i].z - m * w.z};
-      const double e2 = ke::Norm2(e);
-      const double p = ke::Posterior(e2, sigma2, c, a.p_floor);
-      ke::Reanchor(o, {e.x / m, e.y / m, e.z / m});
+      BlendWarp(a.nb_ids + off, a.nb_w + off, a.m2, b.p_in, b.cur, b.mu_c, a.align, &o, &m);
+      const EmStep st = EmResidual(a, i, o, m, sigma2, c);
       if (lane == 0) {
-        nxt[i] = o;
-        mu_n[i] = m;
-        a.e2[i] = e2;
-        p_out[i] = p;
-        double* t = terms + 4 * static_cast<std::size_t>(i);
-        t[0] = p;
-        t[1] = p * e2;
-        t[2] = fabs(p - p_in[i]);
-        t[3] = (p > 0.5 && e2 < a.H2) ? 1.0 : 0.0;
+        b.nxt[i] = o;
+        b.mu_n[i] = m;
+        a.e2[i] = st.e2;
+        b.p_out[i] = st.p;
+        EmTerms(a, st, b.p_in[i], b.terms + 4 * static_cast<std::size_t>(i));
       }
     }
     grid.sync();
     if (wib < 4) {
-      double acc = 0;
-      for (int i = lane; i < a.n; i += 32) acc += terms[4 * static_cast<std::size_t>(i) + wib];
-      acc = WarpSum(acc);
-      if (lane == 0) s_acc[wib] = acc;
+      double v = 0;
+      for (int i = lane; i < a.n; i += 32) v += b.terms[4 * static_cast<std::size_t>(i) + wib];
+      v = WarpSum(v);
+      if (lane == 0) s_acc[wib] = v;
     }
     __syncthreads();
-    const double acc0 = s_acc[0], acc1 = s_acc[1], acc2 = s_acc[2], acc3 = s_acc[3];
+    const double acc[4] = {s_acc[0], s_acc[1], s_acc[2], s_acc[3]};
     __syncthreads();  // read before the next iteration writes s_acc
-    sigma2 = fmax(acc1 / fmax(acc0, 1e-300), 1e-12 * a.H2);
-    gamma = fmin(fmax(acc3 / a.n, a.gamma_min), a.gamma_max);
-    if (iter >= 2 && acc2 / a.n < a.stop_tol) {
+    if (EmUpdate(a, acc, iter, &sigma2, &gamma)) {
       converged = true;
       break;
     }
@@ -936,6 +943,66 @@ class Staged {
   std::vector<unsigned char> in_stage_, out_stage_;
 };
 
+// The EM stage's results in a Staged block, reserved as contiguous outputs: both ping-pong buffers
+// of p, dq and mu (buffer 0 also uploads a.p / a.dq / a.mu when `upload_initial`), e2, the stats
+// and the parity; CopyBack picks the buffer the last iteration wrote.
+class EmResults {
+ public:
+  EmResults(Staged& sb, const EmArgs& a, bool upload_initial) : n_(static_cast<std::size_t>(a.n)) {
+    for (int k = 0; k < 2; ++k) {
+      p_[k].resize(n_);
+      mu_[k].resize(n_);
+      dq_[k].resize(n_);
+    }
+    if (upload_initial) {
+      o_p0_ = sb.InOut(a.p, p_[0].data(), n_);
+      o_dq0_ = sb.InOut(a.dq, dq_[0].data(), n_);
+      o_mu0_ = sb.InOut(a.mu, mu_[0].data(), n_);
+    } else {
+      o_p0_ = sb.Out(p_[0].data(), n_);
+      o_dq0_ = sb.Out(dq_[0].data(), n_);
+      o_mu0_ = sb.Out(mu_[0].data(), n_);
+    }
+    o_p1_ = sb.Out(p_[1].data(), n_);
+    o_dq1_ = sb.Out(dq_[1].data(), n_);
+    o_mu1_ = sb.Out(mu_[1].data(), n_);
+    o_e2_ = sb.Out(a.e2, n_);
+    o_st_ = sb.Out(&stats_, 1);
+    o_par_ = sb.Out(&parity_, 1);
+  }
+  // The kernels' view (after sb.Allocate()); the initial sigma^2 and gamma are a's.
+  EmDevice Device(const Staged& sb, const EmArgs& a, const V3* x1, const V3* x2, const std::int32_t* ids,
+                  const double* w, const R1pState* r1p) const {
+    return EmDevice{a.n, a.m2, a.dims, x1, x2, ids, w, sb.Ptr<double>(o_p0_), sb.Ptr<double>(o_p1_),
+                    sb.Ptr<double>(o_e2_), sb.Ptr<Dq>(o_dq0_), sb.Ptr<Dq>(o_dq1_), sb.Ptr<double>(o_mu0_),
+                    sb.Ptr<double>(o_mu1_), a.H2, a.outlier_density, a.sigma2, a.gamma, a.gamma_min, a.gamma_max,
+                    a.p_floor, a.stop_tolerance, a.max_iterations, a.authors_normaliser, a.align_signs,
+                    sb.Ptr<EmStats>(o_st_), sb.Ptr<int>(o_par_), r1p};
+  }
+  // Buffer 0 of p, dq and mu: the EM's input (the fused path's replay writes it).
+  double* P0(const Staged& sb) const { return sb.Ptr<double>(o_p0_); }
+  Dq* Dq0(const Staged& sb) const { return sb.Ptr<Dq>(o_dq0_); }
+  double* Mu0(const Staged& sb) const { return sb.Ptr<double>(o_mu0_); }
+  // After sb.Download(): dq / mu from the buffer of the last iteration's parity; p from it too
+  // when a cooperative kernel ran (the single-block loop keeps p in buffer 0).
+  void CopyBack(bool coop, const EmArgs& a, EmStats* stats) const {
+    const int q = parity_ ? 1 : 0;
+    const int pp = coop ? q : 0;
+    std::copy(p_[pp].begin(), p_[pp].end(), a.p);
+    std::copy(dq_[q].begin(), dq_[q].end(), a.dq);
+    std::copy(mu_[q].begin(), mu_[q].end(), a.mu);
+    *stats = stats_;
+  }
+
+ private:
+  std::size_t n_;
+  std::vector<double> p_[2], mu_[2];
+  std::vector<Dq> dq_[2];
+  EmStats stats_{};
+  int parity_ = 0;
+  std::size_t o_p0_, o_dq0_, o_mu0_, o_p1_, o_dq1_, o_mu1_, o_e2_, o_st_, o_par_;
+};
+
 }  // namespace
 
 Status RunEm(const Context& ctx, const EmArgs& a, EmStats* stats) {
@@ -945,17 +1012,7 @@ Status RunEm(const Context& ctx, const EmArgs& a, EmStats* stats) {
   const bool device_graph = a.nb_ids == nullptr;
   if (device_graph && (a.m_nb < 1 || a.m_nb > a.n || 2 * a.m_nb != a.m2))
     return InternalError("emdq cuda::RunEm: bad neighbour count m_nb = " + std::to_string(a.m_nb));
-  // One block: the inputs first (one upload), then the results (one download: both ping-pong
-  // buffers of p, dq and mu, the one the last iteration wrote is picked on the host), then scratch.
-  std::vector<double> h_p[2], h_mu[2];
-  std::vector<Dq> h_dq[2];
-  for (int k = 0; k < 2; ++k) {
-    h_p[k].resize(n);
-    h_mu[k].resize(n);
-    h_dq[k].resize(n);
-  }
-  EmStats host_stats{};
-  int parity = 0;
+  // One block: the inputs first (one upload), then the results (one download), then scratch.
   Staged sb(s);
   const std::size_t o_x1 = sb.In(a.x1, n), o_x2 = sb.In(a.x2, n);
   std::size_t o_ids = 0, o_w = 0, o_mask = 0;
@@ -965,10 +1022,7 @@ Status RunEm(const Context& ctx, const EmArgs& a, EmStats* stats) {
   } else if (a.weight_by_mask) {
     o_mask = sb.In(a.r1p_mask, n);
   }
-  const std::size_t o_p0 = sb.InOut(a.p, h_p[0].data(), n), o_dq0 = sb.InOut(a.dq, h_dq[0].data(), n);
-  const std::size_t o_mu0 = sb.InOut(a.mu, h_mu[0].data(), n);
-  const std::size_t o_p1 = sb.Out(h_p[1].data(), n), o_dq1 = sb.Out(h_dq[1].data(), n), o_mu1 = sb.Out(h_mu[1].data(), n);
-  const std::size_t o_e2 = sb.Out(a.e2, n), o_st = sb.Out(&host_stats, 1), o_par = sb.Out(&parity, 1);
+  const EmResults results(sb, a, true);
   if (device_graph) {
     o_ids = sb.Tmp<std::int32_t>(nm);
     o_w = sb.Tmp<double>(nm);
@@ -986,22 +1040,11 @@ Status RunEm(const Context& ctx, const EmArgs& a, EmStats* stats) {
     KnnGraphKernel<<<blocks, 32 * kKnnWarps, 0, s>>>(kd);
     NRSLAM_CUDA_CHECK_LAUNCH();
   }
-  const EmDevice d{a.n, a.m2, a.dims, x1, x2, ids, w, sb.Ptr<double>(o_p0), sb.Ptr<double>(o_p1),
-                   sb.Ptr<double>(o_e2), sb.Ptr<Dq>(o_dq0), sb.Ptr<Dq>(o_dq1), sb.Ptr<double>(o_mu0),
-                   sb.Ptr<double>(o_mu1), a.H2, a.outlier_density, a.sigma2, a.gamma, a.gamma_min, a.gamma_max,
-                   a.p_floor, a.stop_tolerance, a.max_iterations, a.authors_normaliser, a.align_signs,
-                   sb.Ptr<EmStats>(o_st), sb.Ptr<int>(o_par), nullptr};
   // The cooperative grid when it can be co-resident; else the single-block loop.
   bool coop = false;
-  NRSLAM_RETURN_IF_ERROR(LaunchEm(s, d, sb.Ptr<double>(o_terms), &coop));
+  NRSLAM_RETURN_IF_ERROR(LaunchEm(s, results.Device(sb, a, x1, x2, ids, w, nullptr), sb.Ptr<double>(o_terms), &coop));
   NRSLAM_CUDA_RETURN_IF_ERROR(sb.Download());
-  // dq/mu: in the buffer of the last iteration's parity. p: the single-block loop keeps it in p
-  // (p_prev holds the copy it started the iteration from); the cooperative grid ping-pongs it.
-  const int pp = coop ? (parity ? 1 : 0) : 0;
-  std::copy(h_p[pp].begin(), h_p[pp].end(), a.p);
-  std::copy(h_dq[parity ? 1 : 0].begin(), h_dq[parity ? 1 : 0].end(), a.dq);
-  std::copy(h_mu[parity ? 1 : 0].begin(), h_mu[parity ? 1 : 0].end(), a.mu);
-  *stats = host_stats;
+  results.CopyBack(coop, a, stats);
   return Status::Ok();
 }
 
@@ -1055,32 +1098,22 @@ bool R1pEmFusedWanted() {  // read per call, as EmKernelWanted
 }
 
 Status RunR1pEm(const Context& ctx, const R1pEmArgs& a, R1pSummary* r1p, EmStats* stats) {
-  if (a.n <= 0 || a.num_trials <= 0 || a.num_trials > a.n)
-    return InternalError("emdq cuda::RunR1pEm: bad sizes n = " + std::to_string(a.n) + ", trials = " +
+  const EmArgs& em = a.em;
+  if (em.n <= 0 || a.num_trials <= 0 || a.num_trials > em.n)
+    return InternalError("emdq cuda::RunR1pEm: bad sizes n = " + std::to_string(em.n) + ", trials = " +
                          std::to_string(a.num_trials));
-  if (a.m_nb < 1 || a.m_nb > a.n || 2 * a.m_nb != a.m2)
-    return InternalError("emdq cuda::RunR1pEm: bad neighbour count m_nb = " + std::to_string(a.m_nb));
+  if (em.m_nb < 1 || em.m_nb > em.n || 2 * em.m_nb != em.m2)
+    return InternalError("emdq cuda::RunR1pEm: bad neighbour count m_nb = " + std::to_string(em.m_nb));
   NRSLAM_CUDA_RETURN_IF_ERROR(cudaSetDevice(ctx.cuda_device()));
   cudaStream_t s = StreamOf(ctx);
-  const std::size_t n = static_cast<std::size_t>(a.n), T = static_cast<std::size_t>(a.num_trials);
-  const std::size_t nm = n * static_cast<std::size_t>(a.m2);
-  std::vector<double> h_p[2], h_mu[2];
-  std::vector<Dq> h_dq[2];
-  for (int k = 0; k < 2; ++k) {
-    h_p[k].resize(n);
-    h_mu[k].resize(n);
-    h_dq[k].resize(n);
-  }
-  EmStats host_stats{};
+  const std::size_t n = static_cast<std::size_t>(em.n), T = static_cast<std::size_t>(a.num_trials);
+  const std::size_t nm = n * static_cast<std::size_t>(em.m2);
   R1pState host_state{};
-  int parity = 0;
   Staged sb(s);
-  const std::size_t o_x1 = sb.In(a.x1, n), o_x2 = sb.In(a.x2, n), o_anc = sb.In(a.anchors, T);
+  const std::size_t o_x1 = sb.In(em.x1, n), o_x2 = sb.In(em.x2, n), o_anc = sb.In(a.anchors, T);
   // Outputs, one contiguous download.
   const std::size_t o_state = sb.Out(&host_state, 1), o_mask = sb.Out(a.mask, n);
-  const std::size_t o_p0 = sb.Out(h_p[0].data(), n), o_dq0 = sb.Out(h_dq[0].data(), n), o_mu0 = sb.Out(h_mu[0].data(), n);
-  const std::size_t o_p1 = sb.Out(h_p[1].data(), n), o_dq1 = sb.Out(h_dq[1].data(), n), o_mu1 = sb.Out(h_mu[1].data(), n);
-  const std::size_t o_e2 = sb.Out(a.e2, n), o_st = sb.Out(&host_stats, 1), o_par = sb.Out(&parity, 1);
+  const EmResults results(sb, em, false);
   // Device-only.
   const std::size_t o_R = sb.Tmp<double>(9 * T), o_mut = sb.Tmp<double>(T), o_count = sb.Tmp<int>(T);
   const std::size_t o_score = sb.Tmp<double>(T), o_local = sb.Tmp<int>(T), o_dist = sb.Tmp<double>(T * n);
@@ -1098,7 +1131,7 @@ Status RunR1pEm(const Context& ctx, const R1pEmArgs& a, R1pSummary* r1p, EmStats
   mark(1);
   V3* x1 = sb.Ptr<V3>(o_x1);
   V3* x2 = sb.Ptr<V3>(o_x2);
-  const R1pDevice rd{a.n, a.dims, a.irls_iterations, x1, x2, sb.Ptr<std::int32_t>(o_anc), a.H, a.kappa,
+  const R1pDevice rd{em.n, em.dims, a.irls_iterations, x1, x2, sb.Ptr<std::int32_t>(o_anc), a.H, a.kappa,
                      a.support_radius2, sb.Ptr<double>(o_R), sb.Ptr<double>(o_mut), sb.Ptr<int>(o_local),
                      sb.Ptr<int>(o_count), sb.Ptr<double>(o_score), sb.Ptr<double>(o_dist)};
   R1pTrialsKernel<<<static_cast<unsigned>(T), kR1pThreads, 0, s>>>(rd);
@@ -1106,29 +1139,25 @@ Status RunR1pEm(const Context& ctx, const R1pEmArgs& a, R1pSummary* r1p, EmStats
   mark(2);
   R1pState* state = sb.Ptr<R1pState>(o_state);
   std::uint8_t* mask = sb.Ptr<std::uint8_t>(o_mask);
-  const ReplayDevice rp{a.n, a.num_trials, a.dims, x1, x2, sb.Ptr<std::int32_t>(o_anc), sb.Ptr<double>(o_R),
+  const ReplayDevice rp{em.n, a.num_trials, em.dims, x1, x2, sb.Ptr<std::int32_t>(o_anc), sb.Ptr<double>(o_R),
                         sb.Ptr<double>(o_mut), sb.Ptr<int>(o_count), sb.Ptr<double>(o_score), sb.Ptr<int>(o_local),
                         sb.Ptr<double>(o_dist), a.H, a.support_radius2 > 0, a.min_inliers, a.min_local_inliers,
-                        a.check_scale, a.min_scale, a.max_scale, a.log_fail, a.min_r1p_ratio, a.H2,
-                        a.outlier_density, a.gamma_min, a.gamma_max, a.p_floor, a.authors_normaliser, mask,
-                        sb.Ptr<double>(o_best), sb.Ptr<double>(o_cons), sb.Ptr<Dq>(o_dq0), sb.Ptr<double>(o_mu0),
-                        sb.Ptr<double>(o_p0), state};
+                        a.check_scale, a.min_scale, a.max_scale, a.log_fail, a.min_r1p_ratio, em.H2,
+                        em.outlier_density, em.gamma_min, em.gamma_max, em.p_floor, em.authors_normaliser, mask,
+                        sb.Ptr<double>(o_best), sb.Ptr<double>(o_cons), results.Dq0(sb), results.Mu0(sb),
+                        results.P0(sb), state};
   R1pReplayKernel<<<1, kReplayThreads, 0, s>>>(rp);
   NRSLAM_CUDA_CHECK_LAUNCH();
   mark(3);
   std::int32_t* ids = sb.Ptr<std::int32_t>(o_ids);
   double* w = sb.Ptr<double>(o_w);
-  const KnnDevice kd{a.n, a.m_nb, a.m2, x1, x2, a.beta, a.leave_one_out, a.weight_by_mask, mask, ids, w, state};
+  const KnnDevice kd{em.n, em.m_nb, em.m2, x1, x2, em.beta, em.leave_one_out, em.weight_by_mask, mask, ids, w, state};
   KnnGraphKernel<<<static_cast<unsigned>((2 * n + kKnnWarps - 1) / kKnnWarps), 32 * kKnnWarps, 0, s>>>(kd);
   NRSLAM_CUDA_CHECK_LAUNCH();
   mark(4);
-  const EmDevice d{a.n, a.m2, a.dims, x1, x2, ids, w, sb.Ptr<double>(o_p0), sb.Ptr<double>(o_p1),
-                   sb.Ptr<double>(o_e2), sb.Ptr<Dq>(o_dq0), sb.Ptr<Dq>(o_dq1), sb.Ptr<double>(o_mu0),
-                   sb.Ptr<double>(o_mu1), a.H2, a.outlier_density, a.H2, 0.5, a.gamma_min, a.gamma_max,
-                   a.p_floor, a.stop_tolerance, a.max_iterations, a.authors_normaliser, a.align_signs,
-                   sb.Ptr<EmStats>(o_st), sb.Ptr<int>(o_par), state};
   bool coop = false;
-  NRSLAM_RETURN_IF_ERROR(LaunchEm(s, d, sb.Ptr<double>(o_terms), &coop));
+  // sigma^2 starts at em.sigma2 (H^2); gamma is the replay's (R1pState), read on the device.
+  NRSLAM_RETURN_IF_ERROR(LaunchEm(s, results.Device(sb, em, x1, x2, ids, w, state), sb.Ptr<double>(o_terms), &coop));
   mark(5);
   NRSLAM_CUDA_RETURN_IF_ERROR(sb.Download());
   if (a.profile) {
@@ -1137,18 +1166,14 @@ Status RunR1pEm(const Context& ctx, const R1pEmArgs& a, R1pSummary* r1p, EmStats
     std::fprintf(stderr,
                  "emdq cuda fused (n=%d, %d trials): upload %.3f, r1p score %.3f, replay %.3f, graph %.3f, em %.3f ms "
                  "(%s)\n",
-                 a.n, a.num_trials, t[0], t[1], t[2], t[3], t[4],
+                 em.n, a.num_trials, t[0], t[1], t[2], t[3], t[4],
                  coop ? (EmKernelWanted() == EmKernel::kWarp ? "warp grid" : "thread grid") : "single block");
     for (auto& e : ev) cudaEventDestroy(e);
   }
   *r1p = host_state.s;
   if (host_state.s.failed) return Status::Ok();  // the caller reports the failure; no EM ran
   // The replay wrote p/dq/mu into buffer 0; the EM ping-pongs as in RunEm.
-  const int pp = coop ? (parity ? 1 : 0) : 0;
-  std::copy(h_p[pp].begin(), h_p[pp].end(), a.p);
-  std::copy(h_dq[parity ? 1 : 0].begin(), h_dq[parity ? 1 : 0].end(), a.dq);
-  std::copy(h_mu[parity ? 1 : 0].begin(), h_mu[parity ? 1 : 0].end(), a.mu);
-  *stats = host_stats;
+  results.CopyBack(coop, em, stats);
   return Status::Ok();
 }
 

@@ -722,13 +722,36 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
   fused = device_graph && backends::emdq::cuda::R1pEmFusedWanted();
 #endif
   if (prof.on) prof.ms[0] = prof.Lap();
+  // The EM stage's arguments (both paths; the host-replay path adds the graph, sigma^2 and gamma).
+  const bool authors = opt.normaliser == EmdqNormaliser::kAuthorsCpp;
+  backends::emdq::EmArgs ea;
+  ea.n = n;
+  ea.m2 = m2;
+  ea.dims = d;
+  ea.x1 = p1.data();
+  ea.x2 = p2.data();
+  ea.m_nb = m_nb;
+  ea.beta = beta;
+  ea.leave_one_out = leave_one_out;
+  ea.weight_by_mask = weight_by_mask;
+  ea.r1p_mask = mask.data();
+  ea.p = p.data();
+  ea.dq = dq_v.data();
+  ea.mu = mu_v.data();
+  ea.e2 = e2.data();
+  ea.H2 = H2;
+  ea.outlier_density = a_density;
+  ea.sigma2 = H2;
+  ea.gamma_min = opt.gamma_min;
+  ea.gamma_max = opt.gamma_max;
+  ea.p_floor = opt.p_floor;
+  ea.stop_tolerance = opt.stop_tolerance;
+  ea.max_iterations = opt.max_iterations;
+  ea.authors_normaliser = authors;
+  ea.align_signs = opt.align_signs;
 #if NRSLAM_WITH_CUDA
   if (fused) {
     backends::emdq::R1pEmArgs fa;
-    fa.n = n;
-    fa.dims = d;
-    fa.x1 = p1.data();
-    fa.x2 = p2.data();
     fa.num_trials = trials;
     fa.anchors = order.data();
     fa.irls_iterations = opt.irls_iterations;
@@ -742,26 +765,9 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
     fa.max_scale = opt.max_scale;
     fa.log_fail = log_fail;
     fa.min_r1p_ratio = opt.min_r1p_ratio;
-    fa.m_nb = m_nb;
-    fa.m2 = m2;
-    fa.beta = beta;
-    fa.leave_one_out = leave_one_out;
-    fa.weight_by_mask = weight_by_mask;
-    fa.H2 = H2;
-    fa.outlier_density = a_density;
-    fa.gamma_min = opt.gamma_min;
-    fa.gamma_max = opt.gamma_max;
-    fa.p_floor = opt.p_floor;
-    fa.stop_tolerance = opt.stop_tolerance;
-    fa.max_iterations = opt.max_iterations;
-    fa.authors_normaliser = opt.normaliser == EmdqNormaliser::kAuthorsCpp;
-    fa.align_signs = opt.align_signs;
-    fa.profile = prof.on;
     fa.mask = mask.data();
-    fa.p = p.data();
-    fa.dq = dq_v.data();
-    fa.mu = mu_v.data();
-    fa.e2 = e2.data();
+    fa.em = ea;
+    fa.profile = prof.on;
     backends::emdq::R1pSummary rs;
     NRSLAM_RETURN_IF_ERROR(backends::emdq::cuda::RunR1pEm(ctx, fa, &rs, &st));
     scored = rs.scored;
@@ -943,7 +949,6 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
   const double D = d;
   double sigma2 = H2;
   double gamma = std::clamp(ratio, opt.gamma_min, opt.gamma_max);
-  const bool authors = opt.normaliser == EmdqNormaliser::kAuthorsCpp;
   // Initial posterior: the authors' C++ uses a * sigma^2 here (a factor-2 pi inconsistency).
   auto outlier_term = [&](double s2, double g, bool /*init*/) {
     const double norm = authors ? s2 : std::pow(2 * M_PI * s2, D / 2);
@@ -956,34 +961,10 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
       p[i] = std::max(opt.p_floor, g0 / (g0 + c) * consensus[i]);
     }
   }
-  backends::emdq::EmArgs ea;
-  ea.n = n;
-  ea.m2 = m2;
-  ea.dims = d;
-  ea.x1 = p1.data();
-  ea.x2 = p2.data();
   ea.nb_ids = device_graph ? nullptr : nb_ids.data();
   ea.nb_w = device_graph ? nullptr : nb_w.data();
-  ea.m_nb = m_nb;
-  ea.beta = beta;
-  ea.leave_one_out = leave_one_out;
-  ea.weight_by_mask = weight_by_mask;
-  ea.r1p_mask = mask.data();
-  ea.p = p.data();
-  ea.dq = dq_v.data();
-  ea.mu = mu_v.data();
-  ea.e2 = e2.data();
-  ea.H2 = H2;
-  ea.outlier_density = a_density;
   ea.sigma2 = sigma2;
   ea.gamma = gamma;
-  ea.gamma_min = opt.gamma_min;
-  ea.gamma_max = opt.gamma_max;
-  ea.p_floor = opt.p_floor;
-  ea.stop_tolerance = opt.stop_tolerance;
-  ea.max_iterations = opt.max_iterations;
-  ea.authors_normaliser = authors;
-  ea.align_signs = opt.align_signs;
   if (fused) {
     // RunR1pEm ran the EM already.
   }
