@@ -68,7 +68,6 @@ struct FastBuffers {
   std::uint8_t* lplanes;   // h x w x 8: the census bytes of each left pixel together
   std::uint8_t* rplanes;   // 8 x (h x rlen), reversed
   std::uint8_t* flags;     // h x w
-  std::int16_t* right_disp;
   int* bu_pm;              // w
   const std::uint8_t* td_prev;  // top-down path state of the row above the block (previous block's buffer)
   int* td_pm;
@@ -88,6 +87,7 @@ struct RowBuffers {
   float* disp;              // wv_stride each: the row's disparity, confidence, uniqueness
   float* conf;
   std::int32_t* uniq;
+  std::int32_t* comb;       // w: right-view disparity index by xr, or kRightRejected (saturated)
 };
 
 // Per-thread row buffers for kRows rows.
@@ -95,7 +95,7 @@ struct RowScratch {
   static constexpr int kRows = 2;
   AlignedBytes bytes[kRows];
   std::vector<std::int16_t> rk[kRows];
-  std::vector<std::int32_t> wv[kRows], uniq[kRows];
+  std::vector<std::int32_t> wv[kRows], uniq[kRows], comb[kRows];
   std::vector<float> disp[kRows], conf[kRows];
   RowBuffers rows[kRows];
   RowBuffers* ptrs[kRows] = {};
@@ -108,6 +108,7 @@ struct RowScratch {
       rk[i].resize(static_cast<std::size_t>(width) + vw);
       wv[i].resize(5 * stride);
       uniq[i].resize(stride);
+      comb[i].resize(stride);
       disp[i].resize(stride);
       conf[i].resize(stride);
       rows[i].rk = rk[i].data();
@@ -116,6 +117,7 @@ struct RowScratch {
       rows[i].disp = disp[i].data();
       rows[i].conf = conf[i].data();
       rows[i].uniq = uniq[i].data();
+      rows[i].comb = comb[i].data();
       ptrs[i] = &rows[i];
     }
   }
@@ -277,7 +279,6 @@ Status ComputeStereoFast(const Context& ctx, const kernels::StereoParams& p, con
   const std::size_t npix = static_cast<std::size_t>(p.width) * p.height;
   const std::size_t rowvol = static_cast<std::size_t>(p.width) * g.dv;
   NRSLAM_RETURN_IF_ERROR(ws->flags.Resize(npix));
-  NRSLAM_RETURN_IF_ERROR(ws->right_disp.Resize(npix));
   w.lplanes.Resize(8 * g.lplane_stride);
   w.rplanes.Resize(8 * g.rplane_stride);
   w.ckpt.Resize(rowvol * g.nblocks);
@@ -295,7 +296,6 @@ Status ComputeStereoFast(const Context& ctx, const kernels::StereoParams& p, con
   b.lplanes = w.lplanes.ptr;
   b.rplanes = w.rplanes.ptr;
   b.flags = ws->flags.data();
-  b.right_disp = ws->right_disp.data();
   b.bu_pm = w.bu_pm.data();
   b.td_prev = nullptr;
   b.td_pm = w.td_pm.data();

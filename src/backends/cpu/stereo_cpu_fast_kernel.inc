@@ -827,21 +827,99 @@ NRSLAM_AI void FinishRowValues(const kernels::StereoParams& p, RowBuffers* s, in
   }
 }
 
+#if NRSLAM_LEVEL >= 1
+// VW / 4 bytes at p, widened to 32 bits.
+NRSLAM_AI VI LoadWiden32(const std::uint8_t* p) {
+#if NRSLAM_LEVEL == 2
+  return reinterpret_cast<VI>(_mm512_cvtepu8_epi32(_mm_loadu_si128(reinterpret_cast<const __m128i*>(p))));
+#else
+  return reinterpret_cast<VI>(_mm256_cvtepu8_epi32(_mm_loadl_epi64(reinterpret_cast<const __m128i*>(p))));
+#endif
+}
+// 32-bit gather of base[idx] (every index in range).
+NRSLAM_AI VI GatherI32(const std::int32_t* base, VI idx) {
+#if NRSLAM_LEVEL == 2
+  return reinterpret_cast<VI>(_mm512_i32gather_epi32(reinterpret_cast<__m512i>(idx), base, 4));
+#else
+  return reinterpret_cast<VI>(_mm256_i32gather_epi32(reinterpret_cast<const int*>(base), reinterpret_cast<__m256i>(idx), 4));
+#endif
+}
+#endif
+
+// Right-view entry of right pixel xr: its disparity index (-1 = none), or kRightRejected where
+// the right image is saturated (kernels::FinalizePixel's two reads of the right pixel in one).
+constexpr std::int32_t kRightRejected = std::numeric_limits<std::int32_t>::min();
+struct RightCombined {
+  const std::int32_t* comb;
+  int operator()(int xr) const { return comb[xr]; }  // read only where not saturated
+};
+
+// kernels::FinalizePixel for every pixel of a row (the same decisions: float operations in the
+// same order), VW / 4 pixels at a time with a gather of the right-view entries; the output row.
+NRSLAM_AI void FinalizeRow(const kernels::StereoParams& p, const RowBuffers* s, int w, const std::uint8_t* flags,
+                           const std::int32_t* comb, float* out_d, float* out_c, std::uint8_t* out_v) {
+  int x = 0;
+#if NRSLAM_LEVEL >= 1
+  constexpr int FL = VW / 4;
+  typedef std::uint8_t VB4 __attribute__((vector_size(FL)));
+  VI lane;
+  for (int l = 0; l < FL; ++l) lane[l] = l;
+  const VF nan = VF{} + std::numeric_limits<float>::quiet_NaN(), zero = VF{} + 0.0f;
+  const VF lr_max = VF{} + static_cast<float>(p.lr_max_diff);
+  for (; x + FL <= w; x += FL) {
+    VF d, c;
+    VI u;
+    std::memcpy(&d, s->disp + x, sizeof(VF));
+    std::memcpy(&c, s->conf + x, sizeof(VF));
+    std::memcpy(&u, s->uniq + x, sizeof(VI));
+    const VI f = LoadWiden32(flags + x);
+    VI ok = (u != 0) & ((f & kernels::kFlagLeftMask) == 0);
+    const VF xrf = __builtin_convertvector(lane + x, VF) - d;
+    const VI xr = __builtin_convertvector(xrf + 0.5f + 2048.0f, VI) - 2048;
+    const VI inside = (xr >= 0) & (xr < w);
+    const VI g = GatherI32(comb, inside ? xr : VI{});
+    ok &= ~(inside & (g == kRightRejected));
+    if (p.lr_check) {
+      const VF dr = __builtin_convertvector((g < 0 ? VI{} : g) + p.min_disp, VF);
+      const VF diff = d - dr;
+      const VF ad = diff < 0.0f ? -diff : diff;
+      ok &= inside & (g >= 0) & (ad <= lr_max);
+    }
+    const VF od = ok ? d : nan, oc = ok ? c : zero;
+    const VB4 ov = __builtin_convertvector(ok & 255, VB4);
+    std::memcpy(out_d + x, &od, sizeof(VF));
+    std::memcpy(out_c + x, &oc, sizeof(VF));
+    std::memcpy(out_v + x, &ov, sizeof(VB4));
+  }
+#endif
+  for (; x < w; ++x) {
+    kernels::WtaResult wr;
+    wr.disparity = s->disp[x];
+    wr.confidence = s->conf[x];
+    wr.best = s->wv[x];
+    wr.unique = s->uniq[x] != 0;
+    const bool ok = kernels::FinalizePixelWith(wr, x, flags, RightCombined{comb}, p);
+    out_d[x] = ok ? wr.disparity : std::numeric_limits<float>::quiet_NaN();
+    out_c[x] = ok ? wr.confidence : 0.0f;
+    out_v[x] = ok ? 255 : 0;
+  }
+}
+
 // Pass 2b: rows [ya, ya + R) of the block [y0, ...): horizontal paths, sum, winner-take-all,
-// right view, decision. The R rows are interleaved so that their dependency chains overlap.
+// right view, decision. The R rows are interleaved so that their dependency chains overlap
+// (4 rows for the right-to-left paths alone were slower: register spills).
 template <int NC, int R>
 void BlockRowsT(const Frame& fr, int y0, int ya, RowBuffers* const* bufs) {
   const RowConsts<NC> k(fr);
   const FastBuffers& b = *fr.b;
   const int w = k.w;
-  const std::size_t dv = k.dv;
   RowState<NC> rs[R];
   for (int i = 0; i < R; ++i) {
     const std::size_t rbase = static_cast<std::size_t>(ya + i - y0) * w;
     rs[i].y = ya + i;
-    rs[i].cost = b.blk_cost + rbase * dv;
-    rs[i].td = b.blk_td + rbase * dv;
-    rs[i].bu = b.blk_bu + rbase * dv;
+    rs[i].cost = b.blk_cost + rbase * k.dv;
+    rs[i].td = b.blk_td + rbase * k.dv;
+    rs[i].bu = b.blk_bu + rbase * k.dv;
     rs[i].grey = k.Grey(ya + i);
     rs[i].s = bufs[i];
     std::fill(bufs[i]->rk, bufs[i]->rk + w, static_cast<std::int16_t>(-1));
@@ -858,25 +936,13 @@ void BlockRowsT(const Frame& fr, int y0, int ya, RowBuffers* const* bufs) {
   for (int i = 0; i < R; ++i) {
     RowBuffers* s = bufs[i];
     const std::size_t row = static_cast<std::size_t>(ya + i) * w;
-    std::int16_t* rrow = b.right_disp + row;
-    const std::int16_t* rk = s->rk;
-    for (int xr = 0; xr < w; ++xr) rrow[xr] = rk[(w - 1) - xr];
-    FinishRowValues(p, s, w, s->disp, s->conf, s->uniq);
     const std::uint8_t* flags = b.flags + row;
-    float* out_d = fr.f->out_disparity + row;
-    float* out_c = fr.f->out_confidence + row;
-    std::uint8_t* out_v = fr.f->out_valid + row;
-    for (int x = 0; x < w; ++x) {
-      kernels::WtaResult wr;
-      wr.disparity = s->disp[x];
-      wr.confidence = s->conf[x];
-      wr.best = s->wv[x];
-      wr.unique = s->uniq[x] != 0;
-      const bool ok = kernels::FinalizePixel(wr, x, flags, rrow, p);
-      out_d[x] = ok ? wr.disparity : std::numeric_limits<float>::quiet_NaN();
-      out_c[x] = ok ? wr.confidence : 0.0f;
-      out_v[x] = ok ? 255 : 0;
-    }
+    const std::int16_t* rk = s->rk;
+    std::int32_t* comb = s->comb;
+    for (int xr = 0; xr < w; ++xr)
+      comb[xr] = (flags[xr] & kernels::kFlagRightSaturated) != 0 ? kRightRejected : rk[(w - 1) - xr];
+    FinishRowValues(p, s, w, s->disp, s->conf, s->uniq);
+    FinalizeRow(p, s, w, flags, comb, fr.f->out_disparity + row, fr.f->out_confidence + row, fr.f->out_valid + row);
   }
 }
 
