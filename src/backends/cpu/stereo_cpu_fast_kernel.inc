@@ -100,6 +100,22 @@ NRSLAM_AI int HMinB(VB v) {
   return v[0];
 #endif
 }
+template <int S, std::size_t... I>
+NRSLAM_AI VB XorLanesI(VB v, std::index_sequence<I...>) {
+  return __builtin_shufflevector(v, v, (I ^ S)...);
+}
+// The minimum of the bytes of v in every byte (a butterfly of lane swaps: the result stays in a
+// vector register, shorter latency than HMinB, its scalar transfer and a broadcast back).
+NRSLAM_AI VB BMinB(VB v) {
+  constexpr auto kI = std::make_index_sequence<VW>{};
+  if constexpr (VW >= 64) v = MinB(v, XorLanesI<32>(v, kI));
+  if constexpr (VW >= 32) v = MinB(v, XorLanesI<16>(v, kI));
+  v = MinB(v, XorLanesI<8>(v, kI));
+  v = MinB(v, XorLanesI<4>(v, kI));
+  v = MinB(v, XorLanesI<2>(v, kI));
+  v = MinB(v, XorLanesI<1>(v, kI));
+  return v;
+}
 NRSLAM_AI int HMinH(VH v) {
 #if NRSLAM_LEVEL >= 1
 #if NRSLAM_LEVEL == 2
@@ -568,7 +584,6 @@ void BlockVerticalT(const Frame& fr, int blk, int y0, int y1, int xa, int xb) {
 template <int NC>
 struct RowState {
   static constexpr int kCap = NC > 0 ? NC : kMaxChunks;
-  VB path[kCap];             // current horizontal path costs (registers when NC is known)
   VS win_cost[2 * kCap];     // right-view window (RowLeftToRight), dv lanes
   VS win_k[2 * kCap];
   alignas(64) std::uint16_t sum[2][kCap * VW];  // 4-path sums of pixels x (x & 1) and x - 1
@@ -579,7 +594,7 @@ struct RowState {
   const std::uint8_t* bu = nullptr;
   const std::uint8_t* grey = nullptr;  // padded left image at (0, y)
   RowBuffers* s = nullptr;
-  int pm = 0;
+  std::uint8_t* rl = nullptr;          // s->rl
 };
 
 // Invariants of the row pass (see VertConsts).
@@ -625,39 +640,71 @@ NRSLAM_AI int StepStartReg(const VertConsts<NC>& k, VB* st, const std::uint8_t* 
   return HMinB(vmin);
 }
 
-// Right-to-left path at pixel x, its costs kept (8 bits) for the left-to-right pass.
+// StepReg with the previous minimum in every lane of `pmv` (pm <= 62, so pm + p2 < 255 in a
+// byte); returns the new minimum in every lane. The chain from one step to the next (the
+// minimum) stays in vector registers.
 template <int NC>
-NRSLAM_AI void RowRightToLeft(const RowConsts<NC>& k, RowState<NC>& r, int x) {
+NRSLAM_AI VB StepRegV(const VertConsts<NC>& k, VB* st, const std::uint8_t* cost, VB pmv, int p2) {
+  const VB jump = pmv + SplatB(p2);
+  VB vmin = k.bigv, before = k.bigv, a = st[0];
+  for (int i = 0; i < k.nc; ++i) {
+    const VB after = i + 1 < k.nc ? st[i + 1] : k.bigv;
+    const VB t = MinB(MinB(a, MinB(ShiftUp(before, a), ShiftDown(a, after)) + k.p1v), jump);
+    VB l = LoadB(cost + i * VW) + (t - pmv);
+    if (i + 1 == k.nc && k.pad8) l = (l & k.keep) | k.padbig;
+    st[i] = l;
+    vmin = i == 0 ? l : MinB(vmin, l);
+    before = a;
+    a = after;
+  }
+  return BMinB(vmin);
+}
+template <int NC>
+NRSLAM_AI VB StepStartRegV(const VertConsts<NC>& k, VB* st, const std::uint8_t* cost) {
+  VB vmin = k.bigv;
+  for (int i = 0; i < k.nc; ++i) {
+    VB l = LoadB(cost + i * VW);
+    if (i + 1 == k.nc && k.pad8) l = (l & k.keep) | k.padbig;
+    st[i] = l;
+    vmin = i == 0 ? l : MinB(vmin, l);
+  }
+  return BMinB(vmin);
+}
+
+// Right-to-left path at pixel x (state `st`, minimum `pmv`), its costs kept (8 bits) for the
+// left-to-right pass.
+template <int NC>
+NRSLAM_AI void RowRightToLeft(const RowConsts<NC>& k, const RowState<NC>& r, VB* st, VB& pmv, int x) {
   const std::uint8_t* c = r.cost + x * k.dv;
   if (x == k.w - 1)
-    r.pm = StepStartReg<NC>(k, r.path, c);
+    pmv = StepStartRegV<NC>(k, st, c);
   else
-    r.pm = StepReg<NC>(k, r.path, c, r.pm, k.P2(r.grey[x], r.grey[x + 1]));
-  std::uint8_t* rl = r.s->rl + x * k.dv;
-  for (int i = 0; i < k.nc; ++i) StoreB(rl + i * VW, r.path[i]);
+    pmv = StepRegV<NC>(k, st, c, pmv, k.P2(r.grey[x], r.grey[x + 1]));
+  std::uint8_t* rl = r.rl + x * k.dv;
+  for (int i = 0; i < k.nc; ++i) StoreB(rl + i * VW, st[i]);
 }
 
 // Left-to-right path at pixel x and the complete sum (kept in r.sum[x & 1] for RowDecide, which
 // runs one pixel behind, so that the two independent chains overlap).
 template <int NC>
-NRSLAM_AI void RowLeftToRight(const RowConsts<NC>& k, RowState<NC>& r, int x) {
+NRSLAM_AI void RowLeftToRight(const RowConsts<NC>& k, RowState<NC>& r, VB* st, VB& pmv, int x) {
   const std::size_t dv = k.dv;
   constexpr int HW = VW / 2;
   const VH big16 = SplatH(0xFFFF);
   const std::uint8_t* c = r.cost + x * dv;
   if (x == 0)
-    r.pm = StepStartReg<NC>(k, r.path, c);
+    pmv = StepStartRegV<NC>(k, st, c);
   else
-    r.pm = StepReg<NC>(k, r.path, c, r.pm, k.P2(r.grey[x], r.grey[x - 1]));
+    pmv = StepRegV<NC>(k, st, c, pmv, k.P2(r.grey[x], r.grey[x - 1]));
   // The 4-path sum of pixel x; padding lanes 0xFFFF, so that no minimum below picks them.
   std::uint16_t* sx = r.sum[x & 1];
   VH vm = big16;
   {
     const std::uint8_t* td = r.td + x * dv;
     const std::uint8_t* bu = r.bu + x * dv;
-    const std::uint8_t* rl = r.s->rl + x * dv;
+    const std::uint8_t* rl = r.rl + x * dv;
     for (int i = 0; i < k.nc; ++i) {
-      const VB cc = r.path[i];
+      const VB cc = st[i];
       VH lo = (LoadWiden(td + i * VW) + LoadWiden(bu + i * VW)) + (LoadWiden(rl + i * VW) + WidenLo(cc));
       VH hi = (LoadWiden(td + i * VW + HW) + LoadWiden(bu + i * VW + HW)) + (LoadWiden(rl + i * VW + HW) + WidenHi(cc));
       if (i + 1 == k.nc && k.pad8) {  // padding lanes only in the last vector
@@ -922,13 +969,19 @@ void BlockRowsT(const Frame& fr, int y0, int ya, RowBuffers* const* bufs) {
     rs[i].bu = b.blk_bu + rbase * k.dv;
     rs[i].grey = k.Grey(ya + i);
     rs[i].s = bufs[i];
+    rs[i].rl = bufs[i]->rl;
     std::fill(bufs[i]->rk, bufs[i]->rk + w, static_cast<std::int16_t>(-1));
   }
+  // The horizontal path states and minima of the R rows, local (registers when NC is known).
+  VB path[R][RowState<NC>::kCap];
+  VB pmv[R];
   for (int x = w - 1; x >= 0; --x)
-    for (int i = 0; i < R; ++i) RowRightToLeft<NC>(k, rs[i], x);
+#pragma GCC unroll 2
+    for (int i = 0; i < R; ++i) RowRightToLeft<NC>(k, rs[i], path[i], pmv[i], x);
   for (int x = 0; x < w; ++x)
+#pragma GCC unroll 2
     for (int i = 0; i < R; ++i) {
-      RowLeftToRight<NC>(k, rs[i], x);
+      RowLeftToRight<NC>(k, rs[i], path[i], pmv[i], x);
       if (x > 0) RowDecide<NC>(k, rs[i], x - 1);
     }
   for (int i = 0; i < R; ++i) RowDecide<NC>(k, rs[i], w - 1);
