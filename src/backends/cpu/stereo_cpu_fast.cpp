@@ -330,7 +330,12 @@ Status ComputeStereoFast(const Context& ctx, const kernels::StereoParams& p, con
     t_census = since(t0);
     t0 = now();
     constexpr int kColumnGrain = 32;
-    tbb::parallel_for(tbb::blocked_range<int>(0, p.width, kColumnGrain), [&](const auto& r) {
+    // Wide column strips for the checkpoint pass (two per thread): each row of a strip starts
+    // with loads that miss the caches (census planes of a new row), which narrow strips pay
+    // often (1 thread, CPU time of the pass: strips of 32 columns 1.2-1.3x those of 320-640).
+    const int lanes_now = std::max(1, tbb::this_task_arena::max_concurrency());
+    const int bu_grain = std::max(kColumnGrain, (p.width + 2 * lanes_now * kColumnGrain - 1) / (2 * lanes_now * kColumnGrain) * kColumnGrain);
+    tbb::parallel_for(tbb::blocked_range<int>(0, p.width, bu_grain), [&](const auto& r) {
       AlignedBytes tmp;
       tmp.Resize(static_cast<std::size_t>(g.dv) + 64);
       kt->bottom_up(fr, r.begin(), r.end(), tmp.ptr);
