@@ -737,9 +737,13 @@ NRSLAM_AI void RowDecide(const RowConsts<NC>& k, RowState<NC>& r, int x) {
 #if NRSLAM_LEVEL == 2
   {
     const __m512i target = _mm512_set1_epi16(static_cast<short>(c1));
-    for (int j = nh - 1; j >= 0; --j) {
-      const unsigned m = _mm512_cmpeq_epi16_mask(reinterpret_cast<__m512i>(LoadH(sx + j * HW)), target);
-      best = m != 0 ? j * HW + __builtin_ctz(m) : best;
+    // Two 32-lane masks in one 64-bit mask (nh is even): one bit scan per 64 disparities.
+    for (int j = nh - 2; j >= 0; j -= 2) {
+      const __mmask64 m = _mm512_kunpackd(
+          _mm512_cmpeq_epi16_mask(reinterpret_cast<__m512i>(LoadH(sx + (j + 1) * HW)), target),
+          _mm512_cmpeq_epi16_mask(reinterpret_cast<__m512i>(LoadH(sx + j * HW)), target));
+      const std::uint64_t mm = _cvtmask64_u64(m);
+      best = mm != 0 ? j * HW + __builtin_ctzll(mm) : best;
     }
     const __m512i lo = _mm512_set1_epi16(static_cast<short>(best - 1)), two = _mm512_set1_epi16(2);
     const __m512i ones = _mm512_set1_epi16(-1), idx0 = reinterpret_cast<__m512i>(lane_idx);
