@@ -334,7 +334,8 @@ Status ComputeStereoFast(const Context& ctx, const kernels::StereoParams& p, con
     // with loads that miss the caches (census planes of a new row), which narrow strips pay
     // often (1 thread, CPU time of the pass: strips of 32 columns 1.2-1.3x those of 320-640).
     const int lanes_now = std::max(1, tbb::this_task_arena::max_concurrency());
-    const int bu_grain = std::max(kColumnGrain, (p.width + 2 * lanes_now * kColumnGrain - 1) / (2 * lanes_now * kColumnGrain) * kColumnGrain);
+    const int strip_unit = 2 * lanes_now * kColumnGrain;
+    const int bu_grain = std::max(kColumnGrain, (p.width + strip_unit - 1) / strip_unit * kColumnGrain);
     tbb::parallel_for(tbb::blocked_range<int>(0, p.width, bu_grain), [&](const auto& r) {
       AlignedBytes tmp;
       tmp.Resize(static_cast<std::size_t>(g.dv) + 64);

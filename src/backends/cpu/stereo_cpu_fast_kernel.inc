@@ -892,7 +892,8 @@ NRSLAM_AI VI GatherI32(const std::int32_t* base, VI idx) {
 #if NRSLAM_LEVEL == 2
   return reinterpret_cast<VI>(_mm512_i32gather_epi32(reinterpret_cast<__m512i>(idx), base, 4));
 #else
-  return reinterpret_cast<VI>(_mm256_i32gather_epi32(reinterpret_cast<const int*>(base), reinterpret_cast<__m256i>(idx), 4));
+  return reinterpret_cast<VI>(
+      _mm256_i32gather_epi32(reinterpret_cast<const int*>(base), reinterpret_cast<__m256i>(idx), 4));
 #endif
 }
 #endif
