@@ -17,10 +17,13 @@
 //          --emdq-threshold PX (EMDQ's inlier threshold H; default 0 = EMDQ's own 20 px * scale;
 //          negative = the evaluation threshold below), --emdq-decision PX (EMDQ's final decision
 //          threshold Hd; default 0 = H; negative = the evaluation threshold), --mask-out FILE, --out-png FILE, --json FILE, --seed S,
-//          --emdq-preset default|local-affine|authors-cpp|authors-matlab (EmdqOptions presets),
+//          --emdq-dump FILE (per match: GT label, EMDQ decision, p, e^2 and the refinement's p, e^2, leverage, xA yA xB yB),
+//          --emdq-preset default|local-affine|rigid|authors-cpp|authors-matlab (EmdqOptions presets),
 //          --emdq-option NAME=VALUE (an EmdqOptions field: r1p_distance_tolerance, r1p_support_radius_px,
 //          r1p_support_radius_rel_3d, r1p_min_local_inliers, refine_iterations, refine_neighbours,
-//          refine_ridge, refine_require_em, refine_confidence, refine_robust_noise, min_inliers, threshold_px,
+//          refine_ridge, refine_require_em, refine_confidence, refine_robust_noise, refine_model (0 affine,
+//          1 projective), refine_bandwidth_cap, refine_projective_ridge, refine_robust_sigma,
+//          refine_outlier_density_scale, min_inliers, threshold_px,
 //          kernel_radius_px).
 // A match is a GT inlier when its transfer error is < 3 px (homography) or its Sampson distance is
 // < 2 px (fundamental). OpenCV's methods use the same threshold, confidence 0.999 and 10000 iterations.
@@ -59,7 +62,7 @@ constexpr int kMaxIterations = 10000;
 
 struct Args {
   std::string image_a, image_b, homography, fundamental, pts, model, model_type = "homography";
-  std::string mask_out, out_png, json, sequence, features = "orb";
+  std::string mask_out, out_png, json, sequence, features = "orb", emdq_dump;
   int frame_i = -1, frame_j = -1;
   double scale = 0;
   double emdq_threshold = 0;  // px; 0 = EMDQ's own 20 px * scale; < 0 = the evaluation threshold (3 or 2 px)
@@ -157,6 +160,7 @@ int main(int argc, char** argv) {
     else if (k == "--emdq-option") a.emdq_options.push_back(next());
     else if (k == "--emdq-preset") a.emdq_preset = next();
     else if (k == "--mask-out") a.mask_out = next();
+    else if (k == "--emdq-dump") a.emdq_dump = next();
     else if (k == "--out-png") a.out_png = next();
     else if (k == "--json") a.json = next();
     else if (k == "--features") a.features = next();
@@ -175,7 +179,7 @@ int main(int argc, char** argv) {
           "       nrslam_match_eval --synthetic OUTLIER_RATIO [--num N] [--dims 2|3]\n"
           "       nrslam_match_eval --sequence DIR --frames I J\n"
           "  [--scale S] [--features orb|sift|akaze|native-orb] [--mask-out FILE] [--out-png FILE] [--json FILE] [--seed S]\n"
-          "  [--emdq-threshold PX] [--emdq-decision PX] [--emdq-preset default|local-affine|authors-cpp|authors-matlab]\n"
+          "  [--emdq-threshold PX] [--emdq-decision PX] [--emdq-preset default|local-affine|rigid|authors-cpp|authors-matlab]\n"
           "  [--emdq-option NAME=VALUE ...]\n");
       return 0;
     } else Fail("unknown argument '" + k + "' (try --help)");
@@ -367,10 +371,11 @@ int main(int argc, char** argv) {
   // ---- EMDQ (X1 = image A, X2 = image B; the field maps B into A) ----
   EmdqOptions eo;
   if (a.emdq_preset == "local-affine") eo = EmdqOptions::LocalAffine();
+  else if (a.emdq_preset == "rigid") eo = EmdqOptions::Rigid();
   else if (a.emdq_preset == "authors-cpp") eo = EmdqOptions::AuthorsCpp();
   else if (a.emdq_preset == "authors-matlab") eo = EmdqOptions::AuthorsMatlab();
   else if (a.emdq_preset != "default")
-    Fail("--emdq-preset must be default, local-affine, authors-cpp or authors-matlab, got '" + a.emdq_preset + "'");
+    Fail("--emdq-preset must be default, local-affine, rigid, authors-cpp or authors-matlab, got '" + a.emdq_preset + "'");
   eo.seed = a.seed;
   eo.scale = a.scale;
   if (!img_a.empty()) {
@@ -433,6 +438,11 @@ int main(int argc, char** argv) {
     else if (name == "refine_require_em") eo.refine_require_em = v != 0;
     else if (name == "refine_confidence") eo.refine_confidence = v;
     else if (name == "refine_robust_noise") eo.refine_robust_noise = v != 0;
+    else if (name == "refine_model") eo.refine_model = v != 0 ? nrslam::EmdqRefineModel::kProjective : nrslam::EmdqRefineModel::kAffine;
+    else if (name == "refine_bandwidth_cap") eo.refine_bandwidth_cap = v;
+    else if (name == "refine_robust_sigma") eo.refine_robust_sigma = v != 0;
+    else if (name == "refine_outlier_density_scale") eo.refine_outlier_density_scale = v;
+    else if (name == "refine_projective_ridge") eo.refine_projective_ridge = v;
     else if (name == "min_inliers") eo.min_inliers = static_cast<int>(v);
     else if (name == "threshold_px") eo.threshold_px = v;
     else if (name == "kernel_radius_px") eo.kernel_radius_px = v;
@@ -464,12 +474,26 @@ int main(int argc, char** argv) {
        << ", \"iterations\": " << (er.ok() ? er->iterations : 0) << ", \"r1p_trials\": " << (er.ok() ? er->r1p_trials : 0)
        << ", \"preset\": \"" << a.emdq_preset << "\", \"r1p_distance_tolerance\": " << eo.r1p_distance_tolerance
        << ", \"r1p_support_radius_px\": " << eo.r1p_support_radius_px << ", \"refine_iterations\": " << eo.refine_iterations
-       << ", \"refine_iterations_run\": " << (er.ok() ? er->refine_iterations : 0)
+       << ", \"refine_model\": \"" << nrslam::ToString(eo.refine_model) << "\", \"refine_bandwidth_cap\": "
+       << eo.refine_bandwidth_cap << ", \"refine_iterations_run\": " << (er.ok() ? er->refine_iterations : 0)
        << ", \"threads\": " << emdq->context().num_threads() << (me.error.empty() ? "" : ", \"error\": \"" + me.error + "\"")
        << "}";
     me.params = ps.str();
   }
   methods.push_back(me);
+  // --emdq-dump FILE: per match "gt inlier p error2 refined_p refined_error2 refined_leverage" and a
+  // header line with the noise variance of the refinement's test.
+  if (!a.emdq_dump.empty() && er.ok()) {
+    std::ofstream f(a.emdq_dump);
+    f << "# threshold " << er->threshold << " refined_noise_sigma2 " << er->refined_noise_sigma2 << " refined_sigma2 "
+      << er->refined_sigma2 << "\n";
+    const bool refined = !er->refined_p.empty();
+    for (std::size_t i = 0; i < n; ++i)
+      f << (have_gt ? int(gt[i]) : -1) << " " << int(er->inlier[i]) << " " << er->p[i] << " " << er->error2[i] << " "
+        << (refined ? er->refined_p[i] : 0.0) << " " << (refined ? er->refined_error2[i] : 0.0) << " "
+        << (refined ? er->refined_leverage[i] : 0.0) << " " << xa[i].x << " " << xa[i].y << " " << xb[i].x << " " << xb[i].y << "\n";
+    if (!f) Fail("cannot write " + a.emdq_dump, 1);
+  }
 
   // ---- OpenCV USAC_MAGSAC and RANSAC on the same matches ----
   if (!(a.synthetic && a.dims == 3)) {

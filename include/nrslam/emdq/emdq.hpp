@@ -45,6 +45,13 @@ enum class EmdqNormaliser {
 };
 NRSLAM_EXPORT std::string_view ToString(EmdqNormaliser n);
 
+// Field model of the leave-one-out refinement of the decision (EmdqOptions::refine_model).
+enum class EmdqRefineModel {
+  kAffine,      // x1 ~ A x2 + b (2D and 3D)
+  kProjective,  // 2D: x1 ~ (A x2 + b) / (1 + c^T x2), a local homography (8 dof); 3D uses the affine
+};
+NRSLAM_EXPORT std::string_view ToString(EmdqRefineModel m);
+
 struct NRSLAM_EXPORT EmdqOptions {
   // ---- 2D scale (pixels) --------------------------------------------------------------------------
   // Image scale factor of the pixel thresholds. > 0: used as is. 0: from image_width/height when both
@@ -148,6 +155,29 @@ struct NRSLAM_EXPORT EmdqOptions {
   bool refine_require_em = false;
   double refine_confidence = 0.999;  // In [0, 1); 0 = no noise test (chi2_2(0.999) = 13.8)
   bool refine_robust_noise = true;
+  // Local model of the refinement. kProjective (2D only; 3D keeps the affine): a weighted
+  // leave-one-out homography x1 ~ (A u + b) / (1 + c^T u), u = x2 - x2_i, fitted linearly
+  // (inhomogeneous DLT in coordinates centred at match i and divided by h_i, then one pass re-weighted
+  // by 1 / (1 + c^T u)^2 toward the geometric error), A shrunk toward mu_i R_i and the normalised
+  // perspective term c h_i toward 0 by refine_projective_ridge (refine_ridge is the affine's; A and
+  // c are nearly collinear, so the projective ridge must be small). Exact for a planar scene at
+  // any bandwidth, so refine_bandwidth_cap can exceed 1. Falls back to the affine fit of the same
+  // match when its neighbourhood holds fewer than 8 effective neighbours (W^2 / sum w^2), the solve
+  // is not finite, or 1 + c^T u <= 0.25 at a weighted neighbour (the fit's horizon crosses it).
+  EmdqRefineModel refine_model = EmdqRefineModel::kAffine;
+  // Bandwidth cap: h_i <= refine_bandwidth_cap * r (also h_i when fewer than refine_neighbours
+  // inliers are in the graph lists). 1 = the EM kernel radius. > 0, finite
+  double refine_bandwidth_cap = 1.0;
+  double refine_projective_ridge = 1e-6;  // >= 0, finite
+  // true: the refinement's M-step takes sigma^2 = D * (median of e^2 / (1 + lev) over the current
+  // inliers) / chi2_D median instead of the posterior-weighted mean, so matches far off the local
+  // fit (mismatch clusters, a contaminated first fit) lose their weight in the next fit. false: the
+  // mixture's mean (LocalAffine).
+  bool refine_robust_sigma = false;
+  // The refinement's posterior uses the outlier density a * refine_outlier_density_scale (a: the
+  // EM's). > 1 sharpens the posterior: with a = 1e-5 / scale^2 (about 1 / image area) a match up to
+  // ~3.7 sigma off keeps p > 0.5 and full weight in the next fit. > 0, finite
+  double refine_outlier_density_scale = 1.0;
 
   // ---- Dense field --------------------------------------------------------------------------------
   // Field queries blend the k nearest EMDQ inliers (authors: all N). >= 1
@@ -169,6 +199,13 @@ struct NRSLAM_EXPORT EmdqOptions {
   // pairs, lower recall than the defaults on sparse non-rigid synthetic sets (>= 85 % outliers,
   // N = 500).
   static EmdqOptions LocalAffine();
+  // For rigid planar or near-planar scenes scored against a tight (few px) ground truth:
+  // LocalAffine with the local projective model of the refinement (refine_model = kProjective,
+  // refine_projective_ridge 1e-6) over a wider bandwidth (refine_neighbours 40, cap 4 r; robust
+  // noise test at 0.999 as LocalAffine). Measured in docs/emdq.md "Rigid preset": F1 >= USAC_MAGSAC
+  // on graf 1->2, 1->3, adam, city and boat and on the two tissue pairs; not on graf 1->4 nor on the
+  // non-planar kampa pair.
+  static EmdqOptions Rigid();
 
   // Names the first bad field, e.g. "EmdqOptions.threshold_px = -1: must be > 0".
   Status Validate() const;

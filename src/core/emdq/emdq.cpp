@@ -37,6 +37,14 @@ std::string_view ToString(EmdqNormaliser n) {
   return "unknown";
 }
 
+std::string_view ToString(EmdqRefineModel m) {
+  switch (m) {
+    case EmdqRefineModel::kAffine: return "affine";
+    case EmdqRefineModel::kProjective: return "projective";
+  }
+  return "unknown";
+}
+
 EmdqOptions EmdqOptions::AuthorsCpp() {
   EmdqOptions o;
   o.normaliser = EmdqNormaliser::kAuthorsCpp;
@@ -54,6 +62,15 @@ EmdqOptions EmdqOptions::LocalAffine() {
   o.refine_require_em = false;
   o.refine_confidence = 0.999;
   o.refine_robust_noise = true;
+  return o;
+}
+
+EmdqOptions EmdqOptions::Rigid() {
+  EmdqOptions o = LocalAffine();
+  o.refine_model = EmdqRefineModel::kProjective;
+  o.refine_neighbours = 40;
+  o.refine_bandwidth_cap = 4.0;
+  o.refine_projective_ridge = 1e-6;
   return o;
 }
 
@@ -116,6 +133,15 @@ Status EmdqOptions::Validate() const {
   NRSLAM_OPTION_GE(kOwner, refine_ridge, 0);
   NRSLAM_OPTION_GE(kOwner, refine_confidence, 0);
   NRSLAM_OPTION_LT(kOwner, refine_confidence, 1);
+  if (refine_model != EmdqRefineModel::kAffine && refine_model != EmdqRefineModel::kProjective)
+    return InvalidArgument(detail::FieldMessage(kOwner, "refine_model", static_cast<int>(refine_model),
+                                                "kAffine or kProjective"));
+  NRSLAM_OPTION_FINITE(kOwner, refine_bandwidth_cap);
+  NRSLAM_OPTION_GT(kOwner, refine_bandwidth_cap, 0);
+  NRSLAM_OPTION_FINITE(kOwner, refine_outlier_density_scale);
+  NRSLAM_OPTION_GT(kOwner, refine_outlier_density_scale, 0);
+  NRSLAM_OPTION_FINITE(kOwner, refine_projective_ridge);
+  NRSLAM_OPTION_GE(kOwner, refine_projective_ridge, 0);
   NRSLAM_OPTION_GE(kOwner, neighbours, 1);
   NRSLAM_OPTION_GE(kOwner, max_iterations, 1);
   NRSLAM_OPTION_GE(kOwner, stop_tolerance, 0);
@@ -410,6 +436,107 @@ struct RefineArgs {
   bool authors = false;
 };
 
+// Leave-one-out local homography of match i (EmdqRefineModel::kProjective, 2D): in coordinates
+// centred at match i and divided by the bandwidth h (u = (x2_j - x2_i) / h, v = (x1_j - x1_i) / h),
+// v ~ (A u + b) / (1 + c^T u) fitted linearly (inhomogeneous DLT, h33 = 1: the denominator is 1 at
+// the predicted point), weights w_j / W, then once more with the weights divided by (1 + c^T u_j)^2
+// (the algebraic residual is the geometric one times the denominator). Ridges: refine_ridge on A
+// toward the EM similarity A0 (as the affine fit), refine_projective_ridge on c toward 0. The
+// prediction at u = 0 is b, so e^2 = h^2 |b|^2; the variance factor is the mean over the two axes of
+// sum_k l_k^2, l_k the equivalent kernel of b over the 2n observation rows. Returns false (the caller
+// keeps the affine fit) with fewer than 8 effective neighbours, a non-finite solve, or a denominator
+// <= 0.25 at a weighted neighbour.
+bool FitProjective2D(const RefineArgs& a, const EmdqOptions& opt, int i, const std::int32_t* ids, const double* w,
+                     double h2, const Eigen::Matrix3d& A0, double* e2_out, double* lev_out) {
+  using M8 = Eigen::Matrix<double, 8, 8>;
+  using V8 = Eigen::Matrix<double, 8, 1>;
+  double W = 0, W2 = 0;
+  for (int t = 0; t < a.m2; ++t)
+    if (w[t] > 0) {
+      W += w[t];
+      W2 += w[t] * w[t];
+    }
+  if (!(W > 1e-300) || W * W < 8 * W2) return false;
+  const double inv = 1.0 / std::sqrt(h2);
+  const ke::V3 x1i = a.x1[i], x2i = a.x2[i];
+  // One ridge for A and c: A and c are nearly collinear regressors (-v u^T ~ -(A u) u^T), so a ridge on
+  // A alone moves the fit along that direction (a 1e-3 ridge costs tens of px at the strong end of a
+  // perspective), hence a small default.
+  const double lam_a = opt.refine_projective_ridge + 1e-12, lam_c = lam_a;
+  V8 th = V8::Zero(), th_w = V8::Zero();  // th_w: the solution whose denominators weight the pass
+  M8 M;
+  V8 rhs;
+  Eigen::LDLT<M8> ldlt;
+  auto rows = [&](int t, const V8& tw, V8& rx, V8& ry, double& vx, double& vy, double& wt) {
+    const int j = ids[t];
+    const double ux = (a.x2[j].x - x2i.x) * inv, uy = (a.x2[j].y - x2i.y) * inv;
+    vx = (a.x1[j].x - x1i.x) * inv;
+    vy = (a.x1[j].y - x1i.y) * inv;
+    rx << ux, uy, 1, 0, 0, 0, -vx * ux, -vx * uy;
+    ry << 0, 0, 0, ux, uy, 1, -vy * ux, -vy * uy;
+    const double den = 1 + tw[6] * ux + tw[7] * uy;
+    wt = w[t] / W / (den * den);
+    return den;
+  };
+  V8 rx, ry;
+  double vx, vy, wt;
+  for (int pass = 0; pass < 2; ++pass) {
+    th_w = th;
+    M.setZero();
+    rhs.setZero();
+    for (int t = 0; t < a.m2; ++t) {
+      if (!(w[t] > 0)) continue;
+      const double den = rows(t, th_w, rx, ry, vx, vy, wt);
+      if (!(den > 0.25)) {
+        if (w[t] > 1e-9 * W) return false;
+        continue;
+      }
+      M.noalias() += wt * (rx * rx.transpose() + ry * ry.transpose());
+      rhs.noalias() += wt * (vx * rx + vy * ry);
+    }
+    for (int k : {0, 1, 3, 4}) M(k, k) += lam_a;
+    rhs(0) += lam_a * A0(0, 0);
+    rhs(1) += lam_a * A0(0, 1);
+    rhs(3) += lam_a * A0(1, 0);
+    rhs(4) += lam_a * A0(1, 1);
+    M(6, 6) += lam_c;
+    M(7, 7) += lam_c;
+    M(2, 2) += 1e-12;
+    M(5, 5) += 1e-12;
+    ldlt.compute(M);
+    if (ldlt.info() != Eigen::Success) return false;
+    th = ldlt.solve(rhs);
+    if (!th.allFinite()) return false;
+  }
+  // The final fit's horizon must not cross a weighted neighbour.
+  for (int t = 0; t < a.m2; ++t) {
+    if (!(w[t] > 1e-9 * W)) continue;
+    const int j = ids[t];
+    const double den = 1 + th[6] * (a.x2[j].x - x2i.x) * inv + th[7] * (a.x2[j].y - x2i.y) * inv;
+    if (!(den > 0.25)) return false;
+  }
+  V8 e = V8::Zero();
+  e[2] = 1;
+  const V8 g1 = ldlt.solve(e);
+  e[2] = 0;
+  e[5] = 1;
+  const V8 g2 = ldlt.solve(e);
+  double s1 = 0, s2 = 0;
+  for (int t = 0; t < a.m2; ++t) {
+    if (!(w[t] > 0)) continue;
+    const double den = rows(t, th_w, rx, ry, vx, vy, wt);
+    if (!(den > 0.25)) continue;
+    const double l1x = wt * g1.dot(rx), l1y = wt * g1.dot(ry), l2x = wt * g2.dot(rx), l2y = wt * g2.dot(ry);
+    s1 += l1x * l1x + l1y * l1y;
+    s2 += l2x * l2x + l2y * l2y;
+  }
+  const double e2 = h2 * (th[2] * th[2] + th[5] * th[5]), lev = 0.5 * (s1 + s2);
+  if (!std::isfinite(e2) || !std::isfinite(lev)) return false;
+  *e2_out = e2;
+  *lev_out = lev;
+  return true;
+}
+
 // Host-side local affine refinement (EmdqOptions::refine_*): a second EM whose field model is the
 // leave-one-out weighted least-squares affine map of each match's graph neighbours. Same code for
 // both backends (it runs after the EM loop, on its downloaded results).
@@ -426,6 +553,8 @@ void RefineAffine(const Context& ctx, const EmdqOptions& opt, const RefineArgs& 
   }
   double sigma2 = a.sigma2, gamma = a.gamma;
   const int k_bw = opt.refine_neighbours;
+  const bool projective = opt.refine_model == EmdqRefineModel::kProjective && a.dims == 2;
+  const double h2_max = a.r2 * opt.refine_bandwidth_cap * opt.refine_bandwidth_cap;
   int it = 0;
   for (it = 1; it <= opt.refine_iterations; ++it) {
     std::copy(p.begin(), p.end(), p_prev.begin());
@@ -436,7 +565,7 @@ void RefineAffine(const Context& ctx, const EmdqOptions& opt, const RefineArgs& 
           const std::size_t off = static_cast<std::size_t>(i) * a.m2;
           const std::int32_t* ids = a.nb_ids + off;
           const double* d2 = a.nb_d2 + off;
-          double h2 = a.r2;
+          double h2 = h2_max;
           if (k_bw > 0) {
             // Adaptive bandwidth: the k-th nearest current inlier in X2 (at most r).
             cand.clear();
@@ -444,7 +573,7 @@ void RefineAffine(const Context& ctx, const EmdqOptions& opt, const RefineArgs& 
               if (ids[t] >= 0 && ids[t] != i && p_prev[ids[t]] > 0.5) cand.push_back(d2[t]);
             if (static_cast<int>(cand.size()) >= k_bw) {
               std::nth_element(cand.begin(), cand.begin() + (k_bw - 1), cand.end());
-              h2 = std::min(a.r2, std::max(cand[k_bw - 1], 1e-12 * a.r2));
+              h2 = std::min(h2_max, std::max(cand[k_bw - 1], 1e-12 * a.r2));
             }
           }
           const ke::V3 x1i = a.x1[i], x2i = a.x2[i];
@@ -504,6 +633,13 @@ void RefineAffine(const Context& ctx, const EmdqOptions& opt, const RefineArgs& 
             e2[i] = a.e2_em[i];
             lev[i] = 0;
           }
+          if (projective) {
+            double pe2 = 0, plev = 0;
+            if (FitProjective2D(a, opt, i, ids, w.data(), h2, A0[i], &pe2, &plev)) {
+              e2[i] = pe2;
+              lev[i] = plev;
+            }
+          }
         }
       });
     });
@@ -517,8 +653,22 @@ void RefineAffine(const Context& ctx, const EmdqOptions& opt, const RefineArgs& 
       if (p_prev[i] > 0.5 && e2[i] < a.H2) ++good;
     }
     sigma2 = std::max(spe / std::max(sp, 1e-300), 1e-12 * a.H2);
+    if (opt.refine_robust_sigma) {
+      // sigma^2 = D s_n^2 with s_n^2 the median of e^2 / (1 + lev) over the current inliers / the
+      // chi^2_D median: matches far off the fit no longer widen the Gaussian, so they lose their
+      // weight in the next fit (an M-estimator on the local model).
+      std::vector<double> z;
+      for (int i = 0; i < n; ++i)
+        if (p_prev[i] > 0.5 && e2[i] < a.H2) z.push_back(e2[i] / (1 + lev[i]));
+      if (z.size() >= 2) {
+        std::nth_element(z.begin(), z.begin() + z.size() / 2, z.end());
+        sigma2 = std::max(a.dims * z[z.size() / 2] / (a.dims == 2 ? 1.3862943611198906 : 2.3659738843753377),
+                          1e-12 * a.H2);
+      }
+    }
     gamma = std::clamp(static_cast<double>(good) / n, opt.gamma_min, opt.gamma_max);
-    const double c = backends::emdq::OutlierTerm(a.outlier_density, sigma2, gamma, a.dims, a.authors);
+    const double c = backends::emdq::OutlierTerm(a.outlier_density * opt.refine_outlier_density_scale, sigma2, gamma,
+                                                 a.dims, a.authors);
     double dp = 0;
     for (int i = 0; i < n; ++i) {
       p[i] = ke::Posterior(e2[i], sigma2, c, opt.p_floor);

@@ -1,0 +1,228 @@
+// EMDQ on rigid planar scenes: the local projective (homography) model of the leave-one-out
+// refinement (EmdqOptions::refine_model = kProjective, refine_bandwidth_cap) and the Rigid() preset.
+// docs/emdq.md "Rigid preset".
+#include <Eigen/Dense>
+#include <catch2/catch.hpp>
+#include <cmath>
+#include <limits>
+#include <random>
+
+#include "nrslam/emdq/emdq.hpp"
+#include "nrslam/emdq/synthetic.hpp"
+#include "support/test_support.hpp"
+
+using namespace nrslam;
+
+namespace {
+
+struct Pair {
+  std::vector<Eigen::Vector2d> x1, x2;
+  std::vector<int> label;  // 1 inlier, 0 gross outlier, 2 + k member of mismatch cluster k
+};
+
+Eigen::Vector2d Apply(const Eigen::Matrix3d& H, const Eigen::Vector2d& x) {
+  const Eigen::Vector3d p = H * x.homogeneous();
+  return p.head<2>() / p.z();
+}
+
+// A planar scene under strong perspective (the MAGSAC "adam" homography, x1 ~ H x2: the local scale
+// changes by about x2 across the frame) with n_in inliers (noise px per axis), n_clusters clusters of
+// `cluster_size` mutually consistent mismatches (all members of a cluster are shifted by the same
+// 8-15 px vector off the homography, within 25 px of the cluster's centre in X2: a local fit through
+// them follows them) and n_out gross outliers (> 40 px off).
+Pair PlanarWithClusters(int n_in, int n_clusters, int cluster_size, int n_out, double noise, std::uint64_t seed) {
+  Eigen::Matrix3d H;
+  H << 4.5663421375731392, 0.13277587806759031, -566.39993060908751, 1.0716655877084331, 2.9098554624375348,
+      -349.19085622748565, 0.0055600501458398744, 0.00011047941262746575, 1;
+  std::mt19937_64 rng(seed);
+  std::uniform_real_distribution<double> ux(150, 520), uy(40, 420), ang(0, 2 * M_PI), off(8, 15), cr(0, 25);
+  std::uniform_real_distribution<double> ox(50, 500), oy(10, 450);
+  std::normal_distribution<double> nz(0, noise);
+  Pair p;
+  auto add = [&](const Eigen::Vector2d& a, const Eigen::Vector2d& b, int l) {
+    p.x1.push_back(a);
+    p.x2.push_back(b);
+    p.label.push_back(l);
+  };
+  for (int i = 0; i < n_in; ++i) {
+    const Eigen::Vector2d x2(ux(rng), uy(rng));
+    add(Apply(H, x2) + Eigen::Vector2d(nz(rng), nz(rng)), x2, 1);
+  }
+  for (int k = 0; k < n_clusters; ++k) {
+    const Eigen::Vector2d c(ux(rng), uy(rng));
+    const double a = ang(rng), o = off(rng);
+    const Eigen::Vector2d shift = o * Eigen::Vector2d(std::cos(a), std::sin(a));
+    for (int m = 0; m < cluster_size; ++m) {
+      const double b = ang(rng), r = cr(rng);
+      const Eigen::Vector2d x2 = c + r * Eigen::Vector2d(std::cos(b), std::sin(b));
+      add(Apply(H, x2) + shift + Eigen::Vector2d(nz(rng), nz(rng)), x2, 2 + k);
+    }
+  }
+  for (int i = 0; i < n_out; ++i) {
+    const Eigen::Vector2d x2(ux(rng), uy(rng));
+    const Eigen::Vector2d f = Apply(H, x2);
+    Eigen::Vector2d x1;
+    do x1 = Eigen::Vector2d(ox(rng), oy(rng));
+    while ((x1 - f).norm() < 40);
+    add(x1, x2, 0);
+  }
+  std::vector<int> order(p.x1.size());
+  for (std::size_t i = 0; i < order.size(); ++i) order[i] = static_cast<int>(i);
+  std::shuffle(order.begin(), order.end(), rng);
+  Pair q;
+  for (int i : order) {
+    q.x1.push_back(p.x1[i]);
+    q.x2.push_back(p.x2[i]);
+    q.label.push_back(p.label[i]);
+  }
+  return q;
+}
+
+struct Counts {
+  int inliers = 0, kept_inliers = 0, cluster = 0, kept_cluster = 0, kept_outliers = 0;
+};
+
+Counts Count(const Pair& p, const std::vector<std::uint8_t>& m) {
+  Counts c;
+  for (std::size_t i = 0; i < m.size(); ++i) {
+    if (p.label[i] == 1) {
+      ++c.inliers;
+      c.kept_inliers += m[i];
+    } else if (p.label[i] >= 2) {
+      ++c.cluster;
+      c.kept_cluster += m[i];
+    } else {
+      c.kept_outliers += m[i];
+    }
+  }
+  return c;
+}
+
+Expected<EmdqResult> Run(const EmdqOptions& o, const Pair& p) {
+  auto e = Emdq::Create(test::CpuContext(), o);
+  if (!e.ok()) return e.status();
+  return e->Compute2D(p.x1, p.x2);
+}
+
+}  // namespace
+
+TEST_CASE("emdq local projective refinement rejects mismatch clusters on a planar perspective scene", "[emdq]") {
+  // 150 inliers (0.5 px noise), 5 clusters of 6 consistent mismatches 8-15 px off, 40 gross outliers.
+  const Pair p = PlanarWithClusters(150, 5, 6, 40, 0.5, 11);
+  auto ra = Run(EmdqOptions::LocalAffine(), p);
+  REQUIRE(ra.ok());
+  const Counts ca = Count(p, ra->inlier);
+  auto rr = Run(EmdqOptions::Rigid(), p);
+  REQUIRE(rr.ok());
+  const Counts cr = Count(p, rr->inlier);
+  INFO("LocalAffine keeps " << ca.kept_inliers << " / " << ca.inliers << " inliers, " << ca.kept_cluster << " / "
+                            << ca.cluster << " cluster members, " << ca.kept_outliers << " gross outliers");
+  INFO("Rigid keeps " << cr.kept_inliers << " / " << cr.inliers << " inliers, " << cr.kept_cluster << " / "
+                      << cr.cluster << " cluster members, " << cr.kept_outliers << " gross outliers; noise sigma "
+                      << std::sqrt(rr->refined_noise_sigma2) << " px");
+  // The local affine fit over 10 inliers follows the clusters (their members support each other).
+  CHECK(ca.kept_cluster >= 25);  // measured 30 of 30
+  // The wide local homography (40 inliers, up to 4 r) keeps every inlier and (measured) one cluster
+  // member of 30, no gross outlier. It is a least-squares fit: larger clusters pull it (8 members:
+  // 18 of 40 kept, docs/emdq.md), so this is not a full rejection guarantee.
+  CHECK(cr.kept_inliers == cr.inliers);
+  CHECK(cr.kept_cluster <= 2);
+  CHECK(cr.kept_outliers == 0);
+  // Same EM stage as LocalAffine: the refinement only changes the decision.
+  CHECK(rr->p == ra->p);
+  CHECK(rr->r1p_inlier == ra->r1p_inlier);
+}
+
+TEST_CASE("emdq local projective fit is exact on a noise-free homography at any bandwidth", "[emdq]") {
+  // No noise, no outliers: the leave-one-out homography reproduces every match to rounding, where the
+  // affine fit over the same wide bandwidth is off by the perspective (several px).
+  const Pair p = PlanarWithClusters(120, 0, 0, 0, 0.0, 5);
+  EmdqOptions o = EmdqOptions::Rigid();
+  o.refine_confidence = 0;  // compare the residuals themselves
+  o.refine_ridge = 0;
+  o.refine_projective_ridge = 0;
+  auto rp = Run(o, p);
+  REQUIRE(rp.ok());
+  EmdqOptions oa = o;
+  oa.refine_model = EmdqRefineModel::kAffine;
+  auto ra = Run(oa, p);
+  REQUIRE(ra.ok());
+  double max_p = 0, max_a = 0;
+  for (std::size_t i = 0; i < p.x1.size(); ++i) {
+    max_p = std::max(max_p, std::sqrt(rp->refined_error2[i]));
+    max_a = std::max(max_a, std::sqrt(ra->refined_error2[i]));
+  }
+  INFO("max leave-one-out residual: projective " << max_p << " px, affine " << max_a << " px");
+  CHECK(max_p < 1e-6);
+  CHECK(max_a > 1.0);
+  CHECK(rp->num_inliers == static_cast<int>(p.x1.size()));
+}
+
+TEST_CASE("emdq projective refinement: options validated, 3D uses the affine, defaults unchanged", "[emdq]") {
+  auto bad = [](auto set, const char* field) {
+    EmdqOptions b = EmdqOptions::Rigid();
+    set(b);
+    auto e = Emdq::Create(test::CpuContext(), b);
+    REQUIRE(!e.ok());
+    CHECK(e.status().code() == StatusCode::kInvalidArgument);
+    CHECK_THAT(e.status().message(), Catch::Contains(field));
+  };
+  bad([](EmdqOptions& b) { b.refine_bandwidth_cap = 0; }, "refine_bandwidth_cap");
+  bad([](EmdqOptions& b) { b.refine_bandwidth_cap = std::numeric_limits<double>::infinity(); }, "refine_bandwidth_cap");
+  bad([](EmdqOptions& b) { b.refine_projective_ridge = -1; }, "refine_projective_ridge");
+  bad([](EmdqOptions& b) { b.refine_projective_ridge = std::numeric_limits<double>::quiet_NaN(); },
+      "refine_projective_ridge");
+  bad([](EmdqOptions& b) { b.refine_model = static_cast<EmdqRefineModel>(7); }, "refine_model");
+  REQUIRE(EmdqOptions::Rigid().Validate().ok());
+  CHECK(EmdqOptions{}.refine_model == EmdqRefineModel::kAffine);
+  CHECK(EmdqOptions{}.refine_bandwidth_cap == 1.0);
+  CHECK(ToString(EmdqRefineModel::kProjective) == "projective");
+
+  // 3D: kProjective is the affine fit (same results bit for bit).
+  SyntheticMatchOptions so = SyntheticMatchOptions3D();
+  so.num_matches = 400;
+  so.outlier_ratio = 0.5;
+  so.seed = 3;
+  const SyntheticMatches m = MakeSyntheticMatches(so, 3);
+  EmdqOptions op = EmdqOptions::Rigid(), oa = op;
+  oa.refine_model = EmdqRefineModel::kAffine;
+  auto ep = Emdq::Create(test::CpuContext(), op).value();
+  auto ea = Emdq::Create(test::CpuContext(), oa).value();
+  const auto r3p = ep.Compute3D(m.x1, m.x2).value();
+  const auto r3a = ea.Compute3D(m.x1, m.x2).value();
+  CHECK(r3p.inlier == r3a.inlier);
+  CHECK(r3p.refined_error2 == r3a.refined_error2);
+
+  // Deterministic: two runs give the same decision and residuals.
+  const Pair p = PlanarWithClusters(100, 3, 6, 30, 0.7, 2);
+  auto r1 = Run(EmdqOptions::Rigid(), p).value();
+  auto r2 = Run(EmdqOptions::Rigid(), p).value();
+  CHECK(r1.inlier == r2.inlier);
+  CHECK(r1.refined_error2 == r2.refined_error2);
+}
+
+TEST_CASE("emdq projective refinement never crashes or returns NaN on small, duplicated and degenerate inputs",
+          "[emdq]") {
+  auto e = Emdq::Create(test::CpuContext(), EmdqOptions::Rigid()).value();
+  std::mt19937_64 rng(7);
+  std::uniform_real_distribution<double> u(0, 100);
+  for (int c = 0; c < 30; ++c) {
+    const int n = 15 + c;
+    std::vector<Eigen::Vector2d> a(n), b(n);
+    for (int i = 0; i < n; ++i) {
+      a[i] = {u(rng), u(rng)};
+      // Shifted copies, collinear points and duplicates.
+      b[i] = (i % 3 == 0) ? a[i] + Eigen::Vector2d(5, -3) : (i % 3 == 1 ? Eigen::Vector2d(a[i].x(), 50) : a[0]);
+    }
+    auto r = e.Compute2D(a, b);
+    if (!r.ok()) {
+      CHECK((r.status().code() == StatusCode::kNotConverged || r.status().code() == StatusCode::kInvalidArgument));
+      continue;
+    }
+    for (int i = 0; i < n; ++i) {
+      REQUIRE(std::isfinite(r->refined_p[i]));
+      REQUIRE(std::isfinite(r->refined_error2[i]));
+      REQUIRE(std::isfinite(r->refined_leverage[i]));
+    }
+  }
+}
