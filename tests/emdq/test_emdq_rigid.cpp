@@ -4,8 +4,11 @@
 #include <Eigen/Dense>
 #include <catch2/catch.hpp>
 #include <cmath>
+#include <fstream>
 #include <limits>
 #include <random>
+#include <sstream>
+#include <string>
 
 #include "nrslam/emdq/emdq.hpp"
 #include "nrslam/emdq/synthetic.hpp"
@@ -224,5 +227,39 @@ TEST_CASE("emdq projective refinement never crashes or returns NaN on small, dup
       REQUIRE(std::isfinite(r->refined_error2[i]));
       REQUIRE(std::isfinite(r->refined_leverage[i]));
     }
+  }
+}
+
+TEST_CASE("emdq Rigid on the MAGSAC homography pairs: F1 at least USAC_MAGSAC's", "[emdq][data]") {
+  auto dir = test::DataPath("magsac_annotated_pairs/homography", "EMDQ Rigid on the MAGSAC homography pairs");
+  if (!dir) return;
+  // USAC_MAGSAC's F1 measured by nrslam_match_eval on the same matches and GT (docs/emdq.md).
+  for (const auto& [name, magsac_f1] : {std::pair<std::string, double>{"adam", 1.0}, {"city", 1.0}, {"boat", 0.8488}}) {
+    std::ifstream f(*dir + "/" + name + "_pts.txt"), fm(*dir + "/" + name + "_model.txt");
+    REQUIRE(f);
+    REQUIRE(fm);
+    Eigen::Matrix3d H;  // x_A ~ H x_B
+    for (int i = 0; i < 9; ++i) fm >> H(i / 3, i % 3);
+    Pair p;
+    std::string line;
+    while (std::getline(f, line)) {
+      std::istringstream is(line);
+      double v[7];
+      bool ok = true;
+      for (double& x : v) ok = ok && static_cast<bool>(is >> x);
+      if (!ok) continue;
+      p.x1.emplace_back(v[0] / v[2], v[1] / v[2]);
+      p.x2.emplace_back(v[3] / v[5], v[4] / v[5]);
+      p.label.push_back((Apply(H, p.x2.back()) - p.x1.back()).norm() < 3.0 ? 1 : 0);
+    }
+    REQUIRE(p.x1.size() >= 20);
+    auto r = Run(EmdqOptions::Rigid(), p);
+    INFO(name << ": " << (r.ok() ? "ok" : r.status().ToString()));
+    REQUIRE(r.ok());
+    const Counts c = Count(p, r->inlier);
+    const int tp = c.kept_inliers, fp = c.kept_outliers + c.kept_cluster, fn = c.inliers - c.kept_inliers;
+    const double f1 = 2.0 * tp / (2.0 * tp + fp + fn);
+    INFO("Rigid F1 " << f1 << " (USAC_MAGSAC " << magsac_f1 << ")");
+    CHECK(f1 >= magsac_f1 - 1e-9);  // measured adam 1.000, city 1.000, boat 0.854
   }
 }
