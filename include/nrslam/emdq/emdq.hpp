@@ -147,7 +147,8 @@ struct NRSLAM_EXPORT EmdqOptions {
   // 0 = off (the EM decision, the authors' rule).
   int refine_iterations = 0;       // at most; stops like the EM (mean |p - p_prev| < stop_tolerance). >= 0
   // Adaptive bandwidth: h_i = distance (in X2) to the refine_neighbours-th nearest current inlier
-  // among i's graph neighbours, at most the EM kernel radius r; 0 = h_i = r. >= 0
+  // among i's graph neighbours, at most refine_bandwidth_cap * r (r: the EM kernel radius; the cap is
+  // 1 by default); 0 = h_i = that cap. >= 0
   int refine_neighbours = 10;
   double refine_ridge = 1e-3;      // >= 0
   // true: an inlier must also have the EM's p > 0.5; false: the refined posterior alone decides
