@@ -23,7 +23,8 @@
 //          r1p_support_radius_rel_3d, r1p_min_local_inliers, refine_iterations, refine_neighbours,
 //          refine_ridge, refine_require_em, refine_confidence, refine_robust_noise, refine_model (0 affine,
 //          1 projective), refine_bandwidth_cap, refine_projective_ridge, refine_robust_sigma,
-//          refine_outlier_density_scale, min_inliers, threshold_px,
+//          refine_outlier_density_scale, refine_epipolar_confidence, refine_planar_factor,
+//          min_inliers, threshold_px,
 //          kernel_radius_px).
 // A match is a GT inlier when its transfer error is < 3 px (homography) or its Sampson distance is
 // < 2 px (fundamental). OpenCV's methods use the same threshold, confidence 0.999 and 10000 iterations.
@@ -442,6 +443,8 @@ int main(int argc, char** argv) {
     else if (name == "refine_bandwidth_cap") eo.refine_bandwidth_cap = v;
     else if (name == "refine_robust_sigma") eo.refine_robust_sigma = v != 0;
     else if (name == "refine_outlier_density_scale") eo.refine_outlier_density_scale = v;
+    else if (name == "refine_epipolar_confidence") eo.refine_epipolar_confidence = v;
+    else if (name == "refine_planar_factor") eo.refine_planar_factor = v;
     else if (name == "refine_projective_ridge") eo.refine_projective_ridge = v;
     else if (name == "min_inliers") eo.min_inliers = static_cast<int>(v);
     else if (name == "threshold_px") eo.threshold_px = v;
@@ -475,7 +478,8 @@ int main(int argc, char** argv) {
        << ", \"preset\": \"" << a.emdq_preset << "\", \"r1p_distance_tolerance\": " << eo.r1p_distance_tolerance
        << ", \"r1p_support_radius_px\": " << eo.r1p_support_radius_px << ", \"refine_iterations\": " << eo.refine_iterations
        << ", \"refine_model\": \"" << nrslam::ToString(eo.refine_model) << "\", \"refine_bandwidth_cap\": "
-       << eo.refine_bandwidth_cap << ", \"refine_iterations_run\": " << (er.ok() ? er->refine_iterations : 0)
+       << eo.refine_bandwidth_cap << ", \"epipolar_readmitted\": " << (er.ok() ? er->epipolar_readmitted : 0)
+       << ", \"refine_iterations_run\": " << (er.ok() ? er->refine_iterations : 0)
        << ", \"threads\": " << emdq->context().num_threads() << (me.error.empty() ? "" : ", \"error\": \"" + me.error + "\"")
        << "}";
     me.params = ps.str();

@@ -263,3 +263,88 @@ TEST_CASE("emdq Rigid on the MAGSAC homography pairs: F1 at least USAC_MAGSAC's"
     CHECK(f1 >= magsac_f1 - 1e-9);  // measured adam 1.000, city 1.000, boat 0.854
   }
 }
+
+TEST_CASE("emdq epipolar re-admission keeps parallax matches of a rigid non-planar scene", "[emdq]") {
+  // Two pinhole views (f = 500 px, 640 x 480), the second camera 0.3 m to the side and rotated 2
+  // degrees, of points on a wall at 4 m (even indices) and at random depths 3-6 m in front of it (odd
+  // indices): disparities of 25-50 px that jump from point to point, which no smooth 2D field
+  // follows. 300 true matches (0.5 px noise) and 60 gross outliers.
+  std::mt19937_64 rng(21);
+  std::uniform_real_distribution<double> uu(40, 600), uv(40, 440), uz(3, 6), ox(0, 640), oy(0, 480);
+  std::normal_distribution<double> nz(0, 0.5);
+  const double f = 500, cx = 320, cy = 240, a = 2.0 * M_PI / 180;
+  Eigen::Matrix3d R;
+  R << std::cos(a), 0, std::sin(a), 0, 1, 0, -std::sin(a), 0, std::cos(a);
+  const Eigen::Vector3d t(-0.3, 0.02, 0);
+  Pair p;
+  for (int i = 0; i < 360; ++i) {
+    const double zr = uz(rng);
+    const double z = i % 2 == 0 ? 4.0 : zr;
+    const Eigen::Vector2d xa(uu(rng), uv(rng));
+    const Eigen::Vector3d X((xa.x() - cx) / f * z, (xa.y() - cy) / f * z, z);
+    const Eigen::Vector3d Y = R * X + t;
+    Eigen::Vector2d xb(f * Y.x() / Y.z() + cx, f * Y.y() / Y.z() + cy);
+    if (i < 300) {
+      p.x1.push_back(xa + Eigen::Vector2d(nz(rng), nz(rng)));
+      p.x2.push_back(xb + Eigen::Vector2d(nz(rng), nz(rng)));
+      p.label.push_back(1);
+    } else {
+      Eigen::Vector2d o;
+      do o = Eigen::Vector2d(ox(rng), oy(rng));
+      while ((o - xa).norm() < 60);
+      p.x1.push_back(o);
+      p.x2.push_back(xb);
+      p.label.push_back(0);
+    }
+  }
+  EmdqOptions o = EmdqOptions::Rigid();
+  o.image_width = 640;
+  o.image_height = 480;
+  auto r0 = Run(o, p);
+  REQUIRE(r0.ok());
+  CHECK(r0->epipolar_readmitted == 0);  // off in Rigid()
+  EmdqOptions oe = o;
+  oe.refine_epipolar_confidence = 0.99;
+  // Half the inliers lie on one wall: the planarity guard (median transfer error of one homography)
+  // calls this scene planar and skips the test; without the guard the F test re-admits them.
+  auto rg = Run(oe, p);
+  REQUIRE(rg.ok());
+  CHECK(rg->epipolar_readmitted == -1);
+  oe.refine_planar_factor = 0;
+  auto re = Run(oe, p);
+  REQUIRE(re.ok());
+  const Counts c0 = Count(p, r0->inlier), ce = Count(p, re->inlier);
+  INFO("Rigid keeps " << c0.kept_inliers << " / " << c0.inliers << " (" << c0.kept_outliers << " outliers); with the "
+                      << "epipolar test " << ce.kept_inliers << " (" << ce.kept_outliers << " outliers), "
+                      << re->epipolar_readmitted << " re-admitted");
+  CHECK(re->epipolar_readmitted > 0);
+  CHECK(ce.kept_inliers > c0.kept_inliers);
+  CHECK(ce.kept_outliers <= c0.kept_outliers + 2);
+  CHECK(re->num_inliers == ce.kept_inliers + ce.kept_outliers);
+  // The refinement itself is unchanged; only rejected matches can be re-admitted.
+  CHECK(re->refined_p == r0->refined_p);
+  for (std::size_t i = 0; i < p.x1.size(); ++i)
+    if (r0->inlier[i]) CHECK(re->inlier[i]);
+
+  // On a plane the test is skipped (a homography explains the inliers).
+  const Pair pl = PlanarWithClusters(150, 0, 0, 40, 0.5, 4);
+  EmdqOptions op = o;
+  op.refine_epipolar_confidence = 0.99;
+  auto rp = Run(op, pl);
+  REQUIRE(rp.ok());
+  CHECK(rp->epipolar_readmitted == -1);
+
+  auto bad = [](auto set, const char* field) {
+    EmdqOptions b = EmdqOptions::Rigid();
+    set(b);
+    auto e = Emdq::Create(test::CpuContext(), b);
+    REQUIRE(!e.ok());
+    CHECK(e.status().code() == StatusCode::kInvalidArgument);
+    CHECK_THAT(e.status().message(), Catch::Contains(field));
+  };
+  bad([](EmdqOptions& b) { b.refine_epipolar_confidence = 1.0; }, "refine_epipolar_confidence");
+  bad([](EmdqOptions& b) { b.refine_epipolar_confidence = -0.1; }, "refine_epipolar_confidence");
+  bad([](EmdqOptions& b) { b.refine_planar_factor = -1; }, "refine_planar_factor");
+  bad([](EmdqOptions& b) { b.refine_planar_factor = std::numeric_limits<double>::infinity(); }, "refine_planar_factor");
+  bad([](EmdqOptions& b) { b.refine_outlier_density_scale = 0; }, "refine_outlier_density_scale");
+}

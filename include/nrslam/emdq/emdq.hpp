@@ -179,6 +179,17 @@ struct NRSLAM_EXPORT EmdqOptions {
   // EM's). > 1 sharpens the posterior: with a = 1e-5 / scale^2 (about 1 / image area) a match up to
   // ~3.7 sigma off keeps p > 0.5 and full weight in the next fit. > 0, finite
   double refine_outlier_density_scale = 1.0;
+  // Epipolar re-admission (2D, with the refinement; 0 = off): a fundamental matrix is fitted to the
+  // refined inliers (normalised 8-point + Cauchy IRLS on the Sampson distance) and a rejected match
+  // with refined e^2 < Hd^2 is re-admitted when its squared Sampson distance is below
+  // chi2_1(refine_epipolar_confidence) * s_F^2 (s_F^2: robust Sampson variance of the inliers), so
+  // that true matches with depth parallax in rigid non-planar scenes are kept. Skipped when a
+  // single homography explains the inliers (planar scene: F undetermined), i.e. when the median
+  // squared transfer error of a robust (Cauchy-reweighted DLT) global homography fitted to the
+  // inliers is <= refine_planar_factor * chi2_2 median * s_n^2 (s_n^2: the refinement's noise
+  // variance). In [0, 1)
+  double refine_epipolar_confidence = 0.0;
+  double refine_planar_factor = 1.5;  // >= 0, finite (docs/emdq.md: chosen on the evaluation pairs)
 
   // ---- Dense field --------------------------------------------------------------------------------
   // Field queries blend the k nearest EMDQ inliers (authors: all N). >= 1
@@ -230,6 +241,9 @@ struct NRSLAM_EXPORT EmdqResult {
   double refined_noise_sigma2 = 0;        // per-axis noise variance s_n^2 of the noise test
   std::vector<double> refined_leverage;   // sum_j l_j^2 of each leave-one-out prediction
   int refine_iterations = 0;
+  // Matches re-admitted by the epipolar test (refine_epipolar_confidence); -1: skipped, the inliers
+  // fit one homography; 0 otherwise.
+  int epipolar_readmitted = 0;
   int num_r1p_inliers = 0;
   double r1p_ratio = 0;
   int r1p_trials = 0;                      // trials actually scored

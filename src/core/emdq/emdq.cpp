@@ -138,6 +138,10 @@ Status EmdqOptions::Validate() const {
                                                 "kAffine or kProjective"));
   NRSLAM_OPTION_FINITE(kOwner, refine_bandwidth_cap);
   NRSLAM_OPTION_GT(kOwner, refine_bandwidth_cap, 0);
+  NRSLAM_OPTION_GE(kOwner, refine_epipolar_confidence, 0);
+  NRSLAM_OPTION_FINITE(kOwner, refine_planar_factor);
+  NRSLAM_OPTION_GE(kOwner, refine_planar_factor, 0);
+  NRSLAM_OPTION_LT(kOwner, refine_epipolar_confidence, 1);
   NRSLAM_OPTION_FINITE(kOwner, refine_outlier_density_scale);
   NRSLAM_OPTION_GT(kOwner, refine_outlier_density_scale, 0);
   NRSLAM_OPTION_FINITE(kOwner, refine_projective_ridge);
@@ -698,6 +702,132 @@ void RefineAffine(const Context& ctx, const EmdqOptions& opt, const RefineArgs& 
   res->refine_iterations = std::min(it, opt.refine_iterations);
 }
 
+// Epipolar re-admission after the refined decision (EmdqOptions::refine_epipolar_confidence, 2D):
+// for rigid non-planar scenes, where true matches with parallax sit far off any smooth 2D field.
+// A fundamental matrix x1^T F x2 = 0 is fitted to the refined inliers (Hartley-normalised 8-point,
+// rank 2, then 3 Cauchy-reweighted passes on the Sampson distance); a rejected match with
+// e_refined^2 < Hd^2 is re-admitted when its squared Sampson distance is below chi2_1(c) s_F^2,
+// s_F^2 = median Sampson^2 of the inliers / 0.455 (the chi2_1 median). Skipped (returns -1) when a
+// single homography explains the inliers (robust fit: median transfer^2 <= refine_planar_factor x
+// the refinement's noise variance x chi2_2 median): on a plane F is not determined. Returns the
+// number of matches re-admitted.
+int EpipolarReadmit(const EmdqOptions& opt, const std::vector<ke::V3>& x1, const std::vector<ke::V3>& x2, double Hd2,
+                    EmdqResult* res) {
+  const int n = static_cast<int>(x1.size());
+  std::vector<int> S;
+  for (int i = 0; i < n; ++i)
+    if (res->inlier[i]) S.push_back(i);
+  if (S.size() < 16) return 0;
+  // Hartley normalisation of both point sets (over the inliers).
+  auto norm_of = [&](const std::vector<ke::V3>& x) {
+    double cx = 0, cy = 0;
+    for (int i : S) {
+      cx += x[i].x;
+      cy += x[i].y;
+    }
+    cx /= S.size();
+    cy /= S.size();
+    double md = 0;
+    for (int i : S) md += std::hypot(x[i].x - cx, x[i].y - cy);
+    md /= S.size();
+    const double sc = md > 0 ? std::sqrt(2.0) / md : 1.0;
+    Eigen::Matrix3d T;
+    T << sc, 0, -sc * cx, 0, sc, -sc * cy, 0, 0, 1;
+    return T;
+  };
+  const Eigen::Matrix3d T1 = norm_of(x1), T2 = norm_of(x2);
+  auto hom = [](const ke::V3& v) { return Eigen::Vector3d(v.x, v.y, 1.0); };
+  double med_h2 = 0;
+  // Planarity: the global homography x1 ~ G x2 on the inliers (normalised DLT, then 3 Cauchy-reweighted
+  // passes on the transfer error, so that a few mismatches among the inliers do not decide).
+  {
+    std::vector<double> hw(n, 1.0);
+    std::vector<double> t2;
+    for (int pass = 0; pass < 4; ++pass) {
+      Eigen::Matrix<double, 9, 9> M = Eigen::Matrix<double, 9, 9>::Zero();
+      for (int i : S) {
+        const Eigen::Vector3d a = T1 * hom(x1[i]), b = T2 * hom(x2[i]);
+        Eigen::Matrix<double, 9, 1> r1, r2;
+        r1 << 0, 0, 0, -b.x(), -b.y(), -1, a.y() * b.x(), a.y() * b.y(), a.y();
+        r2 << b.x(), b.y(), 1, 0, 0, 0, -a.x() * b.x(), -a.x() * b.y(), -a.x();
+        M.noalias() += hw[i] * (r1 * r1.transpose() + r2 * r2.transpose());
+      }
+      Eigen::SelfAdjointEigenSolver<Eigen::Matrix<double, 9, 9>> es(M);
+      const Eigen::Matrix<double, 9, 1> g = es.eigenvectors().col(0);
+      Eigen::Matrix3d G;
+      G << g(0), g(1), g(2), g(3), g(4), g(5), g(6), g(7), g(8);
+      G = T1.inverse() * G * T2;
+      t2.clear();
+      std::vector<double> all(n, 1e300);
+      for (int i : S) {
+        const Eigen::Vector3d q = G * hom(x2[i]);
+        all[i] = q.z() != 0 ? (q.head<2>() / q.z() - Eigen::Vector2d(x1[i].x, x1[i].y)).squaredNorm() : 1e300;
+        t2.push_back(all[i]);
+      }
+      std::vector<double> tm = t2;
+      std::nth_element(tm.begin(), tm.begin() + tm.size() / 2, tm.end());
+      const double s2 = std::max(tm[tm.size() / 2], 1e-12);
+      for (int i : S) hw[i] = 1.0 / (1.0 + all[i] / s2);
+    }
+    std::nth_element(t2.begin(), t2.begin() + t2.size() / 2, t2.end());
+    med_h2 = t2[t2.size() / 2];
+    if (med_h2 <= opt.refine_planar_factor * res->refined_noise_sigma2 * 1.3862943611198906) return -1;
+  }
+  // F by the normalised 8-point algorithm, then Cauchy IRLS on the Sampson distance.
+  auto sampson2 = [&](const Eigen::Matrix3d& F, int i) {
+    const Eigen::Vector3d a = hom(x1[i]), b = hom(x2[i]);
+    const Eigen::Vector3d Fb = F * b, Fta = F.transpose() * a;
+    const double e = a.dot(Fb), den = Fb.head<2>().squaredNorm() + Fta.head<2>().squaredNorm();
+    return den > 0 ? e * e / den : 1e300;
+  };
+  std::vector<double> wgt(n, 1.0);
+  Eigen::Matrix3d F = Eigen::Matrix3d::Zero();
+  for (int pass = 0; pass < 4; ++pass) {
+    Eigen::Matrix<double, 9, 9> M = Eigen::Matrix<double, 9, 9>::Zero();
+    for (int i : S) {
+      const Eigen::Vector3d a = T1 * hom(x1[i]), b = T2 * hom(x2[i]);
+      Eigen::Matrix<double, 9, 1> r;
+      r << a.x() * b.x(), a.x() * b.y(), a.x(), a.y() * b.x(), a.y() * b.y(), a.y(), b.x(), b.y(), 1;
+      M.noalias() += wgt[i] * r * r.transpose();
+    }
+    Eigen::SelfAdjointEigenSolver<Eigen::Matrix<double, 9, 9>> es(M);
+    const Eigen::Matrix<double, 9, 1> f = es.eigenvectors().col(0);
+    Eigen::Matrix3d Fn;
+    Fn << f(0), f(1), f(2), f(3), f(4), f(5), f(6), f(7), f(8);
+    Eigen::JacobiSVD<Eigen::Matrix3d> svd(Fn, Eigen::ComputeFullU | Eigen::ComputeFullV);
+    Eigen::Vector3d sv = svd.singularValues();
+    sv(2) = 0;
+    Fn = svd.matrixU() * sv.asDiagonal() * svd.matrixV().transpose();
+    F = T1.transpose() * Fn * T2;
+    if (!F.allFinite()) return 0;
+    std::vector<double> d2;
+    for (int i : S) d2.push_back(sampson2(F, i));
+    std::nth_element(d2.begin(), d2.begin() + d2.size() / 2, d2.end());
+    const double s2 = std::max(d2[d2.size() / 2] / 0.4549364231195724, 1e-12);
+    for (int i : S) wgt[i] = 1.0 / (1.0 + sampson2(F, i) / s2);
+  }
+  std::vector<double> d2;
+  for (int i : S) d2.push_back(sampson2(F, i));
+  std::nth_element(d2.begin(), d2.begin() + d2.size() / 2, d2.end());
+  const double sF2 = std::max(d2[d2.size() / 2] / 0.4549364231195724, 1e-12);
+  // chi2_1 quantile: x = (erf^-1(c))^2 * 2, by bisection on erf(sqrt(x / 2)).
+  double lo = 0, hi = 100;
+  for (int k = 0; k < 100; ++k) {
+    const double m = 0.5 * (lo + hi);
+    (std::erf(std::sqrt(m / 2)) < opt.refine_epipolar_confidence ? lo : hi) = m;
+  }
+  const double tau2 = 0.5 * (lo + hi) * sF2;
+  int added = 0;
+  for (int i = 0; i < n; ++i) {
+    if (res->inlier[i] || !(res->refined_error2[i] < Hd2)) continue;
+    if (sampson2(F, i) < tau2) {
+      res->inlier[i] = 1;
+      ++added;
+    }
+  }
+  return added;
+}
+
 // NRSLAM_EMDQ_PROFILE=1: wall time of each stage of Run, printed to stderr per call.
 bool EmdqProfileOn() {
   static const bool on = detail::EnvFlag("NRSLAM_EMDQ_PROFILE");
@@ -1172,6 +1302,12 @@ Expected<EmdqResult> Emdq::Impl::Run(std::vector<ke::V3> p1, std::vector<ke::V3>
     res.num_inliers += res.inlier[i];
     res.error2_normalised[i] = e2[i] / H2;
     std::copy(dq_v[i].v, dq_v[i].v + 8, res.dq[i].begin());
+  }
+
+  if (d == 2 && opt.refine_iterations > 0 && opt.refine_epipolar_confidence > 0) {
+    const int added = EpipolarReadmit(opt, p1, p2, Hd2, &res);
+    res.epipolar_readmitted = added;
+    if (added > 0) res.num_inliers += added;
   }
 
   // Keep the field.
