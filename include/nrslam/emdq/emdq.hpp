@@ -45,6 +45,13 @@ enum class EmdqNormaliser {
 };
 NRSLAM_EXPORT std::string_view ToString(EmdqNormaliser n);
 
+// Field model of the leave-one-out refinement of the decision (EmdqOptions::refine_model).
+enum class EmdqRefineModel {
+  kAffine,      // x1 ~ A x2 + b (2D and 3D)
+  kProjective,  // 2D: x1 ~ (A x2 + b) / (1 + c^T x2), a local homography (8 dof); 3D uses the affine
+};
+NRSLAM_EXPORT std::string_view ToString(EmdqRefineModel m);
+
 struct NRSLAM_EXPORT EmdqOptions {
   // ---- 2D scale (pixels) --------------------------------------------------------------------------
   // Image scale factor of the pixel thresholds. > 0: used as is. 0: from image_width/height when both
@@ -140,7 +147,8 @@ struct NRSLAM_EXPORT EmdqOptions {
   // 0 = off (the EM decision, the authors' rule).
   int refine_iterations = 0;       // at most; stops like the EM (mean |p - p_prev| < stop_tolerance). >= 0
   // Adaptive bandwidth: h_i = distance (in X2) to the refine_neighbours-th nearest current inlier
-  // among i's graph neighbours, at most the EM kernel radius r; 0 = h_i = r. >= 0
+  // among i's graph neighbours, at most refine_bandwidth_cap * r (r: the EM kernel radius; the cap is
+  // 1 by default); 0 = h_i = that cap. >= 0
   int refine_neighbours = 10;
   double refine_ridge = 1e-3;      // >= 0
   // true: an inlier must also have the EM's p > 0.5; false: the refined posterior alone decides
@@ -148,6 +156,40 @@ struct NRSLAM_EXPORT EmdqOptions {
   bool refine_require_em = false;
   double refine_confidence = 0.999;  // In [0, 1); 0 = no noise test (chi2_2(0.999) = 13.8)
   bool refine_robust_noise = true;
+  // Local model of the refinement. kProjective (2D only; 3D keeps the affine): a weighted
+  // leave-one-out homography x1 ~ (A u + b) / (1 + c^T u), u = x2 - x2_i, fitted linearly
+  // (inhomogeneous DLT in coordinates centred at match i and divided by h_i, then one pass re-weighted
+  // by 1 / (1 + c^T u)^2 toward the geometric error), A shrunk toward mu_i R_i and the normalised
+  // perspective term c h_i toward 0 by refine_projective_ridge (refine_ridge is the affine's; A and
+  // c are nearly collinear, so the projective ridge must be small). Exact for a planar scene at
+  // any bandwidth, so refine_bandwidth_cap can exceed 1. Falls back to the affine fit of the same
+  // match when its neighbourhood holds fewer than 8 effective neighbours (W^2 / sum w^2), the solve
+  // is not finite, or 1 + c^T u <= 0.25 at a weighted neighbour (the fit's horizon crosses it).
+  EmdqRefineModel refine_model = EmdqRefineModel::kAffine;
+  // Bandwidth cap: h_i <= refine_bandwidth_cap * r (also h_i when fewer than refine_neighbours
+  // inliers are in the graph lists). 1 = the EM kernel radius. > 0, finite
+  double refine_bandwidth_cap = 1.0;
+  double refine_projective_ridge = 1e-6;  // >= 0, finite
+  // true: the refinement's M-step takes sigma^2 = D * (median of e^2 / (1 + lev) over the current
+  // inliers) / chi2_D median instead of the posterior-weighted mean, so matches far off the local
+  // fit (mismatch clusters, a contaminated first fit) lose their weight in the next fit. false: the
+  // mixture's mean (LocalAffine).
+  bool refine_robust_sigma = false;
+  // The refinement's posterior uses the outlier density a * refine_outlier_density_scale (a: the
+  // EM's). > 1 sharpens the posterior: with a = 1e-5 / scale^2 (about 1 / image area) a match up to
+  // ~3.7 sigma off keeps p > 0.5 and full weight in the next fit. > 0, finite
+  double refine_outlier_density_scale = 1.0;
+  // Epipolar re-admission (2D, with the refinement; 0 = off): a fundamental matrix is fitted to the
+  // refined inliers (normalised 8-point + Cauchy IRLS on the Sampson distance) and a rejected match
+  // with refined e^2 < Hd^2 is re-admitted when its squared Sampson distance is below
+  // chi2_1(refine_epipolar_confidence) * s_F^2 (s_F^2: robust Sampson variance of the inliers), so
+  // that true matches with depth parallax in rigid non-planar scenes are kept. Skipped when a
+  // single homography explains the inliers (planar scene: F undetermined), i.e. when the median
+  // squared transfer error of a robust (Cauchy-reweighted DLT) global homography fitted to the
+  // inliers is <= refine_planar_factor * chi2_2 median * s_n^2 (s_n^2: the refinement's noise
+  // variance). In [0, 1)
+  double refine_epipolar_confidence = 0.0;
+  double refine_planar_factor = 1.5;  // >= 0, finite (docs/emdq.md: chosen on the evaluation pairs)
 
   // ---- Dense field --------------------------------------------------------------------------------
   // Field queries blend the k nearest EMDQ inliers (authors: all N). >= 1
@@ -169,6 +211,13 @@ struct NRSLAM_EXPORT EmdqOptions {
   // pairs, lower recall than the defaults on sparse non-rigid synthetic sets (>= 85 % outliers,
   // N = 500).
   static EmdqOptions LocalAffine();
+  // For rigid planar or near-planar scenes scored against a tight (few px) ground truth:
+  // LocalAffine with the local projective model of the refinement (refine_model = kProjective,
+  // refine_projective_ridge 1e-6) over a wider bandwidth (refine_neighbours 40, cap 4 r; robust
+  // noise test at 0.999 as LocalAffine). Measured in docs/emdq.md "Rigid preset": F1 >= USAC_MAGSAC
+  // on graf 1->2, 1->3, adam, city and boat and on the two tissue pairs; not on graf 1->4 nor on the
+  // non-planar kampa pair.
+  static EmdqOptions Rigid();
 
   // Names the first bad field, e.g. "EmdqOptions.threshold_px = -1: must be > 0".
   Status Validate() const;
@@ -192,6 +241,9 @@ struct NRSLAM_EXPORT EmdqResult {
   double refined_noise_sigma2 = 0;        // per-axis noise variance s_n^2 of the noise test
   std::vector<double> refined_leverage;   // sum_j l_j^2 of each leave-one-out prediction
   int refine_iterations = 0;
+  // Matches re-admitted by the epipolar test (refine_epipolar_confidence); -1: skipped, the inliers
+  // fit one homography; 0 otherwise.
+  int epipolar_readmitted = 0;
   int num_r1p_inliers = 0;
   double r1p_ratio = 0;
   int r1p_trials = 0;                      // trials actually scored
