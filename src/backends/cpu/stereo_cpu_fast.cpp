@@ -8,6 +8,7 @@
 
 #include <algorithm>
 #include <atomic>
+#include <chrono>
 #include <thread>
 #include <ctime>
 #include <cstdio>
@@ -238,6 +239,33 @@ StereoCpuKernel SelectStereoCpuKernel(const kernels::StereoParams& p, int num_pa
   return StereoCpuKernel::kGeneric;
 }
 
+namespace fast {
+// NRSLAM_STEREO_PROFILE=wall: the normal schedule, with the wall time of every phase and, per
+// thread (TBB slot), the time spent in it working and (block loop) waiting, printed to stderr.
+struct WallProfile {
+  static constexpr int kMaxSlots = 64;
+  static constexpr int kPhases = 5;  // census, checkpoint, block loop: vertical, rows, waiting
+  double busy[kPhases][kMaxSlots] = {};
+  double phase_wall[3] = {};
+  static double Now() {
+    return std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now().time_since_epoch()).count();
+  }
+  static int Slot() {
+    const int s = tbb::this_task_arena::current_thread_index();
+    return s >= 0 && s < kMaxSlots ? s : 0;
+  }
+  void Add(int phase, double t0) { busy[phase][Slot()] += Now() - t0; }
+  void Print(int slots) const {
+    std::fprintf(stderr, "stereo fast wall: census %.2f checkpoint %.2f blocks %.2f ms;", phase_wall[0],
+                 phase_wall[1], phase_wall[2]);
+    for (int s = 0; s < std::min(slots, kMaxSlots); ++s)
+      std::fprintf(stderr, " [t%d census %.2f ckpt %.2f vert %.2f rows %.2f wait %.2f]", s, busy[0][s], busy[1][s],
+                   busy[2][s], busy[3][s], busy[4][s]);
+    std::fprintf(stderr, "\n");
+  }
+};
+}  // namespace fast
+
 Status ComputeStereoFast(const Context& ctx, const kernels::StereoParams& p, const StereoFrame& f,
                          StereoWorkspace* ws, StereoCpuKernel level) {
   using namespace fast;
@@ -310,7 +338,11 @@ Status ComputeStereoFast(const Context& ctx, const kernels::StereoParams& p, con
   const Frame frs[2] = {{&g, &p, &f, &bs[0]}, {&g, &p, &f, &bs[1]}};
   const Frame& fr = frs[0];
 
-  static const bool kProfile = std::getenv("NRSLAM_STEREO_PROFILE") != nullptr;
+  const char* const profile_env = std::getenv("NRSLAM_STEREO_PROFILE");  // read per call (tests set it)
+  const bool kWall = profile_env != nullptr && std::string(profile_env) == "wall";
+  const bool kProfile = profile_env != nullptr && !kWall;
+  std::unique_ptr<WallProfile> wp(kWall ? new WallProfile : nullptr);
+  int wall_slots = 1;
   // Thread CPU time of the calling thread (with one thread: the whole work, unaffected by load).
   auto now = [] {
     timespec ts;
@@ -321,13 +353,21 @@ Status ComputeStereoFast(const Context& ctx, const kernels::StereoParams& p, con
   auto since = [&](double t0) { return now() - t0; };
   ctx.impl().Run([&] {
     auto t0 = now();
+    double w0 = wp ? WallProfile::Now() : 0;
+    wall_slots = tbb::this_task_arena::max_concurrency();
     tbb::parallel_for(tbb::blocked_range<int>(0, p.height, 4), [&](const auto& r) {
+      const double c0 = wp ? WallProfile::Now() : 0;
       // Not zeroed (written before they are read).
       const std::unique_ptr<int[]> colsum(new int[p.width + 2 * kernels::kPadX]);
       const std::unique_ptr<std::uint8_t[]> rtmp(new std::uint8_t[8 * static_cast<std::size_t>(p.width)]);
       for (int y = r.begin(); y < r.end(); ++y) kt->census_row(fr, y, colsum.get(), rtmp.get());
+      if (wp) wp->Add(0, c0);
     });
     t_census = since(t0);
+    if (wp) {
+      wp->phase_wall[0] = WallProfile::Now() - w0;
+      w0 = WallProfile::Now();
+    }
     t0 = now();
     constexpr int kColumnGrain = 32;
     // Wide column strips for the checkpoint pass (two per thread): each row of a strip starts
@@ -337,11 +377,17 @@ Status ComputeStereoFast(const Context& ctx, const kernels::StereoParams& p, con
     const int strip_unit = 2 * lanes_now * kColumnGrain;
     const int bu_grain = std::max(kColumnGrain, (p.width + strip_unit - 1) / strip_unit * kColumnGrain);
     tbb::parallel_for(tbb::blocked_range<int>(0, p.width, bu_grain), [&](const auto& r) {
+      const double c0 = wp ? WallProfile::Now() : 0;
       AlignedBytes tmp;
       tmp.Resize(static_cast<std::size_t>(g.dv) + 64);
       kt->bottom_up(fr, r.begin(), r.end(), tmp.ptr);
+      if (wp) wp->Add(1, c0);
     });
     t_bu = since(t0);
+    if (wp) {
+      wp->phase_wall[1] = WallProfile::Now() - w0;
+      w0 = WallProfile::Now();
+    }
     auto block_y = [&](int blk, int* y0, int* y1) {
       *y0 = blk * kBlockRows;
       *y1 = std::min(p.height, *y0 + kBlockRows);
@@ -395,21 +441,33 @@ Status ComputeStereoFast(const Context& ctx, const kernels::StereoParams& p, con
           for (int blk = next_block.fetch_add(1); blk < g.nblocks; blk = next_block.fetch_add(1)) {
             int y0, y1;
             block_y(blk, &y0, &y1);
+            double c0 = wp ? WallProfile::Now() : 0;
             while (vertical_done.load(std::memory_order_acquire) < blk) std::this_thread::yield();
+            if (wp) {
+              wp->Add(4, c0);
+              c0 = WallProfile::Now();
+            }
             // The previous block's buffers are not written again before this pass is done: their
             // loop waits for it before its next vertical pass.
             lane_bufs[lane].td_prev = last_td;
             kt->block_vertical(lf, blk, y0, y1, 0, p.width);
             last_td = lane_bufs[lane].blk_td + (kBlockRows - 1) * rowvol;
             vertical_done.store(blk + 1, std::memory_order_release);
+            if (wp) {
+              wp->Add(2, c0);
+              c0 = WallProfile::Now();
+            }
             RowScratch& s = w.scratch.local();
             s.Prepare(p.width, g.dv, vw);
             kt->block_rows(lf, y0, y0, y1, s.ptrs);
+            if (wp) wp->Add(3, c0);
           }
         }
       });
+      if (wp) wp->phase_wall[2] = WallProfile::Now() - w0;
     }
   });
+  if (wp) wp->Print(wall_slots);
   if (kProfile)
     std::fprintf(stderr, "stereo fast %s: census %.2f bottom-up %.2f vertical %.2f rows %.2f ms\n",
                  std::string(ToString(level)).c_str(), t_census, t_bu, t_vert, t_rows);

@@ -5,6 +5,9 @@
 
 #include <algorithm>
 #include <cctype>
+#include <chrono>
+#include <cstdio>
+#include <cstdlib>
 #include <cmath>
 #include <limits>
 #include <string>
@@ -195,6 +198,12 @@ Expected<StereoResult> StereoMatcher::Compute(const ImageView& left, const Image
   const StereoOptions& o = impl_->options;
   NRSLAM_RETURN_IF_ERROR(CheckInputs(left, right, o));
   const bool cuda = impl_->ctx.is_cuda();
+  // NRSLAM_STEREO_PROFILE=wall: wall time of the host steps of a CPU call, printed to stderr.
+  const char* const profile_env = std::getenv("NRSLAM_STEREO_PROFILE");
+  const bool kWall = profile_env != nullptr && std::string(profile_env) == "wall";
+  using WallClock = std::chrono::steady_clock;
+  const WallClock::time_point t_start = WallClock::now();
+  WallClock::time_point t_grey = t_start, t_kernel = t_start, t_speckle = t_start;
   backends::StereoFrame frame;
   if (cuda) {  // dense grey images, uploaded as they are (the census kernel replicates borders)
     frame.left_grey = Grey(left, &impl_->grey[0], true).ptr<std::uint8_t>();
@@ -205,6 +214,7 @@ Expected<StereoResult> StereoMatcher::Compute(const ImageView& left, const Image
     frame.left_padded = impl_->padded[0].ptr<std::uint8_t>();
     frame.right_padded = impl_->padded[1].ptr<std::uint8_t>();
   }
+  if (kWall) t_grey = WallClock::now();
 
   kernels::StereoParams p;
   p.width = left.width;
@@ -262,11 +272,22 @@ Expected<StereoResult> StereoMatcher::Compute(const ImageView& left, const Image
   } else {
     s = backends::cpu::ComputeStereo(impl_->ctx, p, o.num_paths, frame, &impl_->ws);
     if (!s.ok()) return s.Prepend("StereoMatcher::Compute");
+    if (kWall) t_kernel = WallClock::now();
     detail::SpeckleFilter(impl_->ctx, frame.out_disparity, frame.out_confidence, frame.out_valid, p.width, p.height,
                           o.speckle_window, o.speckle_range, &impl_->speckle);
+    if (kWall) t_speckle = WallClock::now();
   }
   result.backend = impl_->ctx.backend();
   result.valid_fraction = static_cast<double>(cv::countNonZero(result.valid)) / (static_cast<double>(p.width) * p.height);
+  if (kWall && !cuda) {
+    auto ms = [](WallClock::time_point a, WallClock::time_point b) {
+      return std::chrono::duration<double, std::milli>(b - a).count();
+    };
+    const WallClock::time_point t_end = WallClock::now();
+    std::fprintf(stderr, "stereo host wall: grey+pad %.2f results+kernel %.2f speckle %.2f count %.2f total %.2f ms\n",
+                 ms(t_start, t_grey), ms(t_grey, t_kernel), ms(t_kernel, t_speckle), ms(t_speckle, t_end),
+                 ms(t_start, t_end));
+  }
   return result;
 }
 
