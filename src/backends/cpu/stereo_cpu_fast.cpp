@@ -134,13 +134,16 @@ struct Frame {
 struct Workspace {
   AlignedBytes lplanes, rplanes, ckpt, blk_cost, pad16;
   std::vector<AlignedBytes> lane_blocks;  // block buffers of each thread's loop
+  std::vector<std::vector<int>> lane_bu_pm;  // and their bottom-up minima
   std::vector<int> bu_pm, td_pm, ckpt_pm;
   tbb::enumerable_thread_specific<RowScratch> scratch;
 };
 
 using KernelCensusRow = void (*)(const Frame&, int, int*, std::uint8_t*);
 using KernelBottomUp = void (*)(const Frame&, int, int, std::uint8_t*);
-using KernelBlockVertical = void (*)(const Frame&, int, int, int, int, int);
+// Parts of the block vertical pass (BlockVerticalT).
+constexpr int kVertAll = 0, kVertCostBu = 1, kVertTd = 2;
+using KernelBlockVertical = void (*)(const Frame&, int, int, int, int, int, int);
 using KernelBlockRows = void (*)(const Frame&, int, int, int, RowBuffers* const*);
 struct KernelTable {
   int vw;
@@ -246,6 +249,7 @@ struct WallProfile {
   static constexpr int kMaxSlots = 64;
   static constexpr int kPhases = 5;  // census, checkpoint, block loop: vertical, rows, waiting
   double busy[kPhases][kMaxSlots] = {};
+  double cpu[kMaxSlots] = {};  // thread CPU time of the busy parts (phases 0-3), all phases together
   double phase_wall[3] = {};
   static double Now() {
     return std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now().time_since_epoch()).count();
@@ -254,13 +258,19 @@ struct WallProfile {
     const int s = tbb::this_task_arena::current_thread_index();
     return s >= 0 && s < kMaxSlots ? s : 0;
   }
+  static double ThreadCpu() {
+    timespec ts;
+    clock_gettime(CLOCK_THREAD_CPUTIME_ID, &ts);
+    return ts.tv_sec * 1e3 + ts.tv_nsec * 1e-6;
+  }
   void Add(int phase, double t0) { busy[phase][Slot()] += Now() - t0; }
+  void AddCpu(double c0) { cpu[Slot()] += ThreadCpu() - c0; }
   void Print(int slots) const {
     std::fprintf(stderr, "stereo fast wall: census %.2f checkpoint %.2f blocks %.2f ms;", phase_wall[0],
                  phase_wall[1], phase_wall[2]);
     for (int s = 0; s < std::min(slots, kMaxSlots); ++s)
-      std::fprintf(stderr, " [t%d census %.2f ckpt %.2f vert %.2f rows %.2f wait %.2f]", s, busy[0][s], busy[1][s],
-                   busy[2][s], busy[3][s], busy[4][s]);
+      std::fprintf(stderr, " [t%d census %.2f ckpt %.2f vert %.2f rows %.2f wait %.2f busy-cpu %.2f]", s, busy[0][s],
+                   busy[1][s], busy[2][s], busy[3][s], busy[4][s], cpu[s]);
     std::fprintf(stderr, "\n");
   }
 };
@@ -356,12 +366,15 @@ Status ComputeStereoFast(const Context& ctx, const kernels::StereoParams& p, con
     double w0 = wp ? WallProfile::Now() : 0;
     wall_slots = tbb::this_task_arena::max_concurrency();
     tbb::parallel_for(tbb::blocked_range<int>(0, p.height, 4), [&](const auto& r) {
-      const double c0 = wp ? WallProfile::Now() : 0;
+      const double c0 = wp ? WallProfile::Now() : 0, u0 = wp ? WallProfile::ThreadCpu() : 0;
       // Not zeroed (written before they are read).
       const std::unique_ptr<int[]> colsum(new int[p.width + 2 * kernels::kPadX]);
       const std::unique_ptr<std::uint8_t[]> rtmp(new std::uint8_t[8 * static_cast<std::size_t>(p.width)]);
       for (int y = r.begin(); y < r.end(); ++y) kt->census_row(fr, y, colsum.get(), rtmp.get());
-      if (wp) wp->Add(0, c0);
+      if (wp) {
+        wp->Add(0, c0);
+        wp->AddCpu(u0);
+      }
     });
     t_census = since(t0);
     if (wp) {
@@ -377,11 +390,14 @@ Status ComputeStereoFast(const Context& ctx, const kernels::StereoParams& p, con
     const int strip_unit = 2 * lanes_now * kColumnGrain;
     const int bu_grain = std::max(kColumnGrain, (p.width + strip_unit - 1) / strip_unit * kColumnGrain);
     tbb::parallel_for(tbb::blocked_range<int>(0, p.width, bu_grain), [&](const auto& r) {
-      const double c0 = wp ? WallProfile::Now() : 0;
+      const double c0 = wp ? WallProfile::Now() : 0, u0 = wp ? WallProfile::ThreadCpu() : 0;
       AlignedBytes tmp;
       tmp.Resize(static_cast<std::size_t>(g.dv) + 64);
       kt->bottom_up(fr, r.begin(), r.end(), tmp.ptr);
-      if (wp) wp->Add(1, c0);
+      if (wp) {
+        wp->Add(1, c0);
+        wp->AddCpu(u0);
+      }
     });
     t_bu = since(t0);
     if (wp) {
@@ -395,7 +411,7 @@ Status ComputeStereoFast(const Context& ctx, const kernels::StereoParams& p, con
     auto vertical = [&](int blk, int xa, int xb) {
       int y0, y1;
       block_y(blk, &y0, &y1);
-      kt->block_vertical(frs[blk & 1], blk, y0, y1, xa, xb);
+      kt->block_vertical(frs[blk & 1], blk, y0, y1, xa, xb, kVertAll);
     };
     auto rows = [&](int blk, int ya, int yb) {
       int y0, y1;
@@ -427,7 +443,10 @@ Status ComputeStereoFast(const Context& ctx, const kernels::StereoParams& p, con
       const int lanes = std::max(1, tbb::this_task_arena::max_concurrency());
       if (static_cast<int>(w.lane_blocks.size()) < lanes) w.lane_blocks.resize(lanes);
       std::vector<FastBuffers> lane_bufs(lanes, b);
+      if (static_cast<int>(w.lane_bu_pm.size()) < lanes) w.lane_bu_pm.resize(lanes);
       for (int i = 0; i < lanes; ++i) {
+        w.lane_bu_pm[i].resize(p.width);
+        lane_bufs[i].bu_pm = w.lane_bu_pm[i].data();
         w.lane_blocks[i].Resize(3 * (blk_bytes + 1088));
         lane_bufs[i].blk_cost = w.lane_blocks[i].ptr;
         lane_bufs[i].blk_td = w.lane_blocks[i].ptr + (blk_bytes + 1088);
@@ -441,16 +460,26 @@ Status ComputeStereoFast(const Context& ctx, const kernels::StereoParams& p, con
           for (int blk = next_block.fetch_add(1); blk < g.nblocks; blk = next_block.fetch_add(1)) {
             int y0, y1;
             block_y(blk, &y0, &y1);
-            double c0 = wp ? WallProfile::Now() : 0;
+            double c0 = wp ? WallProfile::Now() : 0, u0 = wp ? WallProfile::ThreadCpu() : 0;
+            // Costs and bottom-up path of the block (its own buffers, from its checkpoint) before
+            // waiting: only the top-down path is handed on from block to block.
+            kt->block_vertical(lf, blk, y0, y1, 0, p.width, kVertCostBu);
+            if (wp) {
+              wp->Add(2, c0);
+              wp->AddCpu(u0);
+              c0 = WallProfile::Now();
+            }
             while (vertical_done.load(std::memory_order_acquire) < blk) std::this_thread::yield();
             if (wp) {
               wp->Add(4, c0);
+              u0 = WallProfile::ThreadCpu();
               c0 = WallProfile::Now();
             }
-            // The previous block's buffers are not written again before this pass is done: their
-            // loop waits for it before its next vertical pass.
+            // The previous block's top-down buffer is not written again before this pass is done:
+            // its loop waits for it before its next top-down pass (its costs and bottom-up pass
+            // write other buffers).
             lane_bufs[lane].td_prev = last_td;
-            kt->block_vertical(lf, blk, y0, y1, 0, p.width);
+            kt->block_vertical(lf, blk, y0, y1, 0, p.width, kVertTd);
             last_td = lane_bufs[lane].blk_td + (kBlockRows - 1) * rowvol;
             vertical_done.store(blk + 1, std::memory_order_release);
             if (wp) {
@@ -460,7 +489,10 @@ Status ComputeStereoFast(const Context& ctx, const kernels::StereoParams& p, con
             RowScratch& s = w.scratch.local();
             s.Prepare(p.width, g.dv, vw);
             kt->block_rows(lf, y0, y0, y1, s.ptrs);
-            if (wp) wp->Add(3, c0);
+            if (wp) {
+              wp->Add(3, c0);
+              wp->AddCpu(u0);
+            }
           }
         }
       });

@@ -530,9 +530,11 @@ void BottomUpCheckpointsT(const Frame& fr, int xa, int xb, std::uint8_t* cost_tm
 }
 
 // Pass 2a: block rows [y0, y1), columns [xa, xb): costs, bottom-up (from the checkpoint of the
-// next block) and top-down paths into the block buffers.
+// next block) and top-down paths into the block buffers. part = kVertAll, or kVertCostBu (costs and
+// bottom-up only: needs no other block's result) or kVertTd (top-down only, after kVertCostBu:
+// needs the previous block's top-down state).
 template <int NC>
-void BlockVerticalT(const Frame& fr, int blk, int y0, int y1, int xa, int xb) {
+void BlockVerticalT(const Frame& fr, int blk, int y0, int y1, int xa, int xb, int part) {
   const VertConsts<NC> k(fr);
   const FastBuffers& b = *fr.b;
   std::uint8_t* const blk_cost = b.blk_cost;
@@ -547,7 +549,7 @@ void BlockVerticalT(const Frame& fr, int blk, int y0, int y1, int xa, int xb) {
   const int w = k.w;
   auto at = [&](std::uint8_t* base, int y, int x) { return base + (static_cast<std::size_t>(y - y0) * w + x) * dv; };
   const bool last_block = y1 == k.h;
-  for (int y = y1 - 1; y >= y0; --y) {
+  for (int y = y1 - 1; y >= y0 && part != kVertTd; --y) {
     const std::uint8_t* grey = k.Grey(y);
     const std::uint8_t* grey_below = grey + k.pitch;
     for (int x = xa; x < xb; ++x) {
@@ -564,7 +566,7 @@ void BlockVerticalT(const Frame& fr, int blk, int y0, int y1, int xa, int xb) {
       }
     }
   }
-  for (int y = y0; y < y1; ++y) {
+  for (int y = y0; y < y1 && part != kVertCostBu; ++y) {
     const std::uint8_t* grey = k.Grey(y);
     const std::uint8_t* grey_above = grey - k.pitch;
     for (int x = xa; x < xb; ++x) {
@@ -1026,8 +1028,8 @@ void BottomUpCheckpoints(const Frame& fr, int xa, int xb, std::uint8_t* cost_tmp
   NRSLAM_STEREO_DISPATCH_NC(NRSLAM_CALL)
 #undef NRSLAM_CALL
 }
-void BlockVertical(const Frame& fr, int blk, int y0, int y1, int xa, int xb) {
-#define NRSLAM_CALL(n) BlockVerticalT<n>(fr, blk, y0, y1, xa, xb)
+void BlockVertical(const Frame& fr, int blk, int y0, int y1, int xa, int xb, int part) {
+#define NRSLAM_CALL(n) BlockVerticalT<n>(fr, blk, y0, y1, xa, xb, part)
   NRSLAM_STEREO_DISPATCH_NC(NRSLAM_CALL)
 #undef NRSLAM_CALL
 }
