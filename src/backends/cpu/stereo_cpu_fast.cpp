@@ -434,10 +434,12 @@ Status ComputeStereoFast(const Context& ctx, const kernels::StereoParams& p, con
         t_rows += since(t0);
       }
     } else {
-      // Blocks are claimed in order by one loop per thread; a loop runs the vertical pass of its
-      // block (all columns) as soon as the previous block's vertical pass is done (the top-down
-      // state is handed on), then the rows of its block, so that the block buffers stay in the
-      // cache of the core that wrote them and the passes of different blocks overlap. A loop
+      // Blocks are claimed in order by one loop per thread; a loop runs the costs and bottom-up
+      // path of its block (all columns) at once, its top-down path as soon as the previous
+      // block's is done (the top-down state is handed on), then the rows of its block, so that
+      // the block buffers stay in the cache of the core that wrote them and the passes of
+      // different blocks overlap (only the top-down paths form a chain: a loop preempted in
+      // its costs or bottom-up path holds nobody up). A loop
       // waits only for a block already claimed by a running loop, so this cannot dead-lock,
       // whatever number of threads runs the loops.
       const int lanes = std::max(1, tbb::this_task_arena::max_concurrency());
