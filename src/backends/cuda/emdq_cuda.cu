@@ -18,6 +18,7 @@
 #include <vector>
 
 #include "backends/cuda/cuda_check.cuh"
+#include "backends/cuda/pinned_staging.cuh"
 #include "backends/emdq_ops.hpp"
 #include "context_impl.hpp"
 
@@ -892,10 +893,16 @@ class Staged {
         hi = std::max(hi, in.off + in.bytes);
       }
     if (hi <= lo) return cudaSuccess;
-    in_stage_.assign(hi - lo, 0);  // kept until the object goes (after Download's synchronisation)
+    // Page-locked staging (the thread's buffer; pageable memory if none can be had), read by the
+    // copy until Download's synchronisation.
+    unsigned char* stage = ::nrslam::backends::cuda::PinnedUploadStage().Get(hi - lo);
+    if (stage == nullptr) {
+      in_stage_.assign(hi - lo, 0);
+      stage = in_stage_.data();
+    }
     for (const Piece& in : ins_)
-      if (in.bytes > 0) std::memcpy(in_stage_.data() + (in.off - lo), in.host, in.bytes);
-    return cudaMemcpyAsync(static_cast<char*>(dev_) + lo, in_stage_.data(), hi - lo, cudaMemcpyHostToDevice, s_);
+      if (in.bytes > 0) std::memcpy(stage + (in.off - lo), in.host, in.bytes);
+    return cudaMemcpyAsync(static_cast<char*>(dev_) + lo, stage, hi - lo, cudaMemcpyHostToDevice, s_);
   }
   template <typename T>
   T* Ptr(std::size_t off) const {
@@ -914,13 +921,17 @@ class Staged {
       synced_ = e == cudaSuccess;
       return e;
     }
-    out_stage_.resize(hi - lo);
-    cudaError_t e = cudaMemcpyAsync(out_stage_.data(), static_cast<char*>(dev_) + lo, hi - lo, cudaMemcpyDeviceToHost, s_);
+    unsigned char* stage = ::nrslam::backends::cuda::PinnedDownloadStage().Get(hi - lo);
+    if (stage == nullptr) {
+      out_stage_.resize(hi - lo);
+      stage = out_stage_.data();
+    }
+    cudaError_t e = cudaMemcpyAsync(stage, static_cast<char*>(dev_) + lo, hi - lo, cudaMemcpyDeviceToHost, s_);
     if (e == cudaSuccess) e = cudaStreamSynchronize(s_);
     if (e != cudaSuccess) return e;
     synced_ = true;
     for (const Piece& o : outs_)
-      if (o.bytes > 0) std::memcpy(o.host, out_stage_.data() + (o.off - lo), o.bytes);
+      if (o.bytes > 0) std::memcpy(o.host, stage + (o.off - lo), o.bytes);
     return cudaSuccess;
   }
 

@@ -24,11 +24,17 @@ Status SolveRefine(const Context& ctx, const slam::RefineProblem& p, const Refin
     const int t = v ? std::atoi(v) : 0;
     return t == 256 || t == 512 || t == 1024 ? t : refine_detail::kDefaultThreads;
   }();
+  // NRSLAM_REFINE_CUDA_TPN=1|2|4: at most this many threads per node in the node product (default 4).
+  static const int tpn_limit = [] {
+    const char* v = std::getenv("NRSLAM_REFINE_CUDA_TPN");
+    const int t = v ? std::atoi(v) : 0;
+    return t == 1 || t == 2 || t == 4 ? t : 4;
+  }();
   float kernel_ms = 0;
   long long cycles[refine_detail::kPhases] = {};
   NRSLAM_CUDA_RETURN_IF_ERROR(refine_detail::RunRefineSolve(static_cast<cudaStream_t>(ctx.impl().stream), p,
                                                             layout, o, state, summary, profile ? &kernel_ms : nullptr,
-                                                            true, profile ? cycles : nullptr, threads));
+                                                            true, profile ? cycles : nullptr, threads, tpn_limit));
   if (profile) {
     int khz = 0;
     cudaDeviceGetAttribute(&khz, cudaDevAttrClockRate, ctx.cuda_device());

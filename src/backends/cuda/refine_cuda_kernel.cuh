@@ -17,6 +17,7 @@
 #include <cstring>
 #include <vector>
 
+#include "backends/cuda/pinned_staging.cuh"
 #include "backends/refine_layout.hpp"
 #include "kernels/refine_kernels.hpp"
 #include "slam/gn_solver.hpp"
@@ -67,6 +68,7 @@ struct Args {
   Output* out;
   int smem_vectors;  // 1: the PCG vectors and u_m live in dynamic shared memory
   int profile;       // 1: time the phases (thread 0, clock64) into Output::cycles
+  int tpn;           // threads per node in the node product: 1, 2 or 4 (adjacent lanes of a warp)
 };
 
 // Phase timer of thread 0 (a no-op unless profiling): Lap(k) books the cycles since the last lap.
@@ -264,33 +266,48 @@ __device__ void MatchProduct(const Args& a, const double* v, const double* xi, S
 }
 
 // Node part of the damped H v from u (and the Schur pose correction y, or null); returns v . out
-// (node part, block-reduced; the caller adds the pose part).
+// (node part, this thread's share; the caller block-reduces it and adds the pose part). A node's
+// match and ARAP entries are split over a.tpn adjacent lanes (its longest lists set the pass's
+// latency), their partial sums combined by xor shuffles; the rounds are uniform over the block so
+// that every lane of a warp takes part in the shuffles.
 template <int kThreads>
 __device__ double NodeProductLocal(const Args& a, const double* v, const double* y, double lambda, double* out) {
+  const int tpn = a.tpn;
+  const int sub = threadIdx.x & (tpn - 1);
+  const int groups = kThreads / tpn;
   double dot = 0;
-  for (int i = threadIdx.x; i < a.N; i += kThreads) {
+  for (int base = 0; base < a.N; base += groups) {
+    const int i = base + static_cast<int>(threadIdx.x) / tpn;
+    const bool valid = i < a.N;
     double o[3] = {0, 0, 0};
-    for (int k = a.ms[i]; k < a.ms[i + 1]; ++k) {
-      const int m = a.mi[k];
-      const double w = a.mw[k];
-      for (int c = 0; c < 3; ++c) o[c] -= w * a.u[3 * m + c];
+    if (valid) {
+      for (int k = a.ms[i] + sub; k < a.ms[i + 1]; k += tpn) {
+        const int m = a.mi[k];
+        const double w = a.mw[k];
+        for (int c = 0; c < 3; ++c) o[c] -= w * a.u[3 * m + c];
+      }
+      const double* vi = v + 3 * i;
+      for (int k = a.as[i] + sub; k < a.as[i + 1]; k += tpn) {
+        const double* vj = v + 3 * a.ao[k];
+        const double we = a.lam_arap * a.aw[k];
+        for (int c = 0; c < 3; ++c) o[c] += we * (vi[c] - vj[c]);
+      }
     }
-    if (y != nullptr) {  // minus the Schur pose correction (B^T y)_i = s_i x y_phi - q_i y_rho
-      double cc[3];
-      kr::SchurCoupleT(a.s + 3 * i, a.q[i], y, cc);
-      for (int c = 0; c < 3; ++c) o[c] -= cc[c];
-    }
-    const double* vi = v + 3 * i;
-    for (int k = a.as[i]; k < a.as[i + 1]; ++k) {
-      const double* vj = v + 3 * a.ao[k];
-      const double we = a.lam_arap * a.aw[k];
-      for (int c = 0; c < 3; ++c) o[c] += we * (vi[c] - vj[c]);
-    }
-    const double diag = a.mu + lambda * ClampDiag(a.c[i]);
-    for (int c = 0; c < 3; ++c) {
-      o[c] += diag * vi[c];
-      out[3 * i + c] = o[c];
-      dot += vi[c] * o[c];
+    for (int off = tpn / 2; off > 0; off >>= 1)
+      for (int c = 0; c < 3; ++c) o[c] += __shfl_xor_sync(0xffffffffu, o[c], off);
+    if (valid && sub == 0) {
+      if (y != nullptr) {  // minus the Schur pose correction (B^T y)_i = s_i x y_phi - q_i y_rho
+        double cc[3];
+        kr::SchurCoupleT(a.s + 3 * i, a.q[i], y, cc);
+        for (int c = 0; c < 3; ++c) o[c] -= cc[c];
+      }
+      const double* vi = v + 3 * i;
+      const double diag = a.mu + lambda * ClampDiag(a.c[i]);
+      for (int c = 0; c < 3; ++c) {
+        o[c] += diag * vi[c];
+        out[3 * i + c] = o[c];
+        dot += vi[c] * o[c];
+      }
     }
   }
   return dot;
@@ -581,7 +598,7 @@ inline std::size_t Align(std::size_t v) { return (v + 255) & ~std::size_t(255); 
 inline cudaError_t RunRefineSolve(cudaStream_t stream, const slam::RefineProblem& p, const RefineLayout& l,
                                   const slam::GnOptions& o, slam::RefineState* state, slam::SolveSummary* summary,
                                   float* kernel_ms = nullptr, bool allow_smem = true, long long* phase_cycles = nullptr,
-                                  int threads = kDefaultThreads) {
+                                  int threads = kDefaultThreads, int tpn_limit = 4) {
   if (threads != 256 && threads != 512 && threads != 1024) return cudaErrorInvalidValue;
   const std::size_t M = p.matches.size(), N = static_cast<std::size_t>(p.num_nodes);
   const std::size_t nnz = l.match_index.size(), nnza = l.arap_other.size();
@@ -618,9 +635,16 @@ inline cudaError_t RunRefineSolve(cudaStream_t stream, const slam::RefineProblem
   const std::size_t total = off;
   const std::size_t download_bytes = o_dout + N * sizeof(Float3) - o_out;
 
-  std::vector<unsigned char> up(upload_bytes, 0);
+  // Page-locked staging when it can be had (see pinned_staging.cuh), else pageable vectors.
+  std::vector<unsigned char> up_pageable, down_pageable;
+  unsigned char* up = PinnedUploadStage().Get(upload_bytes);
+  if (up == nullptr) {
+    up_pageable.resize(upload_bytes);
+    up = up_pageable.data();
+  }
+  std::memset(up, 0, upload_bytes);
   auto put = [&](std::size_t at, const void* src, std::size_t bytes) {
-    if (bytes) std::memcpy(up.data() + at, src, bytes);
+    if (bytes) std::memcpy(up + at, src, bytes);
   };
   put(o_match, p.matches.data(), M * sizeof(MatchEdge));
   put(o_ms, l.match_start.data(), (N + 1) * sizeof(int));
@@ -678,6 +702,10 @@ inline cudaError_t RunRefineSolve(cudaStream_t stream, const slam::RefineProblem
   std::memcpy(a.t0, state->t, sizeof(a.t0));
   a.out = reinterpret_cast<Output*>(dev + o_out);
   a.profile = phase_cycles != nullptr ? 1 : 0;
+  // Threads per node: as many as the block holds for every node at once (at most 4); tpn_limit
+  // caps it (1 = one thread per node, the layout before the split).
+  a.tpn = 1;
+  while (a.tpn < 4 && a.tpn < tpn_limit && 2 * a.tpn * static_cast<long long>(N) <= threads) a.tpn *= 2;
   const std::size_t smem_bytes = (5 * (3 * N + 6) + 3 * M) * sizeof(double);
   a.smem_vectors = allow_smem && smem_bytes <= 200 * 1024 ? 1 : 0;
   const void* kernel = threads == 256   ? reinterpret_cast<const void*>(&GnSolveKernel<256>)
@@ -691,22 +719,29 @@ inline cudaError_t RunRefineSolve(cudaStream_t stream, const slam::RefineProblem
     }
   }
 
-  std::vector<unsigned char> down(download_bytes);
+  unsigned char* down = PinnedDownloadStage().Get(download_bytes);
+  if (down == nullptr) {
+    down_pageable.resize(download_bytes);
+    down = down_pageable.data();
+  }
   cudaEvent_t ev[2] = {nullptr, nullptr};
   if (kernel_ms != nullptr) {
     cudaEventCreate(&ev[0]);
     cudaEventCreate(&ev[1]);
   }
-  e = cudaMemcpyAsync(dev, up.data(), upload_bytes, cudaMemcpyHostToDevice, stream);
+  e = cudaMemcpyAsync(dev, up, upload_bytes, cudaMemcpyHostToDevice, stream);
   if (e == cudaSuccess) {
     if (ev[0]) cudaEventRecord(ev[0], stream);
     void* args[] = {&a};
     e = cudaLaunchKernel(kernel, dim3(1), dim3(threads), args, a.smem_vectors ? smem_bytes : 0, stream);
     if (ev[1]) cudaEventRecord(ev[1], stream);
   }
-  if (e == cudaSuccess) e = cudaMemcpyAsync(down.data(), dev + o_out, download_bytes, cudaMemcpyDeviceToHost, stream);
+  if (e == cudaSuccess) e = cudaMemcpyAsync(down, dev + o_out, download_bytes, cudaMemcpyDeviceToHost, stream);
   cudaFreeAsync(dev, stream);
-  if (e == cudaSuccess) e = cudaStreamSynchronize(stream);
+  if (e == cudaSuccess)
+    e = cudaStreamSynchronize(stream);
+  else
+    cudaStreamSynchronize(stream);  // whatever was queued has read the staging buffers before they are reused
   if (ev[0]) {
     if (e == cudaSuccess) cudaEventElapsedTime(kernel_ms, ev[0], ev[1]);
     cudaEventDestroy(ev[0]);
@@ -715,7 +750,7 @@ inline cudaError_t RunRefineSolve(cudaStream_t stream, const slam::RefineProblem
   if (e != cudaSuccess) return e;
 
   Output out;
-  std::memcpy(&out, down.data(), sizeof(Output));
+  std::memcpy(&out, down, sizeof(Output));
   summary->initial_cost = out.initial_cost;
   summary->final_cost = out.final_cost;
   summary->final_lambda = out.final_lambda;
@@ -728,7 +763,7 @@ inline cudaError_t RunRefineSolve(cudaStream_t stream, const slam::RefineProblem
     for (int k = 0; k < kPhases; ++k) phase_cycles[k] = out.cycles[k];
   std::memcpy(state->R, out.R, sizeof(out.R));
   std::memcpy(state->t, out.t, sizeof(out.t));
-  std::memcpy(state->d.data(), down.data() + (o_dout - o_out), N * sizeof(Float3));
+  std::memcpy(state->d.data(), down + (o_dout - o_out), N * sizeof(Float3));
   return cudaSuccess;
 }
 

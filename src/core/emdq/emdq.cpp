@@ -1411,7 +1411,11 @@ Expected<std::vector<EmdqFieldSample>> Emdq::EvaluateField(std::span<const Eigen
     fa.out_dq = odq.data();
     fa.out_mu = omu.data();
     fa.out_unc = ounc.data();
+    const auto t0 = std::chrono::steady_clock::now();
     NRSLAM_RETURN_IF_ERROR(backends::emdq::cuda::EvaluateField(im.ctx, fa));
+    if (EmdqProfileOn())
+      std::fprintf(stderr, "emdq field (cuda): %zu queries, %d inliers, %.3f ms\n", x.size(), fa.num_inliers,
+                   std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count());
   } else
 #endif
   {
