@@ -1103,6 +1103,52 @@ Status EvaluateField(const Context& ctx, const FieldArgs& a) {
   return Status::Ok();
 }
 
+// The R1P mask factor of the graph weights (weight_by_mask), applied after the replay: the graph is
+// built without it on a second stream while R1P scores and replays. w *= mask_j + 0.1 is the
+// KnnGraphKernel's own last step, so the weights are the same bit for bit (0 stays 0).
+__global__ void MaskWeightsKernel(std::size_t nm, const std::int32_t* ids, const std::uint8_t* mask, double* w,
+                                  const R1pState* r1p) {
+  if (r1p->s.failed) return;
+  const std::size_t i = blockIdx.x * static_cast<std::size_t>(blockDim.x) + threadIdx.x;
+  if (i >= nm) return;
+  const int j = ids[i];
+  if (j >= 0) w[i] *= mask[j] + 0.1;
+}
+
+// A second stream (and its fork / join events) per host thread and device, for work that does
+// not depend on the main stream's recent kernels. ok is false when it could not be created (the
+// caller then runs everything on the main stream).
+struct AuxStream {
+  cudaStream_t stream = nullptr;
+  cudaEvent_t fork = nullptr, join = nullptr;
+  int device = -1;
+  bool ok = false;
+  void Release() {
+    if (stream) cudaStreamDestroy(stream);
+    if (fork) cudaEventDestroy(fork);
+    if (join) cudaEventDestroy(join);
+    stream = nullptr;
+    fork = join = nullptr;
+    ok = false;
+  }
+  ~AuxStream() { Release(); }
+};
+AuxStream& AuxFor(int device) {
+  thread_local AuxStream a;
+  if (a.device != device) {
+    a.Release();
+    a.device = device;
+    a.ok = cudaStreamCreateWithFlags(&a.stream, cudaStreamNonBlocking) == cudaSuccess &&
+           cudaEventCreateWithFlags(&a.fork, cudaEventDisableTiming) == cudaSuccess &&
+           cudaEventCreateWithFlags(&a.join, cudaEventDisableTiming) == cudaSuccess;
+    if (!a.ok) {
+      cudaGetLastError();
+      a.Release();
+    }
+  }
+  return a;
+}
+
 bool R1pEmFusedWanted() {  // read per call, as EmKernelWanted
   const char* v = std::getenv("NRSLAM_EMDQ_CUDA_FUSED");
   return !(v && std::string(v) == "0");
@@ -1142,6 +1188,30 @@ Status RunR1pEm(const Context& ctx, const R1pEmArgs& a, R1pSummary* r1p, EmStats
   mark(1);
   V3* x1 = sb.Ptr<V3>(o_x1);
   V3* x2 = sb.Ptr<V3>(o_x2);
+  std::int32_t* ids = sb.Ptr<std::int32_t>(o_ids);
+  double* w = sb.Ptr<double>(o_w);
+  const unsigned graph_blocks = static_cast<unsigned>((2 * n + kKnnWarps - 1) / kKnnWarps);
+  // The neighbour graph does not depend on R1P (only its weights' mask factor does): built on a
+  // second stream, joined after the replay. Until the join, any early return waits for it (the
+  // block is freed on the main stream).
+  AuxStream& aux = AuxFor(ctx.cuda_device());
+  bool forked = false;
+  struct JoinGuard {
+    AuxStream& aux;
+    bool& forked;
+    ~JoinGuard() {
+      if (forked) cudaStreamSynchronize(aux.stream);
+    }
+  } join_guard{aux, forked};
+  if (aux.ok) {
+    NRSLAM_CUDA_RETURN_IF_ERROR(cudaEventRecord(aux.fork, s));
+    NRSLAM_CUDA_RETURN_IF_ERROR(cudaStreamWaitEvent(aux.stream, aux.fork, 0));
+    forked = true;
+    const KnnDevice kd{em.n, em.m_nb, em.m2, x1, x2, em.beta, em.leave_one_out, false, nullptr, ids, w, nullptr};
+    KnnGraphKernel<<<graph_blocks, 32 * kKnnWarps, 0, aux.stream>>>(kd);
+    NRSLAM_CUDA_CHECK_LAUNCH();
+    NRSLAM_CUDA_RETURN_IF_ERROR(cudaEventRecord(aux.join, aux.stream));
+  }
   const R1pDevice rd{em.n, em.dims, a.irls_iterations, x1, x2, sb.Ptr<std::int32_t>(o_anc), a.H, a.kappa,
                      a.support_radius2, sb.Ptr<double>(o_R), sb.Ptr<double>(o_mut), sb.Ptr<int>(o_local),
                      sb.Ptr<int>(o_count), sb.Ptr<double>(o_score), sb.Ptr<double>(o_dist)};
@@ -1160,11 +1230,18 @@ Status RunR1pEm(const Context& ctx, const R1pEmArgs& a, R1pSummary* r1p, EmStats
   R1pReplayKernel<<<1, kReplayThreads, 0, s>>>(rp);
   NRSLAM_CUDA_CHECK_LAUNCH();
   mark(3);
-  std::int32_t* ids = sb.Ptr<std::int32_t>(o_ids);
-  double* w = sb.Ptr<double>(o_w);
-  const KnnDevice kd{em.n, em.m_nb, em.m2, x1, x2, em.beta, em.leave_one_out, em.weight_by_mask, mask, ids, w, state};
-  KnnGraphKernel<<<static_cast<unsigned>((2 * n + kKnnWarps - 1) / kKnnWarps), 32 * kKnnWarps, 0, s>>>(kd);
-  NRSLAM_CUDA_CHECK_LAUNCH();
+  if (forked) {
+    NRSLAM_CUDA_RETURN_IF_ERROR(cudaStreamWaitEvent(s, aux.join, 0));
+    forked = false;  // joined: the main stream's later work (and the free) follows the graph
+    if (em.weight_by_mask) {
+      MaskWeightsKernel<<<static_cast<unsigned>((nm + 255) / 256), 256, 0, s>>>(nm, ids, mask, w, state);
+      NRSLAM_CUDA_CHECK_LAUNCH();
+    }
+  } else {
+    const KnnDevice kd{em.n, em.m_nb, em.m2, x1, x2, em.beta, em.leave_one_out, em.weight_by_mask, mask, ids, w, state};
+    KnnGraphKernel<<<graph_blocks, 32 * kKnnWarps, 0, s>>>(kd);
+    NRSLAM_CUDA_CHECK_LAUNCH();
+  }
   mark(4);
   bool coop = false;
   // sigma^2 starts at em.sigma2 (H^2); gamma is the replay's (R1pState), read on the device.
@@ -1175,7 +1252,7 @@ Status RunR1pEm(const Context& ctx, const R1pEmArgs& a, R1pSummary* r1p, EmStats
     float t[5] = {0, 0, 0, 0, 0};
     for (int i = 0; i < 5; ++i) cudaEventElapsedTime(&t[i], ev[i], ev[i + 1]);
     std::fprintf(stderr,
-                 "emdq cuda fused (n=%d, %d trials): upload %.3f, r1p score %.3f, replay %.3f, graph %.3f, em %.3f ms "
+                 "emdq cuda fused (n=%d, %d trials): upload %.3f, r1p score %.3f, replay %.3f, graph (join) %.3f, em %.3f ms "
                  "(%s)\n",
                  em.n, a.num_trials, t[0], t[1], t[2], t[3], t[4],
                  coop ? (EmKernelWanted() == EmKernel::kWarp ? "warp grid" : "thread grid") : "single block");
