@@ -50,8 +50,11 @@ TEST_CASE("emdq cuda matches cpu on synthetic 2D and 3D sets", "[cuda][emdq]") {
         so.outlier_ratio = ratio;
         so.seed = 5 + n;
         const auto m = MakeSyntheticMatches(so, dims);
-        // The authors' normaliser (another initial posterior) on one of the 2D sets.
-        EmdqOptions o = dims == 2 && n == 2000 ? EmdqOptions::AuthorsCpp() : EmdqOptions();
+        // The authors' normaliser (another initial posterior) on one of the 2D sets; the MATLAB
+        // preset (graph weights times the R1P mask factor) on one of the 3D sets.
+        EmdqOptions o = dims == 2 && n == 2000   ? EmdqOptions::AuthorsCpp()
+                        : dims == 3 && n == 2000 ? EmdqOptions::AuthorsMatlab()
+                                                 : EmdqOptions();
         o.image_width = 800;
         o.image_height = 600;
         o.seed = 3;
