@@ -2,7 +2,9 @@
 // EMDQ, node field + rigid split, refinement) on a rendered 640 x 480 tissue pair with ground-truth
 // depth (the stereo stage is the stereo suite's), ~500 matches and ~270 nodes (5 mm), on every
 // backend, and the refinement with each linear solver. tracking_plus_refine = lift + emdq +
-// tracking + refine (features excluded: they are the features suite's).
+// tracking + refine (features excluded: they are the features suite's; the template's depth fusion,
+// growth and the mosaic too: they map, they do not track). tracking_plus_refine_plus_fusion adds the
+// depth fusion stage (the definition of the records before 2026-12-16, which counted it).
 #include <algorithm>
 #include <map>
 
@@ -35,7 +37,7 @@ void Run(const SuiteEnv& env, Reporter& reporter) {
       o.mosaic_enabled = false;  // the mosaic suite measures it
       std::map<std::string, std::vector<double>> stage;
       std::map<std::string, BackendKind> stage_backend;
-      std::vector<double> total, prepare, solve;
+      std::vector<double> total, total_fusion, prepare, solve;
       StereoSlamFrame last;
       for (int rep = 0; rep < repeats + 1; ++rep) {
         auto slam = Check(StereoSlam::Create(ctx, scene.rig(), o), "StereoSlam::Create");
@@ -43,14 +45,18 @@ void Run(const SuiteEnv& env, Reporter& reporter) {
         last = Check(slam.ProcessDepth(f1.left, f1.gt_depth, f1.timestamp), "ProcessDepth");
         if (last.status == TrackingStatus::kLost) Check(InternalError("tracking lost: " + last.reason), "tracking");
         if (rep == 0) continue;  // warm-up
-        double t = 0;
+        double t = 0, fusion = 0;
         for (const auto& s : last.timings) {
           if (s.stage == "template" || s.stage == "mosaic") continue;  // growth and mapping, not tracking
           stage[s.stage].push_back(s.ms);
           stage_backend[s.stage] = s.backend;
-          if (s.stage != "features") t += s.ms;  // the target's "tracking + refinement"
+          if (s.stage == "fusion")
+            fusion += s.ms;  // the template's depth fusion: mapping
+          else if (s.stage != "features")
+            t += s.ms;  // the target's "tracking + refinement": lift, emdq, tracking, refine
         }
         total.push_back(t);
+        total_fusion.push_back(t + fusion);
         prepare.push_back(last.refine.prepare_ms);
         solve.push_back(last.refine.solve_ms);
       }
@@ -84,8 +90,9 @@ void Run(const SuiteEnv& env, Reporter& reporter) {
         // The frame is a CPU frame while any stage runs on the host.
         bool all_device = true;
         for (auto& [name, b] : stage_backend)
-          if (name != "features") all_device = all_device && b == BackendKind::kCuda;
+          if (name != "features" && name != "fusion") all_device = all_device && b == BackendKind::kCuda;
         add("tracking_plus_refine", total, all_device ? BackendKind::kCuda : BackendKind::kCpu);
+        add("tracking_plus_refine_plus_fusion", total_fusion, BackendKind::kCpu);  // fusion runs on the host
       } else {
         add("refine_" + sname, stage["refine"], stage_backend["refine"]);
       }
