@@ -1,6 +1,8 @@
 // nrslam_bench --suite emdq_local: EMDQ defaults vs EmdqOptions::LocalAffine() (distance-relative R1P
-// tolerance + local affine refinement of the decision) on the same synthetic sets, one CPU thread,
-// N = 500 and 1500, 2D and 3D, 50 % and 85 % outliers; the two variants alternate per case.
+// tolerance + local affine refinement of the decision); --suite emdq_rigid: LocalAffine() vs Rigid()
+// (local projective refinement over a wider bandwidth; docs/emdq.md "Rigid preset"). Both on the same
+// synthetic sets, one CPU thread, N = 500 and 1500, 2D and 3D, 50 % and 85 % outliers; the two
+// variants alternate per case.
 #include "bench.hpp"
 #include "nrslam/emdq/emdq.hpp"
 #include "nrslam/emdq/synthetic.hpp"
@@ -10,7 +12,12 @@ namespace {
 using namespace nrslam;
 using namespace nrslam::bench;
 
-void Run(const SuiteEnv& env, Reporter& reporter) {
+struct Variant {
+  const char* prefix;  // of the case names
+  EmdqOptions options;
+};
+
+void RunVariants(const SuiteEnv& env, Reporter& reporter, const char* suite, const Variant (&variants)[2]) {
   const Context ctx = Context::Cpu(1);
   const std::vector<int> sizes = env.quick ? std::vector<int>{500} : std::vector<int>{500, 1500};
   for (int dims : {2, 3}) {
@@ -25,8 +32,8 @@ void Run(const SuiteEnv& env, Reporter& reporter) {
           a.push_back(m.x1[i].head<2>());
           b.push_back(m.x2[i].head<2>());
         }
-        for (int variant = 0; variant < 2; ++variant) {
-          EmdqOptions o = variant == 0 ? EmdqOptions{} : EmdqOptions::LocalAffine();
+        for (const Variant& variant : variants) {
+          EmdqOptions o = variant.options;
           o.image_width = 800;
           o.image_height = 600;
           auto e = Check(Emdq::Create(ctx, o), "Emdq::Create");
@@ -35,8 +42,8 @@ void Run(const SuiteEnv& env, Reporter& reporter) {
             last = Check(dims == 3 ? e.Compute3D(m.x1, m.x2) : e.Compute2D(a, b), "Emdq::Compute");
           };
           Record r;
-          r.suite = "emdq_local";
-          r.case_name = std::string(variant == 0 ? "default_" : "local_affine_") + (dims == 3 ? "3d" : "2d") + "_n" +
+          r.suite = suite;
+          r.case_name = std::string(variant.prefix) + (dims == 3 ? "3d" : "2d") + "_n" +
                         std::to_string(n) + "_out" + std::to_string(static_cast<int>(ratio * 100));
           r.backend = "cpu";
           r.device = ctx.device_name();
@@ -59,6 +66,16 @@ void Run(const SuiteEnv& env, Reporter& reporter) {
   }
 }
 
+void RunLocal(const SuiteEnv& env, Reporter& reporter) {
+  RunVariants(env, reporter, "emdq_local", {{"default_", EmdqOptions{}}, {"local_affine_", EmdqOptions::LocalAffine()}});
+}
+
+void RunRigid(const SuiteEnv& env, Reporter& reporter) {
+  RunVariants(env, reporter, "emdq_rigid",
+              {{"local_affine_", EmdqOptions::LocalAffine()}, {"rigid_", EmdqOptions::Rigid()}});
+}
+
 }  // namespace
 
-NRSLAM_BENCH_SUITE("emdq_local", "EMDQ defaults vs LocalAffine (R1P tolerance + affine decision), 1 thread", Run);
+NRSLAM_BENCH_SUITE("emdq_local", "EMDQ defaults vs LocalAffine (R1P tolerance + affine decision), 1 thread", RunLocal);
+NRSLAM_BENCH_SUITE("emdq_rigid", "EMDQ LocalAffine vs Rigid (local projective decision), 1 thread", RunRigid);
