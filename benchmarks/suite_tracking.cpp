@@ -1,7 +1,11 @@
 // nrslam_bench --suite tracking: the per-frame tracking stages of StereoSlam (features, lifting,
 // EMDQ, node field + rigid split, refinement) on a rendered 640 x 480 tissue pair with ground-truth
-// depth (the stereo stage is the stereo suite's), ~500 matches and ~270 nodes (5 mm), on every
-// backend, and the refinement with each linear solver. tracking_plus_refine = lift + emdq +
+// depth (the stereo stage is the stereo suite's), at the size of the target: 500 matches and
+// ~300 nodes, on every backend, and the refinement with each linear solver. Every backend gets the
+// same matches: OpenCV's ORB on the host (FeatureMatcherOptions::cuda_type unset; the CUDA native
+// ORB finds fewer matches on this pair, and the features suite measures it), 3000 features per
+// image so that the 500-match cap is reached, and a node spacing of 4.4 mm for ~300 nodes (the
+// default 5 mm gives ~235). tracking_plus_refine = lift + emdq +
 // tracking + refine (features excluded: they are the features suite's; the template's depth fusion,
 // growth and the mosaic too: they map, they do not track). tracking_plus_refine_plus_fusion adds the
 // depth fusion stage (the definition of the records before 2026-12-16, which counted it).
@@ -16,6 +20,8 @@ namespace {
 
 using namespace nrslam;
 using namespace nrslam::bench;
+
+constexpr double kNodeSpacing = 0.0044;  // metres: ~300 nodes on this pair
 
 void Run(const SuiteEnv& env, Reporter& reporter) {
   auto cpu = Context::Cpu();
@@ -35,6 +41,9 @@ void Run(const SuiteEnv& env, Reporter& reporter) {
       StereoSlamOptions o = StereoSlamOptions::Default();
       o.refine.solver = solver;
       o.mosaic_enabled = false;  // the mosaic suite measures it
+      o.features.cuda_type.reset();  // the same host features on every backend
+      o.features.max_features = 3000;
+      o.graph.node_spacing = kNodeSpacing;
       std::map<std::string, std::vector<double>> stage;
       std::map<std::string, BackendKind> stage_backend;
       std::vector<double> total, total_fusion, prepare, solve;
@@ -75,6 +84,8 @@ void Run(const SuiteEnv& env, Reporter& reporter) {
         r.Metric("solver", sname);
         r.Metric("context", std::string(ToString(ctx.backend())));
         r.Metric("refine_iterations", static_cast<double>(last.refine.iterations));
+        r.Metric("node_spacing_m", kNodeSpacing);
+        r.Metric("features", std::string("orb (host)"));
         if (name == "stage_refine" || name.rfind("refine_", 0) == 0) {  // medians of the repeats
           auto med = [](std::vector<double> v) {
             std::sort(v.begin(), v.end());
@@ -102,4 +113,4 @@ void Run(const SuiteEnv& env, Reporter& reporter) {
 
 }  // namespace
 
-NRSLAM_BENCH_SUITE("tracking", "StereoSlam tracking stages (500 matches, ~270 nodes) and refinement solvers", Run);
+NRSLAM_BENCH_SUITE("tracking", "StereoSlam tracking stages (500 matches, ~300 nodes) and refinement solvers", Run);

@@ -6,7 +6,10 @@
 #include <Eigen/Geometry>
 #include <chrono>
 #include <cmath>
+#include <cstdio>
 #include <memory>
+
+#include "env_flag.hpp"
 
 namespace nrslam::slam {
 namespace {
@@ -246,7 +249,22 @@ Expected<CeresRefineSummary> SolveCeres(const RefineProblem& p, const CeresRefin
   std::string why;
   if (!so.IsValid(&why)) return Unavailable("SolveCeres: Ceres rejects the solver options: " + why);
   ceres::Solver::Summary summary;
+  const auto t_solve = std::chrono::steady_clock::now();
   ceres::Solve(so, &problem, &summary);
+  // NRSLAM_CERES_PROFILE=1: where Ceres spends the call (its own timing breakdown), to stderr.
+  static const bool profile = detail::EnvFlag("NRSLAM_CERES_PROFILE");
+  if (profile) {
+    const double setup_ms = std::chrono::duration<double, std::milli>(t_solve - t0).count();
+    std::fprintf(stderr,
+                 "ceres profile (%zu matches, %zu arap, %d nodes, %d threads): problem set-up %.3f ms; solve %.3f ms = "
+                 "preprocessor %.3f + minimizer %.3f (residual evals %.3f, jacobian evals %.3f, linear solver %.3f) + "
+                 "postprocessor %.3f; %d iterations\n",
+                 p.matches.size(), p.arap.size(), p.num_nodes, so.num_threads, setup_ms, summary.total_time_in_seconds * 1e3,
+                 summary.preprocessor_time_in_seconds * 1e3, summary.minimizer_time_in_seconds * 1e3,
+                 summary.residual_evaluation_time_in_seconds * 1e3, summary.jacobian_evaluation_time_in_seconds * 1e3,
+                 summary.linear_solver_time_in_seconds * 1e3, summary.postprocessor_time_in_seconds * 1e3,
+                 static_cast<int>(summary.iterations.size()) - 1);
+  }
   out.iterations = static_cast<int>(summary.iterations.size()) - 1;
   out.usable = summary.IsSolutionUsable();
   out.report = summary.BriefReport();
