@@ -75,6 +75,10 @@ void DestroyStream(int device, void* stream) noexcept;
 Status Synchronize(int device, void* stream);
 Status Allocate(int device, std::size_t bytes, void** ptr);
 void Free(int device, void* ptr) noexcept;
+// Sets how much unused memory nrslam's stream-ordered pool of `device` keeps between calls
+// (device_pool.cuh), creating the pool on first use; 0 = allocate from the runtime's default pool.
+// The last call for a device wins.
+Status ConfigureDevicePool(int device, std::size_t keep_bytes);
 // Page-locked host memory (fast, asynchronous transfers); FreePinned ignores errors (it may run
 // at process exit, after the runtime has gone).
 Status AllocatePinned(std::size_t bytes, void** ptr);
@@ -85,6 +89,10 @@ Status CopyDeviceToDevice(int device, void* stream, void* dst, const void* src, 
 
 // Deformation graph.
 Status ComputeSkinning(const Context& ctx, const SkinningArgs& a, SkinningResult* r);
+// DeformationGraph::InverseWarp on the device: a.skin.grid is the device grid view; the points,
+// displacements (num_nodes), canonical points, ids and weights are HOST arrays, moved with one
+// staged upload and one download around the kernel.
+Status InverseWarpStaged(const Context& ctx, const InverseWarpArgs& a, std::size_t num_nodes, SkinningResult* r);
 Status WarpPoints(const Context& ctx, const WarpArgs& a);
 Status WarpDualQuaternion(const Context& ctx, const WarpArgs& a);
 }  // namespace cuda

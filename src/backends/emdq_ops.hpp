@@ -88,6 +88,7 @@ struct FieldArgs {
   Dq* out_dq = nullptr;
   double* out_mu = nullptr;
   double* out_unc = nullptr;
+  bool profile = false;  // CUDA: print the phases of the call (host clock and kernel events) to stderr
 };
 
 // R1P-RANSAC trial scoring: for each anchor b = anchors[k], the re-weighted fit of a similarity

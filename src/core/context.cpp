@@ -81,9 +81,26 @@ Expected<int> ResolveNumThreads(int requested) {
   return std::max(1, tbb::info::default_concurrency());
 }
 
+Expected<int> ResolveCudaPoolKeepMb(int requested) {
+  if (requested < -1)
+    return InvalidArgument("cuda_pool_keep_mb = " + std::to_string(requested) + ": must be >= -1");
+  if (requested >= 0) return requested;
+  if (const char* env = std::getenv("NRSLAM_CUDA_POOL_KEEP_MB"); env != nullptr && *env != '\0') {
+    int v = 0;
+    const char* end = env + std::char_traits<char>::length(env);
+    auto [ptr, ec] = std::from_chars(env, end, v);
+    if (ec != std::errc() || ptr != end || v < 0)
+      return InvalidArgument(std::string("environment variable NRSLAM_CUDA_POOL_KEEP_MB = '") + env +
+                             "': must be a non-negative integer (MiB)");
+    return v;
+  }
+  return 256;
+}
+
 Status ContextOptions::Validate() const {
   NRSLAM_OPTION_GE("ContextOptions", num_threads, 0);
   NRSLAM_OPTION_GE("ContextOptions", cuda_device, 0);
+  NRSLAM_OPTION_GE("ContextOptions", cuda_pool_keep_mb, -1);
   return Status::Ok();
 }
 
@@ -118,7 +135,11 @@ Expected<Context> Context::Create(const ContextOptions& options) {
       return Unavailable("ContextOptions.cuda_device = " + std::to_string(options.cuda_device) + ": only " +
                          std::to_string(devices.size()) + " CUDA device(s) visible");
     impl->device_name = devices[options.cuda_device].name;
+    auto pool_keep_mb = ResolveCudaPoolKeepMb(options.cuda_pool_keep_mb);
+    if (!pool_keep_mb.ok()) return pool_keep_mb.status();
     NRSLAM_RETURN_IF_ERROR(backends::cuda::CreateStream(impl->cuda_device, &impl->stream));
+    NRSLAM_RETURN_IF_ERROR(backends::cuda::ConfigureDevicePool(
+        impl->cuda_device, static_cast<std::size_t>(*pool_keep_mb) << 20));
   }
 #endif
   return Context(std::move(impl));

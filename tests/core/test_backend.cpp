@@ -99,6 +99,38 @@ TEST_CASE("NRSLAM_NUM_THREADS sets the default thread count", "[core][backend]")
   CHECK(*ResolveNumThreads(0) >= 1);
 }
 
+TEST_CASE("the CUDA pool keep size: option, NRSLAM_CUDA_POOL_KEEP_MB, default", "[core][backend]") {
+  {
+    ScopedEnv env("NRSLAM_CUDA_POOL_KEEP_MB", nullptr);
+    CHECK(*ResolveCudaPoolKeepMb(-1) == 256);
+    CHECK(*ResolveCudaPoolKeepMb(0) == 0);
+    CHECK(*ResolveCudaPoolKeepMb(64) == 64);
+  }
+  {
+    ScopedEnv env("NRSLAM_CUDA_POOL_KEEP_MB", "0");
+    CHECK(*ResolveCudaPoolKeepMb(-1) == 0);
+    CHECK(*ResolveCudaPoolKeepMb(32) == 32);  // the API argument wins
+  }
+  for (const char* bad : {"-1", "lots", "12MB", " 4"}) {
+    ScopedEnv env("NRSLAM_CUDA_POOL_KEEP_MB", bad);
+    auto r = ResolveCudaPoolKeepMb(-1);
+    REQUIRE_FALSE(r.ok());
+    CHECK(r.status().code() == StatusCode::kInvalidArgument);
+    CHECK(r.status().message().find("NRSLAM_CUDA_POOL_KEEP_MB") != std::string::npos);
+    // A CPU context does not consult it.
+    CHECK(Context::Cpu(1).valid());
+  }
+  auto r = ResolveCudaPoolKeepMb(-2);
+  REQUIRE_FALSE(r.ok());
+  CHECK(r.status().message().find("cuda_pool_keep_mb") != std::string::npos);
+  ContextOptions o;
+  o.backend = BackendKind::kCpu;
+  o.cuda_pool_keep_mb = -5;
+  auto bad = Context::Create(o);
+  REQUIRE_FALSE(bad.ok());
+  CHECK(bad.status().message().find("ContextOptions.cuda_pool_keep_mb") != std::string::npos);
+}
+
 TEST_CASE("device listing never throws and explains an empty list", "[core][backend]") {
   std::string why;
   const auto devs = ListCudaDevices(&why);

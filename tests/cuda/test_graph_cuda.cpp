@@ -190,3 +190,67 @@ TEST_CASE("CUDA skinning update after the graph grew equals recomputing it", "[c
   CHECK(cached.node_index.ToHost().value() == full.node_index.ToHost().value());
   CHECK(cached.weight.ToHost().value() == full.weight.ToHost().value());
 }
+
+TEST_CASE("CUDA InverseWarp matches the host's inverse warp", "[cuda][graph]") {
+  // The same element function on both sides; nvcc's fused multiply-adds may round the float sums
+  // differently, so node indices may differ for near-equal distances (as for the skinning above).
+  const Context gpu = test::CudaContext();
+  const auto pts = test::SheetPoints(20000, 0.08f, 0.06f, 31);
+  auto g = DeformationGraph::Build(gpu, pts).value();
+  std::vector<Float3> d(g.num_nodes());
+  for (int i = 0; i < g.num_nodes(); ++i) {
+    const Eigen::Vector3f& n = g.nodes()[i];
+    d[i] = {0.002f * std::sin(40.f * n.x()), 0.0015f * std::cos(30.f * n.y()), 0.001f * std::sin(25.f * n.x())};
+  }
+  std::vector<Eigen::Vector3f> world(pts.begin(), pts.begin() + 2000);
+  world.push_back({5.f, 5.f, 5.f});  // far from every node: unbound, kept as is
+  for (int iterations : {0, 3}) {
+    INFO("iterations " << iterations);
+    std::vector<Eigen::Vector3f> xh, xd;
+    std::vector<std::int32_t> ih, id;
+    std::vector<float> wh, wd;
+    REQUIRE(g.InverseWarpOnHost(world, d, iterations, &xh, &ih, &wh).ok());
+    REQUIRE(g.InverseWarp(world, d, iterations, &xd, &id, &wd).ok());
+    REQUIRE(xd.size() == xh.size());
+    REQUIRE(id.size() == ih.size());
+    std::size_t same = 0;
+    float wdiff = 0;
+    for (std::size_t i = 0; i < ih.size(); ++i) {
+      same += ih[i] == id[i];
+      if (ih[i] == id[i]) wdiff = std::max(wdiff, std::abs(wh[i] - wd[i]));
+    }
+    CHECK(same >= ih.size() * 999 / 1000);
+    CHECK(wdiff < 1e-5f);
+    float xdiff = 0;
+    for (std::size_t i = 0; i < xh.size(); ++i) xdiff = std::max(xdiff, (xh[i] - xd[i]).norm());
+    CHECK(xdiff < 1e-6f);
+    CHECK(xd.back() == world.back());
+    const int k = g.options().nodes_per_point;
+    CHECK(id[(world.size() - 1) * k] == -1);
+  }
+  {  // The host baseline switch.
+    test::ScopedEnv env("NRSLAM_GRAPH_CUDA_INVERSE_WARP", "0");
+    std::vector<Eigen::Vector3f> xh, xd;
+    std::vector<std::int32_t> ih, id;
+    std::vector<float> wh, wd;
+    REQUIRE(g.InverseWarpOnHost(world, d, 3, &xh, &ih, &wh).ok());
+    REQUIRE(g.InverseWarp(world, d, 3, &xd, &id, &wd).ok());
+    CHECK(xh == xd);
+    CHECK(ih == id);
+  }
+  // Bad input: the first non-finite point named, outputs untouched.
+  auto bad = world;
+  bad[901].z() = std::numeric_limits<float>::quiet_NaN();
+  bad[1500].x() = std::numeric_limits<float>::infinity();
+  std::vector<Eigen::Vector3f> x{{1, 2, 3}};
+  std::vector<std::int32_t> ids{7};
+  std::vector<float> w{0.5f};
+  const Status s = g.InverseWarp(bad, d, 3, &x, &ids, &w);
+  REQUIRE(s.code() == StatusCode::kInvalidArgument);
+  CHECK(s.message().find("point 901") != std::string::npos);
+  CHECK(x.size() == 1);
+  CHECK(g.InverseWarp(world, std::span<const Float3>(d).first(5), 3, &x, &ids, &w).code() ==
+        StatusCode::kInvalidArgument);
+  REQUIRE(g.InverseWarp({}, d, 3, &x, &ids, &w).ok());
+  CHECK(x.empty());
+}

@@ -52,6 +52,10 @@ NRSLAM_EXPORT Expected<BackendKind> ResolveBackend(std::optional<BackendKind> re
 // cores). A bad NRSLAM_NUM_THREADS is an error naming the variable.
 NRSLAM_EXPORT Expected<int> ResolveNumThreads(int requested);
 
+// MiB kept by the CUDA device pool for `requested` (ContextOptions::cuda_pool_keep_mb; -1 =
+// NRSLAM_CUDA_POOL_KEEP_MB, then 256). A bad NRSLAM_CUDA_POOL_KEEP_MB is an error naming it.
+NRSLAM_EXPORT Expected<int> ResolveCudaPoolKeepMb(int requested);
+
 struct ContextOptions {
   // Unset: the environment variable NRSLAM_BACKEND, then auto.
   std::optional<BackendKind> backend;
@@ -59,6 +63,13 @@ struct ContextOptions {
   int num_threads = 0;
   // CUDA device ordinal used when the backend is CUDA. Must be >= 0.
   int cuda_device = 0;
+  // MiB of unused device memory that nrslam's own stream-ordered pool keeps mapped between calls
+  // (CUDA backend). The runtime's default pool hands unused memory back at every synchronisation,
+  // so each frame's temporary buffers were mapped afresh; nrslam's pool keeps up to this much.
+  // -1 = the environment variable NRSLAM_CUDA_POOL_KEEP_MB when set, else 256. 0 = use the
+  // runtime's default pool (nrslam then changes nothing of the process's CUDA state). One pool per
+  // device, shared by every Context of that device: the last Context created sets its size.
+  int cuda_pool_keep_mb = -1;
 
   Status Validate() const;
 };

@@ -1,8 +1,15 @@
 // CUDA backend: device discovery, streams and memory. Never aborts: every failure is a Status.
 #include <cuda_runtime.h>
 
+#include <array>
+#include <atomic>
+#include <cstdint>
+#include <mutex>
+#include <string>
+
 #include "backends/backend_ops.hpp"
 #include "backends/cuda/cuda_check.cuh"
+#include "backends/cuda/device_pool.cuh"
 
 namespace nrslam::backends::cuda {
 
@@ -43,6 +50,49 @@ std::vector<CudaDeviceInfo> Devices(std::string* why_none) {
 }
 
 int DeviceCount(std::string* why_none) { return static_cast<int>(Devices(why_none).size()); }
+
+namespace {
+constexpr int kMaxPoolDevices = 64;
+// The pool of each device ordinal (nullptr: the runtime's default pool). Written under the mutex,
+// read without it on every allocation.
+std::array<std::atomic<cudaMemPool_t>, kMaxPoolDevices> g_pools{};
+std::array<cudaMemPool_t, kMaxPoolDevices> g_created{};  // kept for reuse after a switch to 0
+std::mutex g_pool_mutex;
+}  // namespace
+
+Status ConfigureDevicePool(int device, std::size_t keep_bytes) {
+  if (device < 0 || device >= kMaxPoolDevices)
+    return InvalidArgument("CUDA device " + std::to_string(device) + ": nrslam's device pool supports ordinals 0.." +
+                           std::to_string(kMaxPoolDevices - 1));
+  std::lock_guard<std::mutex> lock(g_pool_mutex);
+  if (keep_bytes == 0) {
+    g_pools[device].store(nullptr, std::memory_order_release);
+    return Status::Ok();
+  }
+  cudaMemPool_t pool = g_created[device];
+  if (pool == nullptr) {
+    cudaMemPoolProps props{};
+    props.allocType = cudaMemAllocationTypePinned;
+    props.handleTypes = cudaMemHandleTypeNone;
+    props.location.type = cudaMemLocationTypeDevice;
+    props.location.id = device;
+    NRSLAM_CUDA_RETURN_IF_ERROR(cudaMemPoolCreate(&pool, &props));
+    g_created[device] = pool;
+  }
+  std::uint64_t threshold = keep_bytes;
+  NRSLAM_CUDA_RETURN_IF_ERROR(cudaMemPoolSetAttribute(pool, cudaMemPoolAttrReleaseThreshold, &threshold));
+  g_pools[device].store(pool, std::memory_order_release);
+  return Status::Ok();
+}
+
+cudaError_t PoolMallocAsync(void** ptr, std::size_t bytes, cudaStream_t stream) {
+  int device = 0;
+  const cudaError_t e = cudaGetDevice(&device);
+  if (e != cudaSuccess) return e;
+  cudaMemPool_t pool =
+      device >= 0 && device < kMaxPoolDevices ? g_pools[device].load(std::memory_order_acquire) : nullptr;
+  return pool != nullptr ? cudaMallocFromPoolAsync(ptr, bytes, pool, stream) : cudaMallocAsync(ptr, bytes, stream);
+}
 
 Status CreateStream(int device, void** stream) {
   NRSLAM_CUDA_RETURN_IF_ERROR(cudaSetDevice(device));

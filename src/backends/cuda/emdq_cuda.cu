@@ -11,6 +11,7 @@
 #include <math_constants.h>
 
 #include <algorithm>
+#include <chrono>
 #include <cstdio>
 #include <cstdlib>
 #include <cstring>
@@ -18,6 +19,7 @@
 #include <vector>
 
 #include "backends/cuda/cuda_check.cuh"
+#include "backends/cuda/device_pool.cuh"
 #include "backends/cuda/pinned_staging.cuh"
 #include "backends/emdq_ops.hpp"
 #include "context_impl.hpp"
@@ -412,7 +414,8 @@ Status LaunchEm(cudaStream_t s, const EmDevice& d, double* terms, bool* coop) {
 // ---- warp k-selection ---------------------------------------------------------------------------
 // The k smallest of the keys (to_key(dist(j)), j) over the candidates j < n, by one whole warp (every
 // lane calls it; k <= n): a radix select of the k-th key over bits [0, top_bit] (the bits above are
-// 0 in every key; to_key must order as dist does), ties at the threshold taken in id order. The
+// 0 in every key; to_key must order as dist does), ties at the threshold taken in id order; it stops
+// at the first bit where the keys matching the decided prefix are exactly the ones still needed. The
 // lane of each winner calls emit(j, dist(j), slot), slots 0 .. k-1 in ascending id order.
 template <typename Key, typename Dist, typename ToKey, typename Emit>
 __device__ void WarpSmallestK(int n, int k, int top_bit, Dist dist, ToKey to_key, Emit emit) {
@@ -420,7 +423,10 @@ __device__ void WarpSmallestK(int n, int k, int top_bit, Dist dist, ToKey to_key
   const unsigned lower = (1u << lane) - 1u;  // lanes before this one
   Key prefix = 0, fixed = 0;  // bits of the k-th key decided so far
   int rank = k;               // its rank among the keys that match the prefix
-  for (int bit = top_bit; bit >= 0; --bit) {
+  int matching = n;           // keys whose decided bits equal the prefix
+  // Stops as soon as every key matching the prefix is among the k smallest (matching == rank):
+  // the set is then decided by the top bits alone (usually after 10-20 of the bits, not all).
+  for (int bit = top_bit; bit >= 0 && matching > rank; --bit) {
     const Key probe = Key(1) << bit;
     int zeros = 0;
     for (int base = 0; base < n; base += 32) {
@@ -435,6 +441,9 @@ __device__ void WarpSmallestK(int n, int k, int top_bit, Dist dist, ToKey to_key
     if (rank > zeros) {
       prefix |= probe;
       rank -= zeros;
+      matching -= zeros;
+    } else {
+      matching = zeros;
     }
     fixed |= probe;
   }
@@ -448,8 +457,8 @@ __device__ void WarpSmallestK(int n, int k, int top_bit, Dist dist, ToKey to_key
       d = dist(j);
       key = to_key(d);
     }
-    const bool less = j < n && key < prefix;
-    const bool eq = j < n && key == prefix;
+    const bool less = j < n && (key & fixed) < prefix;
+    const bool eq = j < n && (key & fixed) == prefix;
     const unsigned eq_mask = __ballot_sync(0xffffffffu, eq);
     const bool take = less || (eq && equal_taken + __popc(eq_mask & lower) < rank);
     const unsigned take_mask = __ballot_sync(0xffffffffu, take);
@@ -881,7 +890,7 @@ class Staged {
   }
   // Allocates the block and uploads every input with one copy.
   cudaError_t Allocate() {
-    cudaError_t e = cudaMallocAsync(&dev_, bytes_ > 0 ? bytes_ : 16, s_);
+    cudaError_t e = ::nrslam::backends::cuda::PoolMallocAsync(&dev_, bytes_ > 0 ? bytes_ : 16, s_);
     if (e != cudaSuccess) {
       dev_ = nullptr;
       return e;
@@ -1092,14 +1101,34 @@ Status EvaluateField(const Context& ctx, const FieldArgs& a) {
   const std::size_t o_x2 = st.In(a.x2, n), o_dq = st.In(a.dq, n), o_mu = st.In(a.mu, n), o_e2 = st.In(a.e2, n);
   const std::size_t o_ox = st.Out(a.out_x, nq), o_odq = st.Out(a.out_dq, nq), o_omu = st.Out(a.out_mu, nq);
   const std::size_t o_ounc = st.Out(a.out_unc, nq);
+  using Clock = std::chrono::steady_clock;
+  const auto t0 = Clock::now();
+  cudaEvent_t ev[2] = {};
+  if (a.profile)
+    for (auto& e : ev) cudaEventCreate(&e);
   NRSLAM_CUDA_RETURN_IF_ERROR(st.Allocate());
+  const auto t1 = Clock::now();
+  if (a.profile) cudaEventRecord(ev[0], s);
   const FieldDevice d{nq, st.Ptr<V3>(o_q), a.num_inliers, st.Ptr<V3>(o_x2i), st.Ptr<std::int32_t>(o_inl), a.n,
                       st.Ptr<V3>(o_x2), st.Ptr<Dq>(o_dq), st.Ptr<double>(o_mu), st.Ptr<double>(o_e2), a.dims,
                       a.k_field, a.k_unc, a.beta2, a.unc_mult, a.unc_len2, a.align_signs, st.Ptr<V3>(o_ox),
                       st.Ptr<Dq>(o_odq), st.Ptr<double>(o_omu), st.Ptr<double>(o_ounc)};
   FieldKernel<<<static_cast<unsigned>((nq + kFieldWarps - 1) / kFieldWarps), 32 * kFieldWarps, 0, s>>>(d);
   NRSLAM_CUDA_CHECK_LAUNCH();
+  if (a.profile) cudaEventRecord(ev[1], s);
+  const auto t2 = Clock::now();
   NRSLAM_CUDA_RETURN_IF_ERROR(st.Download());
+  if (a.profile) {
+    const auto t3 = Clock::now();
+    float kernel_ms = 0;
+    cudaEventElapsedTime(&kernel_ms, ev[0], ev[1]);
+    for (auto& e : ev) cudaEventDestroy(e);
+    auto ms = [](Clock::time_point x, Clock::time_point y) { return std::chrono::duration<double, std::milli>(y - x).count(); };
+    std::fprintf(stderr,
+                 "emdq field cuda (%zu queries, k %d / %d): stage + upload %.3f, launch %.3f, kernel %.3f, download + sync "
+                 "%.3f ms\n",
+                 nq, a.k_field, a.k_unc, ms(t0, t1), ms(t1, t2), kernel_ms, ms(t2, t3));
+  }
   return Status::Ok();
 }
 

@@ -5,6 +5,7 @@
 #include <cub/device/device_scan.cuh>
 
 #include "backends/cuda/cuda_check.cuh"
+#include "backends/cuda/device_pool.cuh"
 #include "backends/mosaic_ops.hpp"
 #include "context_impl.hpp"
 
@@ -27,7 +28,7 @@ class DeviceCounters {
     if (d_) cudaFreeAsync(d_, s_);
   }
   Status Init() {
-    NRSLAM_CUDA_RETURN_IF_ERROR(cudaMallocAsync(reinterpret_cast<void**>(&d_), sizeof(Counters), s_));
+    NRSLAM_CUDA_RETURN_IF_ERROR(PoolMallocAsync(reinterpret_cast<void**>(&d_), sizeof(Counters), s_));
     NRSLAM_CUDA_RETURN_IF_ERROR(cudaMemsetAsync(d_, 0, sizeof(Counters), s_));
     return Status::Ok();
   }
@@ -222,8 +223,8 @@ Status MosaicClassify(const Context& ctx, const kernels::IntegrateArgs& a, Mosai
   std::size_t temp_bytes = 0;
   NRSLAM_CUDA_RETURN_IF_ERROR(CUB_NS_QUALIFIER::DeviceScan::ExclusiveSum(nullptr, temp_bytes, a.new_offset, a.new_offset,
                                                             static_cast<int>(npix), s));
-  NRSLAM_CUDA_RETURN_IF_ERROR(cudaMallocAsync(reinterpret_cast<void**>(&flags), npix * sizeof(std::int32_t), s));
-  cudaError_t e = cudaMallocAsync(&temp, temp_bytes, s);
+  NRSLAM_CUDA_RETURN_IF_ERROR(PoolMallocAsync(reinterpret_cast<void**>(&flags), npix * sizeof(std::int32_t), s));
+  cudaError_t e = PoolMallocAsync(&temp, temp_bytes, s);
   if (e == cudaSuccess)
     e = cudaMemcpyAsync(flags, a.new_offset, npix * sizeof(std::int32_t), cudaMemcpyDeviceToDevice, s);
   if (e == cudaSuccess)

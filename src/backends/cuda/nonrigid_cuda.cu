@@ -3,6 +3,7 @@
 #include <cuda_runtime.h>
 
 #include "backends/cuda/cuda_check.cuh"
+#include "backends/cuda/device_pool.cuh"
 #include "backends/nonrigid_ops.hpp"
 #include "context_impl.hpp"
 
@@ -47,7 +48,7 @@ struct Scratch {
   std::size_t n;
   Scratch(cudaStream_t stream, std::size_t count) : s(stream), n(count) {}
   cudaError_t Init(const T* init) {
-    cudaError_t e = cudaMallocAsync(reinterpret_cast<void**>(&d), n * sizeof(T), s);
+    cudaError_t e = PoolMallocAsync(reinterpret_cast<void**>(&d), n * sizeof(T), s);
     if (e != cudaSuccess) return e;
     return cudaMemcpyAsync(d, init, n * sizeof(T), cudaMemcpyHostToDevice, s);
   }

@@ -6,6 +6,7 @@
 #include <mutex>
 
 #include "backends/cuda/cuda_check.cuh"
+#include "backends/cuda/device_pool.cuh"
 #include "backends/volume_ops.hpp"
 #include "context_impl.hpp"
 #include "kernels/mc_table.hpp"
@@ -118,7 +119,7 @@ Status Integrate(const Context& ctx, const kernels::IntegrateArgs& a, IntegrateR
   NRSLAM_CUDA_RETURN_IF_ERROR(cudaSetDevice(ctx.cuda_device()));
   cudaStream_t s = StreamOf(ctx);
   Counters* dc = nullptr;
-  NRSLAM_CUDA_RETURN_IF_ERROR(cudaMallocAsync(reinterpret_cast<void**>(&dc), sizeof(Counters), s));
+  NRSLAM_CUDA_RETURN_IF_ERROR(PoolMallocAsync(reinterpret_cast<void**>(&dc), sizeof(Counters), s));
   cudaError_t e = cudaMemsetAsync(dc, 0, sizeof(Counters), s);
   if (e == cudaSuccess) {
     IntegrateKernel<<<Blocks(a.vol.num_voxels), kBlock, 0, s>>>(a, dc);

@@ -1411,6 +1411,7 @@ Expected<std::vector<EmdqFieldSample>> Emdq::EvaluateField(std::span<const Eigen
     fa.out_dq = odq.data();
     fa.out_mu = omu.data();
     fa.out_unc = ounc.data();
+    fa.profile = EmdqProfileOn();
     const auto t0 = std::chrono::steady_clock::now();
     NRSLAM_RETURN_IF_ERROR(backends::emdq::cuda::EvaluateField(im.ctx, fa));
     if (EmdqProfileOn())

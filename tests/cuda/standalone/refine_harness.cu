@@ -19,6 +19,12 @@
 using namespace nrslam;
 using namespace nrslam::slam;
 
+// The library's pool (device_pool.cuh) lives in cuda_runtime.cu; the harness allocates from the
+// runtime's default pool.
+cudaError_t nrslam::backends::cuda::PoolMallocAsync(void** ptr, std::size_t bytes, cudaStream_t stream) {
+  return cudaMallocAsync(ptr, bytes, stream);
+}
+
 struct Serial {
   template <typename F>
   void operator()(int chunks, F&& f) const {
