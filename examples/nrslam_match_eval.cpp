@@ -24,6 +24,7 @@
 //          refine_ridge, refine_require_em, refine_confidence, refine_robust_noise, refine_model (0 affine,
 //          1 projective), refine_bandwidth_cap, refine_projective_ridge, refine_robust_sigma,
 //          refine_outlier_density_scale, refine_epipolar_confidence, refine_planar_factor,
+//          refine_consensus_samples, refine_consensus_confidence, refine_consensus_quantile,
 //          min_inliers, threshold_px,
 //          kernel_radius_px).
 // A match is a GT inlier when its transfer error is < 3 px (homography) or its Sampson distance is
@@ -446,6 +447,9 @@ int main(int argc, char** argv) {
     else if (name == "refine_epipolar_confidence") eo.refine_epipolar_confidence = v;
     else if (name == "refine_planar_factor") eo.refine_planar_factor = v;
     else if (name == "refine_projective_ridge") eo.refine_projective_ridge = v;
+    else if (name == "refine_consensus_samples") eo.refine_consensus_samples = static_cast<int>(v);
+    else if (name == "refine_consensus_confidence") eo.refine_consensus_confidence = v;
+    else if (name == "refine_consensus_quantile") eo.refine_consensus_quantile = v;
     else if (name == "min_inliers") eo.min_inliers = static_cast<int>(v);
     else if (name == "threshold_px") eo.threshold_px = v;
     else if (name == "kernel_radius_px") eo.kernel_radius_px = v;

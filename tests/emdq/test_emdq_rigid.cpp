@@ -348,3 +348,200 @@ TEST_CASE("emdq epipolar re-admission keeps parallax matches of a rigid non-plan
   bad([](EmdqOptions& b) { b.refine_planar_factor = std::numeric_limits<double>::infinity(); }, "refine_planar_factor");
   bad([](EmdqOptions& b) { b.refine_outlier_density_scale = 0; }, "refine_outlier_density_scale");
 }
+
+// ---- Local consensus inside the refinement (EmdqOptions::refine_consensus_samples) ---------------
+
+namespace {
+
+// Few matches, as graf 1->4 (59): n_in inliers on the adam homography (noise px per axis), three of
+// them within 40 px of a cluster of `cluster_size` mutually consistent mismatches (one common 10-20 px
+// shift off the homography, within 30 px of the cluster centre), n_near scattered near misses
+// (each 7-30 px off in its own direction) and n_out gross outliers (> 40 px off).
+Pair FewWithCluster(int n_in, int cluster_size, int n_near, int n_out, double noise, std::uint64_t seed) {
+  Eigen::Matrix3d H;
+  H << 4.5663421375731392, 0.13277587806759031, -566.39993060908751, 1.0716655877084331, 2.9098554624375348,
+      -349.19085622748565, 0.0055600501458398744, 0.00011047941262746575, 1;
+  std::mt19937_64 rng(seed);
+  std::uniform_real_distribution<double> ux(150, 520), uy(40, 420), cx(200, 470), cy(100, 360), ang(0, 2 * M_PI);
+  std::uniform_real_distribution<double> near_in(-40, 40), near_cl(-30, 30), shift(10, 20), miss(7, 30);
+  std::uniform_real_distribution<double> ox(50, 500), oy(10, 450);
+  std::normal_distribution<double> nz(0, noise);
+  Pair p;
+  auto add = [&](const Eigen::Vector2d& a, const Eigen::Vector2d& b, int l) {
+    p.x1.push_back(a);
+    p.x2.push_back(b);
+    p.label.push_back(l);
+  };
+  const Eigen::Vector2d c(cx(rng), cy(rng));
+  for (int k = 0; k < n_in; ++k) {
+    const Eigen::Vector2d x2 = k < 3 ? Eigen::Vector2d(c.x() + near_in(rng), c.y() + near_in(rng))
+                                     : Eigen::Vector2d(ux(rng), uy(rng));
+    add(Apply(H, x2) + Eigen::Vector2d(nz(rng), nz(rng)), x2, 1);
+  }
+  const double a = ang(rng), o = shift(rng);
+  const Eigen::Vector2d sh = o * Eigen::Vector2d(std::cos(a), std::sin(a));
+  for (int k = 0; k < cluster_size; ++k) {
+    const Eigen::Vector2d x2(c.x() + near_cl(rng), c.y() + near_cl(rng));
+    add(Apply(H, x2) + sh + Eigen::Vector2d(nz(rng), nz(rng)), x2, 2);
+  }
+  for (int k = 0; k < n_near; ++k) {
+    const Eigen::Vector2d x2(ux(rng), uy(rng));
+    const double b = ang(rng), m = miss(rng);
+    add(Apply(H, x2) + m * Eigen::Vector2d(std::cos(b), std::sin(b)), x2, 0);
+  }
+  for (int k = 0; k < n_out; ++k) {
+    const Eigen::Vector2d x2(ux(rng), uy(rng));
+    const Eigen::Vector2d f = Apply(H, x2);
+    Eigen::Vector2d x1;
+    do x1 = Eigen::Vector2d(ox(rng), oy(rng));
+    while ((x1 - f).norm() < 40);
+    add(x1, x2, 0);
+  }
+  std::vector<int> order(p.x1.size());
+  for (std::size_t i = 0; i < order.size(); ++i) order[i] = static_cast<int>(i);
+  std::shuffle(order.begin(), order.end(), rng);
+  Pair q;
+  for (int i : order) {
+    q.x1.push_back(p.x1[i]);
+    q.x2.push_back(p.x2[i]);
+    q.label.push_back(p.label[i]);
+  }
+  return q;
+}
+
+EmdqOptions RigidLeastSquares() {
+  EmdqOptions o = EmdqOptions::Rigid();
+  o.refine_consensus_samples = 0;
+  return o;
+}
+
+}  // namespace
+
+TEST_CASE("emdq local consensus rejects clusters of 8 mismatches that the least-squares fit keeps", "[emdq]") {
+  // 150 inliers (0.5 px), 5 clusters of 8 consistent mismatches 8-15 px off the homography, 40 gross
+  // outliers: clusters this large pull the weighted least-squares local homography (docs/emdq.md).
+  const Pair p = PlanarWithClusters(150, 5, 8, 40, 0.5, 11);
+  auto rl = Run(RigidLeastSquares(), p);
+  REQUIRE(rl.ok());
+  auto rc = Run(EmdqOptions::Rigid(), p);
+  REQUIRE(rc.ok());
+  const Counts cl = Count(p, rl->inlier), cc = Count(p, rc->inlier);
+  INFO("least squares keeps " << cl.kept_inliers << " / " << cl.inliers << " inliers, " << cl.kept_cluster << " / "
+                              << cl.cluster << " cluster members, " << cl.kept_outliers << " gross outliers");
+  INFO("consensus keeps " << cc.kept_inliers << " / " << cc.inliers << " inliers, " << cc.kept_cluster << " / "
+                          << cc.cluster << " cluster members, " << cc.kept_outliers << " gross outliers");
+  CHECK(cl.kept_cluster >= 10);  // measured LS_CLUSTER
+  CHECK(cc.kept_cluster <= 2);   // measured CONS_CLUSTER
+  CHECK(cc.kept_inliers >= cc.inliers - 3);  // measured CONS_INLIERS
+  CHECK(cc.kept_outliers == 0);
+  // The consensus changes only the refinement: R1P and the EM are the same.
+  CHECK(rc->p == rl->p);
+  CHECK(rc->r1p_inlier == rl->r1p_inlier);
+}
+
+TEST_CASE("emdq local consensus: few matches with a mismatch cluster beside true matches (graf 1->4 like)", "[emdq]") {
+  // 59 matches: 18 inliers (1 px), a cluster of 6 mismatches shifted 10-20 px beside 3 of them,
+  // 8 scattered near misses 7-30 px off, 27 gross outliers; summed over 6 scenes.
+  int kept_in_l = 0, kept_bad_l = 0, kept_in_c = 0, kept_bad_c = 0, inliers = 0, runs = 0;
+  for (std::uint64_t seed = 1; seed <= 6; ++seed) {
+    const Pair p = FewWithCluster(18, 6, 8, 27, 1.0, seed);
+    auto rl = Run(RigidLeastSquares(), p);
+    auto rc = Run(EmdqOptions::Rigid(), p);
+    INFO("seed " << seed << ": " << rl.status().ToString() << " / " << rc.status().ToString());
+    REQUIRE(rl.ok() == rc.ok());  // same EM stage
+    if (!rl.ok()) continue;
+    ++runs;
+    const Counts cl = Count(p, rl->inlier), cc = Count(p, rc->inlier);
+    inliers += cl.inliers;
+    kept_in_l += cl.kept_inliers;
+    kept_in_c += cc.kept_inliers;
+    kept_bad_l += cl.kept_cluster + cl.kept_outliers;
+    kept_bad_c += cc.kept_cluster + cc.kept_outliers;
+  }
+  INFO(runs << " scenes; least squares keeps " << kept_in_l << " / " << inliers << " inliers and " << kept_bad_l
+            << " mismatches; consensus " << kept_in_c << " inliers and " << kept_bad_c << " mismatches");
+  REQUIRE(runs >= 5);
+  CHECK(kept_bad_l >= 40);                 // measured FEW_LS_BAD
+  CHECK(kept_bad_c * 3 <= kept_bad_l);     // measured FEW_CONS_BAD
+  CHECK(kept_in_c * 100 >= 90 * inliers);  // measured FEW_CONS_IN
+}
+
+TEST_CASE("emdq local consensus: deterministic for a seed and thread count independent", "[emdq]") {
+  const Pair p = PlanarWithClusters(120, 4, 7, 30, 0.7, 5);
+  const EmdqOptions o = EmdqOptions::Rigid();
+  auto e1 = Emdq::Create(Context::Cpu(1), o).value();
+  auto e2 = Emdq::Create(Context::Cpu(2), o).value();
+  const auto r1 = e1.Compute2D(p.x1, p.x2).value();
+  const auto r1b = e1.Compute2D(p.x1, p.x2).value();
+  const auto r2 = e2.Compute2D(p.x1, p.x2).value();
+  CHECK(r1.inlier == r1b.inlier);
+  CHECK(r1.refined_error2 == r1b.refined_error2);
+  CHECK(r1.inlier == r2.inlier);
+  CHECK(r1.refined_error2 == r2.refined_error2);
+  CHECK(r1.refined_p == r2.refined_p);
+  // Another seed draws other samples (and another R1P order) but reaches the same kind of decision.
+  EmdqOptions o7 = o;
+  o7.seed = 7;
+  const auto r7 = Emdq::Create(Context::Cpu(1), o7).value().Compute2D(p.x1, p.x2).value();
+  const Counts c1 = Count(p, r1.inlier), c7 = Count(p, r7.inlier);
+  CHECK(std::abs(c1.kept_inliers - c7.kept_inliers) <= 3);
+  CHECK(c7.kept_cluster <= 3);
+  // 3D: the consensus draws D + 1 = 4 matches for the affine; also deterministic.
+  SyntheticMatchOptions so = SyntheticMatchOptions3D();
+  so.num_matches = 300;
+  so.outlier_ratio = 0.5;
+  so.seed = 9;
+  const SyntheticMatches m = MakeSyntheticMatches(so, 3);
+  const auto a = e1.Compute3D(m.x1, m.x2).value();
+  const auto b = e2.Compute3D(m.x1, m.x2).value();
+  CHECK(a.inlier == b.inlier);
+  CHECK(a.refined_error2 == b.refined_error2);
+}
+
+TEST_CASE("emdq local consensus: options validated, off by default, bad input is a typed error", "[emdq]") {
+  CHECK(EmdqOptions{}.refine_consensus_samples == 0);
+  CHECK(EmdqOptions::LocalAffine().refine_consensus_samples == 0);
+  CHECK(EmdqOptions::Rigid().refine_consensus_samples > 0);
+  auto bad = [](auto set, const char* field) {
+    EmdqOptions b = EmdqOptions::Rigid();
+    set(b);
+    auto e = Emdq::Create(test::CpuContext(), b);
+    REQUIRE(!e.ok());
+    CHECK(e.status().code() == StatusCode::kInvalidArgument);
+    CHECK_THAT(e.status().message(), Catch::Contains(field));
+  };
+  bad([](EmdqOptions& b) { b.refine_consensus_samples = -1; }, "refine_consensus_samples");
+  bad([](EmdqOptions& b) { b.refine_consensus_confidence = 0; }, "refine_consensus_confidence");
+  bad([](EmdqOptions& b) { b.refine_consensus_confidence = 1; }, "refine_consensus_confidence");
+  bad([](EmdqOptions& b) { b.refine_consensus_confidence = std::numeric_limits<double>::quiet_NaN(); },
+      "refine_consensus_confidence");
+  bad([](EmdqOptions& b) { b.refine_consensus_quantile = 0; }, "refine_consensus_quantile");
+  bad([](EmdqOptions& b) { b.refine_consensus_quantile = 1; }, "refine_consensus_quantile");
+  bad([](EmdqOptions& b) { b.refine_consensus_quantile = std::numeric_limits<double>::infinity(); },
+      "refine_consensus_quantile");
+
+  auto e = Emdq::Create(test::CpuContext(), EmdqOptions::Rigid()).value();
+  Pair p = PlanarWithClusters(60, 1, 6, 10, 0.5, 3);
+  p.x2[17].x() = std::numeric_limits<double>::quiet_NaN();
+  auto r = e.Compute2D(p.x1, p.x2);
+  REQUIRE(!r.ok());
+  CHECK(r.status().code() == StatusCode::kInvalidArgument);
+  CHECK_THAT(r.status().message(), Catch::Contains("17"));
+  std::vector<Eigen::Vector2d> few(p.x1.begin(), p.x1.begin() + 5), few2(p.x2.begin(), p.x2.begin() + 5);
+  auto rf = e.Compute2D(few, few2);
+  REQUIRE(!rf.ok());
+  CHECK(rf.status().code() == StatusCode::kInvalidArgument);
+  // Exact data (no noise, no outliers): the local scale is ~0 and the threshold's floor keeps every
+  // neighbour, so the fits stay exact (ridges and the noise test off to compare the residuals).
+  EmdqOptions ox = EmdqOptions::Rigid();
+  ox.refine_ridge = 0;
+  ox.refine_projective_ridge = 0;
+  ox.refine_confidence = 0;
+  const Pair exact = PlanarWithClusters(100, 0, 0, 0, 0.0, 8);
+  auto rx = Run(ox, exact);
+  REQUIRE(rx.ok());
+  CHECK(rx->num_inliers == 100);
+  double max_e2 = 0;
+  for (double v : rx->refined_error2) max_e2 = std::max(max_e2, v);
+  CHECK(max_e2 < 1e-12);
+}

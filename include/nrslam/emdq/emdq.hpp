@@ -190,7 +190,25 @@ struct NRSLAM_EXPORT EmdqOptions {
   // variance). In [0, 1)
   double refine_epipolar_confidence = 0.0;
   double refine_planar_factor = 1.5;  // >= 0, finite (docs/emdq.md: chosen on the evaluation pairs)
-
+  // Local consensus inside the refinement (0 = off: least-squares fits over all weighted neighbours;
+  // Rigid() uses 128). In every refinement iteration, before match i's leave-one-out fit, this many
+  // minimal samples (4 matches for the local homography, D + 1 for the affine) are drawn uniformly
+  // from i's graph neighbours that are current inliers (refined p > 0.5; never i itself) by a
+  // generator seeded from `seed`, i and the iteration (deterministic, independent of the thread
+  // count). Each sample's exact model is scored by the refine_consensus_quantile order statistic of
+  // its squared residuals over those neighbours (least quantile of squares: no threshold, robust
+  // while that fraction of the neighbours is consistent). The best model's order statistic gives
+  // the local noise scale s^2 (per axis, / chi2_D(quantile), with Rousseeuw's small-sample factor
+  // (1 + 5 / (n - sample))^2), the threshold is tau^2 = chi2_D(refine_consensus_confidence) s^2, and
+  // one least-squares refit on the consensus set {e^2 < tau^2} (kept when its own consensus set is
+  // larger) gives the final set. Neighbours outside it get weight 0 in the weighted least-squares fit
+  // (affine or projective, refine_model) that predicts match i. A cluster of mutually consistent
+  // mismatches beside true matches then no longer pulls the fits of the true matches, and a cluster
+  // member is predicted from the true matches' consensus (large residual). No effect where the pool
+  // has fewer than sample + 2 members. >= 0
+  int refine_consensus_samples = 0;
+  double refine_consensus_confidence = 0.99;  // In (0, 1) (chi2_2(0.99) = 9.21: tau = 3.03 s in 2D)
+  double refine_consensus_quantile = 0.5;     // In (0, 1); Rigid() 1/3
   // ---- Dense field --------------------------------------------------------------------------------
   // Field queries blend the k nearest EMDQ inliers (authors: all N). >= 1
   int field_neighbours = 32;
@@ -214,9 +232,9 @@ struct NRSLAM_EXPORT EmdqOptions {
   // For rigid planar or near-planar scenes scored against a tight (few px) ground truth:
   // LocalAffine with the local projective model of the refinement (refine_model = kProjective,
   // refine_projective_ridge 1e-6) over a wider bandwidth (refine_neighbours 40, cap 4 r; robust
-  // noise test at 0.999 as LocalAffine). Measured in docs/emdq.md "Rigid preset": F1 >= USAC_MAGSAC
-  // on graf 1->2, 1->3, adam, city and boat and on the two tissue pairs; not on graf 1->4 nor on the
-  // non-planar kampa pair.
+  // noise test at 0.999 as LocalAffine) and the local consensus of the refinement
+  // (refine_consensus_samples 128, quantile 1/3, confidence 0.99; chosen on synthetic scenes).
+  // Measured in docs/emdq.md "Rigid preset".
   static EmdqOptions Rigid();
 
   // Names the first bad field, e.g. "EmdqOptions.threshold_px = -1: must be > 0".

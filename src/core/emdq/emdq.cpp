@@ -8,6 +8,7 @@
 #include <cmath>
 #include <cstdio>
 #include <limits>
+#include <memory>
 #include <mutex>
 #include <random>
 #include <sstream>
@@ -71,6 +72,9 @@ EmdqOptions EmdqOptions::Rigid() {
   o.refine_neighbours = 40;
   o.refine_bandwidth_cap = 4.0;
   o.refine_projective_ridge = 1e-6;
+  o.refine_consensus_samples = 128;
+  o.refine_consensus_confidence = 0.99;
+  o.refine_consensus_quantile = 1.0 / 3;
   return o;
 }
 
@@ -146,6 +150,13 @@ Status EmdqOptions::Validate() const {
   NRSLAM_OPTION_GT(kOwner, refine_outlier_density_scale, 0);
   NRSLAM_OPTION_FINITE(kOwner, refine_projective_ridge);
   NRSLAM_OPTION_GE(kOwner, refine_projective_ridge, 0);
+  NRSLAM_OPTION_GE(kOwner, refine_consensus_samples, 0);
+  NRSLAM_OPTION_FINITE(kOwner, refine_consensus_confidence);
+  NRSLAM_OPTION_GT(kOwner, refine_consensus_confidence, 0);
+  NRSLAM_OPTION_LT(kOwner, refine_consensus_confidence, 1);
+  NRSLAM_OPTION_FINITE(kOwner, refine_consensus_quantile);
+  NRSLAM_OPTION_GT(kOwner, refine_consensus_quantile, 0);
+  NRSLAM_OPTION_LT(kOwner, refine_consensus_quantile, 1);
   NRSLAM_OPTION_GE(kOwner, neighbours, 1);
   NRSLAM_OPTION_GE(kOwner, max_iterations, 1);
   NRSLAM_OPTION_GE(kOwner, stop_tolerance, 0);
@@ -541,6 +552,248 @@ bool FitProjective2D(const RefineArgs& a, const EmdqOptions& opt, int i, const s
   return true;
 }
 
+// ---- Local consensus of the refinement (EmdqOptions::refine_consensus_samples) ---------------------
+
+// SplitMix64: a small portable generator, so the consensus samples are the same on every platform
+// for a given seed.
+inline std::uint64_t SplitMix64(std::uint64_t& s) {
+  std::uint64_t z = (s += 0x9E3779B97F4A7C15ull);
+  z = (z ^ (z >> 30)) * 0xBF58476D1CE4E5B9ull;
+  z = (z ^ (z >> 27)) * 0x94D049BB133111EBull;
+  return z ^ (z >> 31);
+}
+
+// Per-thread scratch of LocalConsensus (sized once per block of matches).
+struct ConsensusScratch {
+  std::vector<int> stamp, pos;     // per match id: last match i that listed it, its candidate index
+  std::vector<int> cid, pool;      // candidate ids; candidate indices eligible for sampling
+  std::vector<double> e2;          // pool residuals of one sample's model
+  std::vector<int> set;            // a consensus set (candidate indices)
+  std::vector<double> cu, cv;      // normalised coordinates, 3 per candidate
+  std::vector<std::uint8_t> in, best_in;
+  explicit ConsensusScratch(int n) : stamp(n, -1), pos(n, 0) {}
+};
+
+// Minimal-sample model of the local consensus, in the refinement's normalised coordinates centred at
+// match i (u = (x2_j - x2_i) / h, v = (x1_j - x1_i) / h). Projective (2D): v = (A u + b) / (1 + c^T u),
+// th = [A00 A01 b0 A10 A11 b1 c0 c1], from 4 correspondences. Affine: v = A u + b from D + 1.
+struct LocalModel {
+  double th[12] = {};
+  bool projective = false;
+  int dims = 2;
+  // Squared residual |v - model(u)|^2 (normalised units); +inf where the denominator is <= 0.25 (as
+  // the projective least-squares fit, the model's horizon must not come near the point).
+  double Residual2(const double* u, const double* v) const {
+    if (projective) {
+      const double den = 1 + th[6] * u[0] + th[7] * u[1];
+      if (!(den > 0.25)) return std::numeric_limits<double>::infinity();
+      const double px = (th[0] * u[0] + th[1] * u[1] + th[2]) / den, py = (th[3] * u[0] + th[4] * u[1] + th[5]) / den;
+      return (v[0] - px) * (v[0] - px) + (v[1] - py) * (v[1] - py);
+    }
+    double e2 = 0;
+    for (int r = 0; r < dims; ++r) {
+      const double* t = th + 4 * r;
+      double pr = t[3];
+      for (int c = 0; c < dims; ++c) pr += t[c] * u[c];
+      e2 += (v[r] - pr) * (v[r] - pr);
+    }
+    return e2;
+  }
+  // Unweighted least-squares fit to m correspondences (the projective one linear, as the DLT);
+  // false when singular.
+  bool FitLeastSquares(const int* set, int m, const double* cu, const double* cv) {
+    if (projective) {
+      Eigen::Matrix<double, 8, 8> M = Eigen::Matrix<double, 8, 8>::Zero();
+      Eigen::Matrix<double, 8, 1> r = Eigen::Matrix<double, 8, 1>::Zero(), rx, ry;
+      for (int k = 0; k < m; ++k) {
+        const double *u = cu + 3 * set[k], *v = cv + 3 * set[k];
+        rx << u[0], u[1], 1, 0, 0, 0, -v[0] * u[0], -v[0] * u[1];
+        ry << 0, 0, 0, u[0], u[1], 1, -v[1] * u[0], -v[1] * u[1];
+        M.noalias() += rx * rx.transpose() + ry * ry.transpose();
+        r.noalias() += v[0] * rx + v[1] * ry;
+      }
+      Eigen::LDLT<Eigen::Matrix<double, 8, 8>> ldlt(M);
+      if (ldlt.info() != Eigen::Success) return false;
+      const Eigen::Matrix<double, 8, 1> x = ldlt.solve(r);
+      if (!x.allFinite()) return false;
+      for (int k = 0; k < 8; ++k) th[k] = x(k);
+      return true;
+    }
+    Eigen::Matrix4d M = Eigen::Matrix4d::Zero();
+    Eigen::Matrix<double, 4, 3> r = Eigen::Matrix<double, 4, 3>::Zero();
+    for (int k = 0; k < m; ++k) {
+      const double *u = cu + 3 * set[k], *v = cv + 3 * set[k];
+      const Eigen::Vector4d x(u[0], u[1], dims == 3 ? u[2] : 0.0, 1.0);
+      M.noalias() += x * x.transpose();
+      for (int c = 0; c < dims; ++c) r.col(c).noalias() += v[c] * x;
+    }
+    if (dims == 2) M(2, 2) = 1;  // z = 0: the 2D block only
+    Eigen::LDLT<Eigen::Matrix4d> ldlt(M);
+    if (ldlt.info() != Eigen::Success) return false;
+    const Eigen::Matrix<double, 4, 3> x = ldlt.solve(r);
+    if (!x.allFinite()) return false;
+    for (int rr = 0; rr < dims; ++rr) {
+      for (int c = 0; c < dims; ++c) th[4 * rr + c] = x(c, rr);
+      th[4 * rr + 3] = x(3, rr);
+    }
+    return true;
+  }
+  // Exact fit through the sample (indices into cu / cv); false when the sample is degenerate.
+  bool Fit(const int* s, const double* cu, const double* cv) {
+    if (projective) {
+      Eigen::Matrix<double, 8, 8> M;
+      Eigen::Matrix<double, 8, 1> r;
+      for (int k = 0; k < 4; ++k) {
+        const double *u = cu + 3 * s[k], *v = cv + 3 * s[k];
+        M.row(2 * k) << u[0], u[1], 1, 0, 0, 0, -v[0] * u[0], -v[0] * u[1];
+        M.row(2 * k + 1) << 0, 0, 0, u[0], u[1], 1, -v[1] * u[0], -v[1] * u[1];
+        r(2 * k) = v[0];
+        r(2 * k + 1) = v[1];
+      }
+      // Partial pivoting: a degenerate sample (three collinear points) gives a non-finite or wild
+      // model, which the quantile score does not select.
+      const Eigen::Matrix<double, 8, 1> x = Eigen::PartialPivLU<Eigen::Matrix<double, 8, 8>>(M).solve(r);
+      if (!x.allFinite()) return false;
+      for (int k = 0; k < 8; ++k) th[k] = x(k);
+      for (int k = 0; k < 4; ++k) {
+        const double* u = cu + 3 * s[k];
+        if (!(1 + th[6] * u[0] + th[7] * u[1] > 0.25)) return false;
+      }
+      return true;
+    }
+    const int m = dims + 1;
+    Eigen::Matrix<double, Eigen::Dynamic, Eigen::Dynamic, 0, 4, 4> M(m, m);
+    Eigen::Matrix<double, Eigen::Dynamic, Eigen::Dynamic, 0, 4, 3> r(m, dims);
+    for (int k = 0; k < m; ++k) {
+      const double *u = cu + 3 * s[k], *v = cv + 3 * s[k];
+      for (int c = 0; c < dims; ++c) {
+        M(k, c) = u[c];
+        r(k, c) = v[c];
+      }
+      M(k, dims) = 1;
+    }
+    Eigen::FullPivLU<Eigen::Matrix<double, Eigen::Dynamic, Eigen::Dynamic, 0, 4, 4>> lu(M);
+    lu.setThreshold(1e-9);
+    if (!lu.isInvertible()) return false;
+    const Eigen::Matrix<double, Eigen::Dynamic, Eigen::Dynamic, 0, 4, 3> x = lu.solve(r);
+    if (!x.allFinite()) return false;
+    for (int rr = 0; rr < dims; ++rr) {
+      for (int c = 0; c < dims; ++c) th[4 * rr + c] = x(c, rr);
+      th[4 * rr + 3] = x(dims, rr);
+    }
+    return true;
+  }
+};
+
+// Local consensus of match i (leave-one-out: i is never a candidate). Candidates: i's graph
+// neighbours with refinement weight w > 0 (a neighbour listed in both spaces counts once); sampling
+// pool: the candidates that are current inliers (p > 0.5). max_samples minimal samples (4 for the
+// homography, D + 1 for the affine) are drawn uniformly from the pool with the generator seeded by
+// `seed`; each exact model is scored by the `quantile` order statistic of its squared residuals over
+// the pool (least quantile of squares: no threshold needed, and robust while at least that fraction
+// of the pool is consistent: a cluster of mismatches beside fewer true matches does not capture
+// it when the true matches around it are more numerous). The best model's order statistic gives
+// the local noise scale, per axis s^2 = (1 + 5 / (n_pool - sample))^2 e2_(q) / chi2_D(q) (with
+// Rousseeuw's small-sample factor), and the consensus threshold tau^2 = chi2_tau s^2. One local
+// optimisation step: an unweighted least-squares fit of the same model to the consensus set
+// {e^2 < tau^2} (all candidates), whose own consensus set is kept when it is larger. The slots of
+// candidates outside the final set get w = 0, so the weighted fit that follows (and predicts match
+// i) uses the consensus set only. Returns false (w unchanged) when the pool has fewer than
+// sample + 2 members, no sample gives a model, or the consensus set is smaller than sample + 2.
+bool LocalConsensus(const RefineArgs& a, int i, const std::int32_t* ids, double* w, double h2, double chi2_tau,
+                    double quantile, double chi2_q, bool projective, int max_samples, std::uint64_t seed, const double* p_prev, ConsensusScratch& cs) {
+  const int D = a.dims;
+  const int s = projective ? 4 : D + 1;
+  cs.cid.clear();
+  cs.pool.clear();
+  for (int t = 0; t < a.m2; ++t) {
+    if (!(w[t] > 0)) continue;
+    const int j = ids[t];
+    if (cs.stamp[j] != i) {
+      cs.stamp[j] = i;
+      cs.pos[j] = static_cast<int>(cs.cid.size());
+      cs.cid.push_back(j);
+    }
+  }
+  const int nc = static_cast<int>(cs.cid.size());
+  for (int c = 0; c < nc; ++c)
+    if (p_prev[cs.cid[c]] > 0.5) cs.pool.push_back(c);
+  const int np = static_cast<int>(cs.pool.size());
+  if (np < s + 2) return false;
+  const double inv = 1.0 / std::sqrt(h2);
+  cs.cu.resize(3 * static_cast<std::size_t>(nc));
+  cs.cv.resize(3 * static_cast<std::size_t>(nc));
+  const ke::V3 x1i = a.x1[i], x2i = a.x2[i];
+  for (int c = 0; c < nc; ++c) {
+    const ke::V3 du = ke::Sub(a.x2[cs.cid[c]], x2i), dv = ke::Sub(a.x1[cs.cid[c]], x1i);
+    cs.cu[3 * c] = du.x * inv;
+    cs.cu[3 * c + 1] = du.y * inv;
+    cs.cu[3 * c + 2] = du.z * inv;
+    cs.cv[3 * c] = dv.x * inv;
+    cs.cv[3 * c + 1] = dv.y * inv;
+    cs.cv[3 * c + 2] = dv.z * inv;
+  }
+  const double small = 1 + 5.0 / (np - s);
+  const double tau_per_med = chi2_tau * small * small / chi2_q;  // tau^2 = this x the quantile e^2
+  LocalModel model, best;
+  model.projective = best.projective = projective;
+  model.dims = best.dims = D;
+  double best_med = std::numeric_limits<double>::infinity();
+  std::uint64_t rng = seed;
+  int sample[4];
+  const int half = std::min(np - 1, static_cast<int>(quantile * np));
+  cs.e2.resize(np);
+  for (int k = 0; k < max_samples; ++k) {
+    // s distinct pool members, uniformly.
+    for (int q = 0; q < s; ++q) {
+      int c;
+      bool dup;
+      do {
+        c = cs.pool[static_cast<int>((static_cast<unsigned __int128>(SplitMix64(rng)) * static_cast<unsigned>(np)) >> 64)];
+        dup = false;
+        for (int r = 0; r < q; ++r) dup = dup || sample[r] == c;
+      } while (dup);
+      sample[q] = c;
+    }
+    if (!model.Fit(sample, cs.cu.data(), cs.cv.data())) continue;
+    for (int q = 0; q < np; ++q) cs.e2[q] = model.Residual2(&cs.cu[3 * cs.pool[q]], &cs.cv[3 * cs.pool[q]]);
+    std::nth_element(cs.e2.begin(), cs.e2.begin() + half, cs.e2.end());
+    const double med = cs.e2[half];
+    if (med < best_med) {
+      best_med = med;
+      best = model;
+    }
+  }
+  if (!std::isfinite(best_med)) return false;
+  // Threshold from the local scale (never below rounding: noise-free data give med ~ 0).
+  const double t2 = std::max(tau_per_med * best_med, 1e-12 * a.r2 / h2);
+  auto consensus_of = [&](const LocalModel& m, std::vector<std::uint8_t>& in) {
+    in.assign(nc, 0);
+    int count = 0;
+    for (int c = 0; c < nc; ++c) {
+      in[c] = m.Residual2(&cs.cu[3 * c], &cs.cv[3 * c]) < t2;
+      count += in[c];
+    }
+    return count;
+  };
+  int count = consensus_of(best, cs.best_in);
+  if (count < s + 2) return false;
+  // Local optimisation: least squares on the consensus set, kept when its consensus is larger.
+  cs.set.clear();
+  for (int c = 0; c < nc; ++c)
+    if (cs.best_in[c]) cs.set.push_back(c);
+  if (model.FitLeastSquares(cs.set.data(), static_cast<int>(cs.set.size()), cs.cu.data(), cs.cv.data())) {
+    const int c2 = consensus_of(model, cs.in);
+    if (c2 > count) {
+      std::swap(cs.in, cs.best_in);
+      count = c2;
+    }
+  }
+  for (int t = 0; t < a.m2; ++t)
+    if (w[t] > 0 && !cs.best_in[cs.pos[ids[t]]]) w[t] = 0;
+  return true;
+}
+
 // Host-side local affine refinement (EmdqOptions::refine_*): a second EM whose field model is the
 // leave-one-out weighted least-squares affine map of each match's graph neighbours. Same code for
 // both backends (it runs after the EM loop, on its downloaded results).
@@ -559,12 +812,20 @@ void RefineAffine(const Context& ctx, const EmdqOptions& opt, const RefineArgs& 
   const int k_bw = opt.refine_neighbours;
   const bool projective = opt.refine_model == EmdqRefineModel::kProjective && a.dims == 2;
   const double h2_max = a.r2 * opt.refine_bandwidth_cap * opt.refine_bandwidth_cap;
+  // Local consensus (refine_consensus_samples > 0), in every iteration: each match's fit uses only the
+  // consensus set of its neighbours (LocalConsensus), tau^2 = chi2_D(refine_consensus_confidence) x
+  // the local scale.
+  const bool consensus = opt.refine_consensus_samples > 0;
+  const double chi2_cons = consensus ? ChiSquareQuantile(a.dims, opt.refine_consensus_confidence) : 0.0;
+  const double chi2_q = consensus ? ChiSquareQuantile(a.dims, opt.refine_consensus_quantile) : 0.0;
   int it = 0;
   for (it = 1; it <= opt.refine_iterations; ++it) {
     std::copy(p.begin(), p.end(), p_prev.begin());
     ctx.impl().Run([&] {
       tbb::parallel_for(tbb::blocked_range<int>(0, n, 64), [&](const tbb::blocked_range<int>& rg) {
         std::vector<double> cand, w(a.m2);
+        std::unique_ptr<ConsensusScratch> cs;
+        if (consensus) cs = std::make_unique<ConsensusScratch>(n);
         for (int i = rg.begin(); i < rg.end(); ++i) {
           const std::size_t off = static_cast<std::size_t>(i) * a.m2;
           const std::int32_t* ids = a.nb_ids + off;
@@ -581,16 +842,26 @@ void RefineAffine(const Context& ctx, const EmdqOptions& opt, const RefineArgs& 
             }
           }
           const ke::V3 x1i = a.x1[i], x2i = a.x2[i];
-          double W = 0;
-          Eigen::Vector3d su = Eigen::Vector3d::Zero(), sv = Eigen::Vector3d::Zero();
-          Eigen::Matrix3d suu = Eigen::Matrix3d::Zero(), svu = Eigen::Matrix3d::Zero();
           for (int t = 0; t < a.m2; ++t) {
             const int j = ids[t];
             w[t] = 0;
             if (j < 0 || j == i) continue;  // leave-one-out
             const double wt = p_prev[j] * std::exp(-d2[t] / h2);
-            if (!(wt > 0)) continue;
-            w[t] = wt;
+            if (wt > 0) w[t] = wt;
+          }
+          if (cs) {
+            std::uint64_t seed = opt.seed ^ (0xD1B54A32D192ED03ull * (static_cast<std::uint64_t>(i) + 1));
+            seed += 0x9E3779B97F4A7C15ull * static_cast<std::uint64_t>(it);
+            LocalConsensus(a, i, ids, w.data(), h2, chi2_cons, opt.refine_consensus_quantile, chi2_q, projective,
+                           opt.refine_consensus_samples, seed, p_prev.data(), *cs);
+          }
+          double W = 0;
+          Eigen::Vector3d su = Eigen::Vector3d::Zero(), sv = Eigen::Vector3d::Zero();
+          Eigen::Matrix3d suu = Eigen::Matrix3d::Zero(), svu = Eigen::Matrix3d::Zero();
+          for (int t = 0; t < a.m2; ++t) {
+            if (!(w[t] > 0)) continue;
+            const int j = ids[t];
+            const double wt = w[t];
             const ke::V3 du = ke::Sub(a.x2[j], x2i), dv = ke::Sub(a.x1[j], x1i);
             const Eigen::Vector3d u(du.x, du.y, du.z), v(dv.x, dv.y, dv.z);
             W += wt;
