@@ -1,6 +1,7 @@
 // nrslam_bench --suite emdq_local: EMDQ defaults vs EmdqOptions::LocalAffine() (distance-relative R1P
 // tolerance + local affine refinement of the decision); --suite emdq_rigid: LocalAffine() vs Rigid()
-// (local projective refinement over a wider bandwidth; docs/emdq.md "Rigid preset"). Both on the same
+// (local projective refinement over a wider bandwidth; docs/emdq.md "Rigid preset"); --suite
+// emdq_consensus: Rigid() vs Rigid() + the local consensus (docs/emdq.md "Local consensus"). All on the same
 // synthetic sets, one CPU thread, N = 500 and 1500, 2D and 3D, 50 % and 85 % outliers; the two
 // variants alternate per case.
 #include "bench.hpp"
@@ -75,7 +76,18 @@ void RunRigid(const SuiteEnv& env, Reporter& reporter) {
               {{"local_affine_", EmdqOptions::LocalAffine()}, {"rigid_", EmdqOptions::Rigid()}});
 }
 
+void RunConsensus(const SuiteEnv& env, Reporter& reporter) {
+  // Rigid() and Rigid() with the local consensus of the refinement (the setting measured in
+  // docs/emdq.md "Local consensus": 128 samples, quantile 1/3, confidence 0.99).
+  EmdqOptions c = EmdqOptions::Rigid();
+  c.refine_consensus_samples = 128;
+  c.refine_consensus_quantile = 1.0 / 3;
+  c.refine_consensus_confidence = 0.99;
+  RunVariants(env, reporter, "emdq_consensus", {{"rigid_", EmdqOptions::Rigid()}, {"rigid_consensus_", c}});
+}
+
 }  // namespace
 
 NRSLAM_BENCH_SUITE("emdq_local", "EMDQ defaults vs LocalAffine (R1P tolerance + affine decision), 1 thread", RunLocal);
 NRSLAM_BENCH_SUITE("emdq_rigid", "EMDQ LocalAffine vs Rigid (local projective decision), 1 thread", RunRigid);
+NRSLAM_BENCH_SUITE("emdq_consensus", "EMDQ Rigid vs Rigid + local consensus of the refinement, 1 thread", RunConsensus);

@@ -409,9 +409,14 @@ Pair FewWithCluster(int n_in, int cluster_size, int n_near, int n_out, double no
   return q;
 }
 
-EmdqOptions RigidLeastSquares() {
+// Rigid() is the least-squares refinement; the consensus setting measured in docs/emdq.md (chosen on
+// synthetic cluster scenes) adds the local consensus.
+EmdqOptions RigidLeastSquares() { return EmdqOptions::Rigid(); }
+EmdqOptions RigidConsensus() {
   EmdqOptions o = EmdqOptions::Rigid();
-  o.refine_consensus_samples = 0;
+  o.refine_consensus_samples = 128;
+  o.refine_consensus_quantile = 1.0 / 3;
+  o.refine_consensus_confidence = 0.99;
   return o;
 }
 
@@ -423,16 +428,16 @@ TEST_CASE("emdq local consensus rejects clusters of 8 mismatches that the least-
   const Pair p = PlanarWithClusters(150, 5, 8, 40, 0.5, 11);
   auto rl = Run(RigidLeastSquares(), p);
   REQUIRE(rl.ok());
-  auto rc = Run(EmdqOptions::Rigid(), p);
+  auto rc = Run(RigidConsensus(), p);
   REQUIRE(rc.ok());
   const Counts cl = Count(p, rl->inlier), cc = Count(p, rc->inlier);
   INFO("least squares keeps " << cl.kept_inliers << " / " << cl.inliers << " inliers, " << cl.kept_cluster << " / "
                               << cl.cluster << " cluster members, " << cl.kept_outliers << " gross outliers");
   INFO("consensus keeps " << cc.kept_inliers << " / " << cc.inliers << " inliers, " << cc.kept_cluster << " / "
                           << cc.cluster << " cluster members, " << cc.kept_outliers << " gross outliers");
-  CHECK(cl.kept_cluster >= 10);  // measured LS_CLUSTER
-  CHECK(cc.kept_cluster <= 2);   // measured CONS_CLUSTER
-  CHECK(cc.kept_inliers >= cc.inliers - 3);  // measured CONS_INLIERS
+  CHECK(cl.kept_cluster >= 10);  // measured 18 of 40
+  CHECK(cc.kept_cluster <= 2);   // measured 0 of 40
+  CHECK(cc.kept_inliers >= cc.inliers - 3);  // measured 149 of 150
   CHECK(cc.kept_outliers == 0);
   // The consensus changes only the refinement: R1P and the EM are the same.
   CHECK(rc->p == rl->p);
@@ -446,7 +451,7 @@ TEST_CASE("emdq local consensus: few matches with a mismatch cluster beside true
   for (std::uint64_t seed = 1; seed <= 6; ++seed) {
     const Pair p = FewWithCluster(18, 6, 8, 27, 1.0, seed);
     auto rl = Run(RigidLeastSquares(), p);
-    auto rc = Run(EmdqOptions::Rigid(), p);
+    auto rc = Run(RigidConsensus(), p);
     INFO("seed " << seed << ": " << rl.status().ToString() << " / " << rc.status().ToString());
     REQUIRE(rl.ok() == rc.ok());  // same EM stage
     if (!rl.ok()) continue;
@@ -461,14 +466,14 @@ TEST_CASE("emdq local consensus: few matches with a mismatch cluster beside true
   INFO(runs << " scenes; least squares keeps " << kept_in_l << " / " << inliers << " inliers and " << kept_bad_l
             << " mismatches; consensus " << kept_in_c << " inliers and " << kept_bad_c << " mismatches");
   REQUIRE(runs >= 5);
-  CHECK(kept_bad_l >= 40);                 // measured FEW_LS_BAD
-  CHECK(kept_bad_c * 3 <= kept_bad_l);     // measured FEW_CONS_BAD
-  CHECK(kept_in_c * 100 >= 90 * inliers);  // measured FEW_CONS_IN
+  CHECK(kept_bad_l >= 40);                 // measured 65 mismatches kept (107 of 108 inliers)
+  CHECK(kept_bad_c * 3 <= kept_bad_l);     // measured 16
+  CHECK(kept_in_c * 100 >= 90 * inliers);  // measured 104 of 108
 }
 
 TEST_CASE("emdq local consensus: deterministic for a seed and thread count independent", "[emdq]") {
   const Pair p = PlanarWithClusters(120, 4, 7, 30, 0.7, 5);
-  const EmdqOptions o = EmdqOptions::Rigid();
+  const EmdqOptions o = RigidConsensus();
   auto e1 = Emdq::Create(Context::Cpu(1), o).value();
   auto e2 = Emdq::Create(Context::Cpu(2), o).value();
   const auto r1 = e1.Compute2D(p.x1, p.x2).value();
@@ -501,9 +506,9 @@ TEST_CASE("emdq local consensus: deterministic for a seed and thread count indep
 TEST_CASE("emdq local consensus: options validated, off by default, bad input is a typed error", "[emdq]") {
   CHECK(EmdqOptions{}.refine_consensus_samples == 0);
   CHECK(EmdqOptions::LocalAffine().refine_consensus_samples == 0);
-  CHECK(EmdqOptions::Rigid().refine_consensus_samples > 0);
+  CHECK(EmdqOptions::Rigid().refine_consensus_samples == 0);
   auto bad = [](auto set, const char* field) {
-    EmdqOptions b = EmdqOptions::Rigid();
+    EmdqOptions b = RigidConsensus();
     set(b);
     auto e = Emdq::Create(test::CpuContext(), b);
     REQUIRE(!e.ok());
@@ -520,7 +525,7 @@ TEST_CASE("emdq local consensus: options validated, off by default, bad input is
   bad([](EmdqOptions& b) { b.refine_consensus_quantile = std::numeric_limits<double>::infinity(); },
       "refine_consensus_quantile");
 
-  auto e = Emdq::Create(test::CpuContext(), EmdqOptions::Rigid()).value();
+  auto e = Emdq::Create(test::CpuContext(), RigidConsensus()).value();
   Pair p = PlanarWithClusters(60, 1, 6, 10, 0.5, 3);
   p.x2[17].x() = std::numeric_limits<double>::quiet_NaN();
   auto r = e.Compute2D(p.x1, p.x2);
@@ -533,7 +538,7 @@ TEST_CASE("emdq local consensus: options validated, off by default, bad input is
   CHECK(rf.status().code() == StatusCode::kInvalidArgument);
   // Exact data (no noise, no outliers): the local scale is ~0 and the threshold's floor keeps every
   // neighbour, so the fits stay exact (ridges and the noise test off to compare the residuals).
-  EmdqOptions ox = EmdqOptions::Rigid();
+  EmdqOptions ox = RigidConsensus();
   ox.refine_ridge = 0;
   ox.refine_projective_ridge = 0;
   ox.refine_confidence = 0;

@@ -191,7 +191,7 @@ struct NRSLAM_EXPORT EmdqOptions {
   double refine_epipolar_confidence = 0.0;
   double refine_planar_factor = 1.5;  // >= 0, finite (docs/emdq.md: chosen on the evaluation pairs)
   // Local consensus inside the refinement (0 = off: least-squares fits over all weighted neighbours;
-  // Rigid() uses 128). In every refinement iteration, before match i's leave-one-out fit, this many
+  // off in every preset; docs/emdq.md "Local consensus" measures Rigid() with 128, quantile 1/3). In every refinement iteration, before match i's leave-one-out fit, this many
   // minimal samples (4 matches for the local homography, D + 1 for the affine) are drawn uniformly
   // from i's graph neighbours that are current inliers (refined p > 0.5; never i itself) by a
   // generator seeded from `seed`, i and the iteration (deterministic, independent of the thread
@@ -208,7 +208,7 @@ struct NRSLAM_EXPORT EmdqOptions {
   // has fewer than sample + 2 members. >= 0
   int refine_consensus_samples = 0;
   double refine_consensus_confidence = 0.99;  // In (0, 1) (chi2_2(0.99) = 9.21: tau = 3.03 s in 2D)
-  double refine_consensus_quantile = 0.5;     // In (0, 1); Rigid() 1/3
+  double refine_consensus_quantile = 0.5;     // In (0, 1); 1/3 in the measured setting
   // ---- Dense field --------------------------------------------------------------------------------
   // Field queries blend the k nearest EMDQ inliers (authors: all N). >= 1
   int field_neighbours = 32;
@@ -232,9 +232,11 @@ struct NRSLAM_EXPORT EmdqOptions {
   // For rigid planar or near-planar scenes scored against a tight (few px) ground truth:
   // LocalAffine with the local projective model of the refinement (refine_model = kProjective,
   // refine_projective_ridge 1e-6) over a wider bandwidth (refine_neighbours 40, cap 4 r; robust
-  // noise test at 0.999 as LocalAffine) and the local consensus of the refinement
-  // (refine_consensus_samples 128, quantile 1/3, confidence 0.99; chosen on synthetic scenes).
-  // Measured in docs/emdq.md "Rigid preset".
+  // noise test at 0.999 as LocalAffine). Measured in docs/emdq.md "Rigid preset": F1 >= USAC_MAGSAC
+  // on graf 1->2, 1->3, adam, city and boat and on the two tissue pairs; not on graf 1->4 nor on the
+  // non-planar kampa pair. The local consensus (refine_consensus_samples) is not enabled: measured
+  // with Rigid() (docs/emdq.md "Local consensus"), it lifts graf 1->4 but loses graf 1->2, adam,
+  // kampa and the tissue pairs.
   static EmdqOptions Rigid();
 
   // Names the first bad field, e.g. "EmdqOptions.threshold_px = -1: must be > 0".

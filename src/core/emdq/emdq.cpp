@@ -72,9 +72,6 @@ EmdqOptions EmdqOptions::Rigid() {
   o.refine_neighbours = 40;
   o.refine_bandwidth_cap = 4.0;
   o.refine_projective_ridge = 1e-6;
-  o.refine_consensus_samples = 128;
-  o.refine_consensus_confidence = 0.99;
-  o.refine_consensus_quantile = 1.0 / 3;
   return o;
 }
 
