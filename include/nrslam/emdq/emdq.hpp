@@ -199,9 +199,11 @@ struct NRSLAM_EXPORT EmdqOptions {
   // its squared residuals over those neighbours (least quantile of squares: no threshold, robust
   // while that fraction of the neighbours is consistent). The best model's order statistic gives
   // the local noise scale s^2 (per axis, / chi2_D(quantile), with Rousseeuw's small-sample factor
-  // (1 + 5 / (n - sample))^2), the threshold is tau^2 = chi2_D(refine_consensus_confidence) s^2, and
-  // one least-squares refit on the consensus set {e^2 < tau^2} (kept when its own consensus set is
-  // larger) gives the final set. Neighbours outside it get weight 0 in the weighted least-squares fit
+  // (1 + 5 / (n - sample))^2), the threshold is tau^2 = chi2_D(refine_consensus_confidence) s^2;
+  // then up to three times: a least-squares refit on the consensus set {e^2 < tau^2}, s^2 re-estimated
+  // from the median of the refit's residuals over its set, and the set taken again (a gap between
+  // the true matches' noise and the mismatches keeps the set; residuals that spread without a gap,
+  // as a smooth non-rigid field, widen it). Neighbours outside it get weight 0 in the weighted least-squares fit
   // (affine or projective, refine_model) that predicts match i. A cluster of mutually consistent
   // mismatches beside true matches then no longer pulls the fits of the true matches, and a cluster
   // member is predicted from the true matches' consensus (large residual). No effect where the pool

@@ -691,9 +691,10 @@ struct LocalModel {
 // of the pool is consistent: a cluster of mismatches beside fewer true matches does not capture
 // it when the true matches around it are more numerous). The best model's order statistic gives
 // the local noise scale, per axis s^2 = (1 + 5 / (n_pool - sample))^2 e2_(q) / chi2_D(q) (with
-// Rousseeuw's small-sample factor), and the consensus threshold tau^2 = chi2_tau s^2. One local
-// optimisation step: an unweighted least-squares fit of the same model to the consensus set
-// {e^2 < tau^2} (all candidates), whose own consensus set is kept when it is larger. The slots of
+// Rousseeuw's small-sample factor), and the consensus threshold tau^2 = chi2_tau s^2. Then up to
+// three local optimisation steps: an unweighted least-squares fit of the same model to the
+// consensus set {e^2 < tau^2} (all candidates), tau re-estimated from the median of that fit's
+// residuals over its set, and the set taken again under the fit. The slots of
 // candidates outside the final set get w = 0, so the weighted fit that follows (and predicts match
 // i) uses the consensus set only. Returns false (w unchanged) when the pool has fewer than
 // sample + 2 members, no sample gives a model, or the consensus set is smaller than sample + 2.
@@ -763,7 +764,7 @@ bool LocalConsensus(const RefineArgs& a, int i, const std::int32_t* ids, double*
   }
   if (!std::isfinite(best_med)) return false;
   // Threshold from the local scale (never below rounding: noise-free data give med ~ 0).
-  const double t2 = std::max(tau_per_med * best_med, 1e-12 * a.r2 / h2);
+  double t2 = std::max(tau_per_med * best_med, 1e-12 * a.r2 / h2);
   auto consensus_of = [&](const LocalModel& m, std::vector<std::uint8_t>& in) {
     in.assign(nc, 0);
     int count = 0;
@@ -775,16 +776,31 @@ bool LocalConsensus(const RefineArgs& a, int i, const std::int32_t* ids, double*
   };
   int count = consensus_of(best, cs.best_in);
   if (count < s + 2) return false;
-  // Local optimisation: least squares on the consensus set, kept when its consensus is larger.
-  cs.set.clear();
-  for (int c = 0; c < nc; ++c)
-    if (cs.best_in[c]) cs.set.push_back(c);
-  if (model.FitLeastSquares(cs.set.data(), static_cast<int>(cs.set.size()), cs.cu.data(), cs.cv.data())) {
+  // Local optimisation: least squares on the consensus set, then the threshold re-estimated from that
+  // fit's residuals over its set (median, per axis / chi2_D median) and the set taken again, a few
+  // times. Where the true matches' residuals are Gaussian and the mismatches lie beyond a gap the
+  // set stays; where the residuals of one local model spread without a gap (a smooth non-rigid field
+  // over the neighbourhood) the threshold grows with the set, so true neighbours are not dropped.
+  const double chi2_half = D == 2 ? 1.3862943611198906 : 2.3659738843753377;
+  for (int lo = 0; lo < 3; ++lo) {
+    cs.set.clear();
+    for (int c = 0; c < nc; ++c)
+      if (cs.best_in[c]) cs.set.push_back(c);
+    if (!model.FitLeastSquares(cs.set.data(), static_cast<int>(cs.set.size()), cs.cu.data(), cs.cv.data())) break;
+    cs.e2.resize(cs.set.size());
+    for (std::size_t q = 0; q < cs.set.size(); ++q)
+      cs.e2[q] = model.Residual2(&cs.cu[3 * cs.set[q]], &cs.cv[3 * cs.set[q]]);
+    const std::size_t mid = cs.e2.size() / 2;
+    std::nth_element(cs.e2.begin(), cs.e2.begin() + mid, cs.e2.end());
+    if (!std::isfinite(cs.e2[mid])) break;
+    const double small_s = 1 + 5.0 / std::max<double>(1.0, static_cast<double>(cs.set.size()) - s);
+    t2 = std::max(chi2_tau * small_s * small_s * cs.e2[mid] / chi2_half, 1e-12 * a.r2 / h2);
     const int c2 = consensus_of(model, cs.in);
-    if (c2 > count) {
-      std::swap(cs.in, cs.best_in);
-      count = c2;
-    }
+    if (c2 < s + 2) break;
+    std::swap(cs.in, cs.best_in);
+    const bool same = c2 == count;
+    count = c2;
+    if (same && cs.in == cs.best_in) break;
   }
   for (int t = 0; t < a.m2; ++t)
     if (w[t] > 0 && !cs.best_in[cs.pos[ids[t]]]) w[t] = 0;
