@@ -467,8 +467,8 @@ TEST_CASE("emdq local consensus: few matches with a mismatch cluster beside true
             << " mismatches; consensus " << kept_in_c << " inliers and " << kept_bad_c << " mismatches");
   REQUIRE(runs >= 5);
   CHECK(kept_bad_l >= 40);                 // measured 65 mismatches kept (107 of 108 inliers)
-  CHECK(kept_bad_c * 3 <= kept_bad_l);     // measured 16
-  CHECK(kept_in_c * 100 >= 90 * inliers);  // measured 104 of 108
+  CHECK(kept_bad_c * 3 <= kept_bad_l);     // measured 17
+  CHECK(kept_in_c * 100 >= 90 * inliers);  // measured 102 of 108
 }
 
 TEST_CASE("emdq local consensus: deterministic for a seed and thread count independent", "[emdq]") {
