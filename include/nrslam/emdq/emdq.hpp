@@ -190,24 +190,23 @@ struct NRSLAM_EXPORT EmdqOptions {
   // variance). In [0, 1)
   double refine_epipolar_confidence = 0.0;
   double refine_planar_factor = 1.5;  // >= 0, finite (docs/emdq.md: chosen on the evaluation pairs)
-  // Local consensus inside the refinement (0 = off: least-squares fits over all weighted neighbours;
-  // off in every preset; docs/emdq.md "Local consensus" measures Rigid() with 128, quantile 1/3). In every refinement iteration, before match i's leave-one-out fit, this many
-  // minimal samples (4 matches for the local homography, D + 1 for the affine) are drawn uniformly
-  // from i's graph neighbours that are current inliers (refined p > 0.5; never i itself) by a
-  // generator seeded from `seed`, i and the iteration (deterministic, independent of the thread
-  // count). Each sample's exact model is scored by the refine_consensus_quantile order statistic of
-  // its squared residuals over those neighbours (least quantile of squares: no threshold, robust
-  // while that fraction of the neighbours is consistent). The best model's order statistic gives
-  // the local noise scale s^2 (per axis, / chi2_D(quantile), with Rousseeuw's small-sample factor
-  // (1 + 5 / (n - sample))^2), the threshold is tau^2 = chi2_D(refine_consensus_confidence) s^2;
-  // then up to three times: a least-squares refit on the consensus set {e^2 < tau^2}, s^2 re-estimated
-  // from the median of the refit's residuals over its set, and the set taken again (a gap between
-  // the true matches' noise and the mismatches keeps the set; residuals that spread without a gap,
-  // as a smooth non-rigid field, widen it). Neighbours outside it get weight 0 in the weighted least-squares fit
-  // (affine or projective, refine_model) that predicts match i. A cluster of mutually consistent
-  // mismatches beside true matches then no longer pulls the fits of the true matches, and a cluster
-  // member is predicted from the true matches' consensus (large residual). No effect where the pool
-  // has fewer than sample + 2 members. >= 0
+  // Local consensus inside the refinement (0 = off: least-squares fits over all weighted
+  // neighbours; off in every preset). In every refinement iteration, before match i's leave-one-out
+  // fit, this many minimal samples (4 matches for the local homography, D + 1 for the affine) are
+  // drawn uniformly from i's graph neighbours that are current inliers (refined p > 0.5; never i)
+  // by a generator seeded from `seed`, i and the iteration (deterministic, independent of the
+  // thread count). Each sample's exact model is scored by the refine_consensus_quantile order
+  // statistic of its squared residuals over those neighbours (least quantile of squares: no
+  // threshold; robust while that fraction of them is consistent). The best model's order statistic
+  // gives the local noise scale s^2 (per axis, / chi2_D(quantile), times Rousseeuw's small-sample
+  // factor (1 + 5 / (n - sample))^2) and tau^2 = chi2_D(refine_consensus_confidence) s^2; then up
+  // to three times: a least-squares refit on the consensus set {e^2 < tau^2}, s^2 re-estimated from
+  // the median of the refit's residuals over its set, and the set taken again. Neighbours outside
+  // the final set get weight 0 in the weighted fit (refine_model) that predicts match i, so a
+  // cluster of mutually consistent mismatches beside true matches no longer pulls the true matches'
+  // fits. No effect where the pool has fewer than sample + 2 members. Measured with Rigid() (128
+  // samples, quantile 1/3, docs/emdq.md "Local consensus"): graf 1->4 F1 0.791 -> 0.923, but recall
+  // lost on the other rigid and tissue pairs and 6-30x the cost. >= 0
   int refine_consensus_samples = 0;
   double refine_consensus_confidence = 0.99;  // In (0, 1) (chi2_2(0.99) = 9.21: tau = 3.03 s in 2D)
   double refine_consensus_quantile = 0.5;     // In (0, 1); 1/3 in the measured setting

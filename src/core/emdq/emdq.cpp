@@ -699,7 +699,8 @@ struct LocalModel {
 // i) uses the consensus set only. Returns false (w unchanged) when the pool has fewer than
 // sample + 2 members, no sample gives a model, or the consensus set is smaller than sample + 2.
 bool LocalConsensus(const RefineArgs& a, int i, const std::int32_t* ids, double* w, double h2, double chi2_tau,
-                    double quantile, double chi2_q, bool projective, int max_samples, std::uint64_t seed, const double* p_prev, ConsensusScratch& cs) {
+                    double quantile, double chi2_q, bool projective, int max_samples, std::uint64_t seed,
+                    const double* p_prev, ConsensusScratch& cs) {
   const int D = a.dims;
   const int s = projective ? 4 : D + 1;
   cs.cid.clear();
@@ -747,7 +748,8 @@ bool LocalConsensus(const RefineArgs& a, int i, const std::int32_t* ids, double*
       int c;
       bool dup;
       do {
-        c = cs.pool[static_cast<int>((static_cast<unsigned __int128>(SplitMix64(rng)) * static_cast<unsigned>(np)) >> 64)];
+        const unsigned __int128 x = static_cast<unsigned __int128>(SplitMix64(rng)) * static_cast<unsigned>(np);
+        c = cs.pool[static_cast<int>(x >> 64)];
         dup = false;
         for (int r = 0; r < q; ++r) dup = dup || sample[r] == c;
       } while (dup);
