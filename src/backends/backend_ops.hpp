@@ -89,10 +89,6 @@ Status CopyDeviceToDevice(int device, void* stream, void* dst, const void* src, 
 
 // Deformation graph.
 Status ComputeSkinning(const Context& ctx, const SkinningArgs& a, SkinningResult* r);
-// DeformationGraph::InverseWarp on the device: a.skin.grid is the device grid view; the points,
-// displacements (num_nodes), canonical points, ids and weights are HOST arrays, moved with one
-// staged upload and one download around the kernel.
-Status InverseWarpStaged(const Context& ctx, const InverseWarpArgs& a, std::size_t num_nodes, SkinningResult* r);
 Status WarpPoints(const Context& ctx, const WarpArgs& a);
 Status WarpDualQuaternion(const Context& ctx, const WarpArgs& a);
 }  // namespace cuda

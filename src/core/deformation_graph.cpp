@@ -6,7 +6,6 @@
 #include <algorithm>
 #include <atomic>
 #include <cmath>
-#include <cstdlib>
 #include <numeric>
 #include <random>
 #include <unordered_map>
@@ -86,11 +85,6 @@ class DeformationGraph::Impl {
   }
 
   Status Rebuild();  // grid + edges + backend copies after the node set changed
-  // InverseWarpOnHost / InverseWarp: checks, then the host loop or (on_device) the staged CUDA call.
-  Status InverseWarpHostArrays(const char* fn, bool on_device, std::span<const Eigen::Vector3f> world,
-                               std::span<const Float3> displacements, int iterations,
-                               std::vector<Eigen::Vector3f>* canonical, std::vector<std::int32_t>* node_index,
-                               std::vector<float>* weight) const;
   // The skinning kernel's arguments for `n` points on `grid` (host or backend view) into ids / w.
   backends::SkinningArgs SkinArgs(const kernels::NodeGridView& grid, const Float3* pts, std::size_t n, int k,
                                   std::int32_t* ids, float* w) const;
@@ -516,26 +510,8 @@ Status DeformationGraph::ComputeSkinningOnHost(std::span<const Eigen::Vector3f> 
 Status DeformationGraph::InverseWarpOnHost(std::span<const Eigen::Vector3f> world, std::span<const Float3> displacements,
                                            int iterations, std::vector<Eigen::Vector3f>* canonical,
                                            std::vector<std::int32_t>* node_index, std::vector<float>* weight) const {
-  return impl_->InverseWarpHostArrays("DeformationGraph::InverseWarpOnHost", false, world, displacements, iterations,
-                                      canonical, node_index, weight);
-}
-
-Status DeformationGraph::InverseWarp(std::span<const Eigen::Vector3f> world, std::span<const Float3> displacements,
-                                     int iterations, std::vector<Eigen::Vector3f>* canonical,
-                                     std::vector<std::int32_t>* node_index, std::vector<float>* weight) const {
-  const char* env = std::getenv("NRSLAM_GRAPH_CUDA_INVERSE_WARP");
-  const bool device = impl_->ctx.valid() && impl_->ctx.is_cuda() && !(env != nullptr && env[0] == '0');
-  return impl_->InverseWarpHostArrays("DeformationGraph::InverseWarp", device, world, displacements, iterations,
-                                      canonical, node_index, weight);
-}
-
-Status DeformationGraph::Impl::InverseWarpHostArrays(const char* kFn, bool on_device,
-                                                     std::span<const Eigen::Vector3f> world,
-                                                     std::span<const Float3> displacements, int iterations,
-                                                     std::vector<Eigen::Vector3f>* canonical,
-                                                     std::vector<std::int32_t>* node_index,
-                                                     std::vector<float>* weight) const {
-  const Impl& im = *this;
+  constexpr const char* kFn = "DeformationGraph::InverseWarpOnHost";
+  const Impl& im = *impl_;
   if (!im.ctx.valid()) return FailedPrecondition(std::string(kFn) + " on a graph that was not built");
   if (canonical == nullptr || node_index == nullptr || weight == nullptr)
     return InvalidArgument(std::string(kFn) + ": null output array");
@@ -549,26 +525,21 @@ Status DeformationGraph::Impl::InverseWarpHostArrays(const char* kFn, bool on_de
       return InvalidArgument(std::string(kFn) + ": the displacement of node " + std::to_string(i) + " is not finite");
   }
   const int k = im.options.nodes_per_point;
-  if (k > static_cast<int>(im.nodes.size()))
+  if (k > num_nodes())
     return InvalidArgument(std::string(kFn) + ": nodes_per_point = " + std::to_string(k) + " exceeds the " +
-                           std::to_string(static_cast<int>(im.nodes.size())) + " nodes of the graph");
+                           std::to_string(num_nodes()) + " nodes of the graph");
   std::vector<Eigen::Vector3f> x(world.size());
   std::vector<std::int32_t> ids(world.size() * static_cast<std::size_t>(k));
   std::vector<float> w(ids.size());
   if (!world.empty()) {
     backends::InverseWarpArgs a;
-    a.skin = im.SkinArgs(on_device ? im.BackendView() : im.HostView(), reinterpret_cast<const Float3*>(world.data()),
-                         world.size(), k, ids.data(), w.data());
+    a.skin = im.SkinArgs(im.HostView(), reinterpret_cast<const Float3*>(world.data()), world.size(), k, ids.data(),
+                         w.data());
     a.displacements = displacements.data();
     a.iterations = iterations;
     a.canonical = reinterpret_cast<Float3*>(x.data());
     backends::SkinningResult r;
-#if NRSLAM_WITH_CUDA
-    if (on_device)
-      NRSLAM_RETURN_IF_ERROR(backends::cuda::InverseWarpStaged(im.ctx, a, im.nodes.size(), &r));
-    else
-#endif
-      NRSLAM_RETURN_IF_ERROR(backends::cpu::InverseWarp(im.ctx, a, &r));
+    NRSLAM_RETURN_IF_ERROR(backends::cpu::InverseWarp(im.ctx, a, &r));
     if (r.first_nonfinite >= 0)
       return InvalidArgument(std::string(kFn) + ": point " + std::to_string(r.first_nonfinite) +
                              " has non-finite coordinates");

@@ -79,43 +79,6 @@ TEST_CASE("CUDA refinement solver matches the CPU oracle", "[cuda][slam][refine]
   }
 }
 
-TEST_CASE("CUDA refinement: the balanced and the per-node node products agree", "[cuda][slam][refine]") {
-  // NRSLAM_REFINE_CUDA_NODE_PRODUCT=lanes selects the product split by nodes; the default splits it
-  // by entries. Only the order of the sums differs.
-  SyntheticRefineOptions so;  // 300 nodes, 500 matches: the tracking size
-  for (int variant = 0; variant < 3; ++variant) {
-    if (variant == 1) so.num_matches = 40;    // few matches: most threads hold ARAP entries only
-    if (variant == 2) so.outlier_fraction = 0;
-    const SyntheticRefine s = MakeSyntheticRefine(so);
-    const Context gpu = test::CudaContext();
-    RefineState a = s.initial, b = s.initial;
-    Expected<SolveSummary> ra = InternalError("not run"), rb = InternalError("not run");
-    {
-      test::ScopedEnv env("NRSLAM_REFINE_CUDA_NODE_PRODUCT", "lanes");
-      ra = SolveGaussNewton(gpu, s.problem, GnOptions{}, &a);
-    }
-    {
-      test::ScopedEnv env("NRSLAM_REFINE_CUDA_NODE_PRODUCT", nullptr);
-      rb = SolveGaussNewton(gpu, s.problem, GnOptions{}, &b);
-    }
-    INFO("variant " << variant);
-    REQUIRE(ra.ok());
-    REQUIRE(rb.ok());
-    CHECK(rb->final_cost == Approx(ra->final_cost).epsilon(1e-6));
-    CHECK(rb->final_cost <= rb->initial_cost);
-    const RefineErrors e = CompareRefine(a, b);
-    CHECK(e.rotation_deg < 5e-3);  // a quarter of the CPU comparison's tolerances or less
-    CHECK(e.translation < 5e-6);
-    double dmax = 0;
-    for (std::size_t i = 0; i < a.d.size(); ++i)
-      dmax = std::max({dmax, std::abs(double(a.d[i].x) - b.d[i].x), std::abs(double(a.d[i].y) - b.d[i].y),
-                       std::abs(double(a.d[i].z) - b.d[i].z)});
-    CHECK(dmax < 1e-5);
-    // Both against the CPU oracle.
-    CompareBackends(s, GnOptions{});
-  }
-}
-
 TEST_CASE("CUDA refinement solver rejects bad input before any device work", "[cuda][slam][refine]") {
   const Context gpu = test::CudaContext();
   SyntheticRefine s = MakeSyntheticRefine();

@@ -236,34 +236,6 @@ TEST_CASE("InverseWarpOnHost is the fixed point of the displacement warp, one pa
   CHECK(x.empty());
 }
 
-TEST_CASE("InverseWarp on a CPU context is InverseWarpOnHost, errors included", "[graph]") {
-  const Context ctx = test::CpuContext();
-  const auto pts = test::SheetPoints(3000, 0.06f, 0.04f, 23);
-  auto g = DeformationGraph::Build(ctx, pts).value();
-  std::vector<Float3> d(g.num_nodes());
-  for (int i = 0; i < g.num_nodes(); ++i) {
-    const Eigen::Vector3f& n = g.nodes()[i];
-    d[i] = {0.002f * std::sin(40.f * n.x()), 0.0015f * std::cos(30.f * n.y()), 0.0f};
-  }
-  const std::vector<Eigen::Vector3f> world(pts.begin(), pts.begin() + 500);
-  std::vector<Eigen::Vector3f> xa, xb;
-  std::vector<std::int32_t> ia, ib;
-  std::vector<float> wa, wb;
-  REQUIRE(g.InverseWarpOnHost(world, d, 3, &xa, &ia, &wa).ok());
-  REQUIRE(g.InverseWarp(world, d, 3, &xb, &ib, &wb).ok());
-  CHECK(xa == xb);
-  CHECK(ia == ib);
-  CHECK(wa == wb);
-  auto bad = world;
-  bad[77].x() = std::numeric_limits<float>::infinity();
-  const Status s = g.InverseWarp(bad, d, 3, &xb, &ib, &wb);
-  REQUIRE(s.code() == StatusCode::kInvalidArgument);
-  CHECK(s.message().find("DeformationGraph::InverseWarp: point 77") != std::string::npos);
-  CHECK(g.InverseWarp(world, std::span<const Float3>(d).first(3), 3, &xb, &ib, &wb).code() ==
-        StatusCode::kInvalidArgument);
-  CHECK(DeformationGraph{}.InverseWarp(world, d, 3, &xb, &ib, &wb).code() == StatusCode::kFailedPrecondition);
-}
-
 TEST_CASE("continuous weights are the Gaussian lowered by the (k+1)-th node's", "[graph]") {
   const Context ctx = test::CpuContext();
   const auto pts = test::SheetPoints(5000, 0.06f, 0.04f, 12);

@@ -130,15 +130,6 @@ class NRSLAM_EXPORT DeformationGraph {
   Status InverseWarpOnHost(std::span<const Eigen::Vector3f> world, std::span<const Float3> displacements,
                            int iterations, std::vector<Eigen::Vector3f>* canonical,
                            std::vector<std::int32_t>* node_index, std::vector<float>* weight) const;
-  // InverseWarpOnHost on the context's backend, with host arrays in and out: the same on a CPU
-  // context; on a CUDA context one staged upload (points and displacements), one kernel over the
-  // graph's device grid (the same element function as the host's; float sums may round differently
-  // with the device's fused multiply-adds) and one download, for the few hundred points of a frame
-  // where the host's parallel loop costs more than the round trip. The environment variable
-  // NRSLAM_GRAPH_CUDA_INVERSE_WARP=0 runs it on the host instead (the measured baseline). Same errors.
-  Status InverseWarp(std::span<const Eigen::Vector3f> world, std::span<const Float3> displacements, int iterations,
-                     std::vector<Eigen::Vector3f>* canonical, std::vector<std::int32_t>* node_index,
-                     std::vector<float>* weight) const;
   // Brings `skinning` of `points` (the same points it was computed for) up to date after nodes
   // were added: only points within the support radius of a new node are recomputed, in place, so
   // the result equals ComputeSkinning(points) at a fraction of the cost. A skinning of another graph

@@ -2,13 +2,9 @@
 // context's stream. Plain structs only (no Eigen in device code).
 #include <cuda_runtime.h>
 
-#include <cstring>
-#include <vector>
-
 #include "backends/backend_ops.hpp"
 #include "backends/cuda/cuda_check.cuh"
 #include "backends/cuda/device_pool.cuh"
-#include "backends/cuda/pinned_staging.cuh"
 #include "context_impl.hpp"
 
 namespace nrslam::backends::cuda {
@@ -98,32 +94,6 @@ __global__ void WarpDualQuaternionKernel(WarpArgs a) {
   }
 }
 
-struct InverseWarpCounters {
-  unsigned long long unbound;
-  unsigned long long first_bad;
-};
-
-__global__ void InverseWarpKernel(SkinningArgs a, const Float3* disp, int iterations, Float3* canonical,
-                                  InverseWarpCounters* counters) {
-  const std::size_t i = blockIdx.x * static_cast<std::size_t>(blockDim.x) + threadIdx.x;
-  if (i >= a.num_points) return;
-  const Float3 y = a.points[i];
-  std::int32_t* oi = a.out_ids + i * a.k;
-  float* ow = a.out_w + i * a.k;
-  if (!kernels::IsFinite(y.x) || !kernels::IsFinite(y.y) || !kernels::IsFinite(y.z)) {
-    atomicMin(&counters->first_bad, static_cast<unsigned long long>(i));
-    std::int32_t ids[kernels::kMaxK + 1];
-    float d2[kernels::kMaxK + 1];
-    kernels::SkinningWeights(0, a.k, d2, ids, a.inv_two_sigma2, a.min_weight, a.continuous, a.max_d2, oi, ow);
-    canonical[i] = y;
-    return;
-  }
-  bool bound = true;
-  canonical[i] = kernels::InverseWarpPoint(a.grid, y, a.k, a.max_d2, a.inv_two_sigma2, a.min_weight, a.continuous, disp,
-                                           iterations, oi, ow, &bound);
-  if (!bound) atomicAdd(&counters->unbound, 1ull);
-}
-
 cudaStream_t StreamOf(const Context& ctx) { return static_cast<cudaStream_t>(ctx.impl().stream); }
 
 }  // namespace
@@ -148,64 +118,6 @@ Status ComputeSkinning(const Context& ctx, const SkinningArgs& a, SkinningResult
   r->first_nonfinite = host.first_bad == ~0ull ? -1 : static_cast<std::int64_t>(host.first_bad);
   r->num_recomputed = a.filter.marked != nullptr ? static_cast<std::size_t>(host.recomputed) : a.num_points;
   r->num_unbound_before = static_cast<std::size_t>(host.unbound_before);
-  return Status::Ok();
-}
-
-Status InverseWarpStaged(const Context& ctx, const InverseWarpArgs& ia, std::size_t num_nodes, SkinningResult* r) {
-  const SkinningArgs& h = ia.skin;
-  const std::size_t n = h.num_points, k = static_cast<std::size_t>(h.k);
-  if (n == 0) return Status::Ok();
-  NRSLAM_CUDA_RETURN_IF_ERROR(cudaSetDevice(ctx.cuda_device()));
-  cudaStream_t s = StreamOf(ctx);
-  auto align = [](std::size_t v) { return (v + 255) & ~std::size_t(255); };
-  // [counters | points | displacements] up, [counters | canonical | ids | weights] down.
-  const std::size_t o_cnt = 0, o_pts = align(sizeof(InverseWarpCounters)), o_disp = align(o_pts + n * sizeof(Float3));
-  const std::size_t up_bytes = o_disp + num_nodes * sizeof(Float3);
-  const std::size_t o_can = align(up_bytes), o_ids = align(o_can + n * sizeof(Float3));
-  const std::size_t o_w = align(o_ids + n * k * sizeof(std::int32_t)), total = o_w + n * k * sizeof(float);
-  std::vector<unsigned char> up_pageable, down_pageable;
-  unsigned char* up = PinnedUploadStage().Get(up_bytes);
-  if (up == nullptr) {
-    up_pageable.resize(up_bytes);
-    up = up_pageable.data();
-  }
-  const InverseWarpCounters init{0ull, ~0ull};
-  std::memcpy(up + o_cnt, &init, sizeof(init));
-  std::memcpy(up + o_pts, h.points, n * sizeof(Float3));
-  if (num_nodes > 0) std::memcpy(up + o_disp, ia.displacements, num_nodes * sizeof(Float3));
-  // The download spans the counters and the outputs (the inputs in between come along: one copy).
-  const std::size_t down_bytes = total;
-  unsigned char* down = PinnedDownloadStage().Get(down_bytes);
-  if (down == nullptr) {
-    down_pageable.resize(down_bytes);
-    down = down_pageable.data();
-  }
-  unsigned char* dev = nullptr;
-  NRSLAM_CUDA_RETURN_IF_ERROR(PoolMallocAsync(reinterpret_cast<void**>(&dev), total, s));
-  cudaError_t e = cudaMemcpyAsync(dev, up, up_bytes, cudaMemcpyHostToDevice, s);
-  if (e == cudaSuccess) {
-    SkinningArgs d = h;
-    d.points = reinterpret_cast<const Float3*>(dev + o_pts);
-    d.out_ids = reinterpret_cast<std::int32_t*>(dev + o_ids);
-    d.out_w = reinterpret_cast<float*>(dev + o_w);
-    InverseWarpKernel<<<Blocks(n), kBlock, 0, s>>>(d, reinterpret_cast<const Float3*>(dev + o_disp), ia.iterations,
-                                                   reinterpret_cast<Float3*>(dev + o_can),
-                                                   reinterpret_cast<InverseWarpCounters*>(dev + o_cnt));
-    e = cudaGetLastError();
-  }
-  if (e == cudaSuccess) e = cudaMemcpyAsync(down, dev, down_bytes, cudaMemcpyDeviceToHost, s);
-  cudaFreeAsync(dev, s);
-  const cudaError_t es = cudaStreamSynchronize(s);  // the staging buffers are read until here
-  if (e == cudaSuccess) e = es;
-  NRSLAM_CUDA_RETURN_IF_ERROR(e);
-  InverseWarpCounters c;
-  std::memcpy(&c, down + o_cnt, sizeof(c));
-  std::memcpy(ia.canonical, down + o_can, n * sizeof(Float3));
-  std::memcpy(h.out_ids, down + o_ids, n * k * sizeof(std::int32_t));
-  std::memcpy(h.out_w, down + o_w, n * k * sizeof(float));
-  r->num_unbound = static_cast<std::size_t>(c.unbound);
-  r->first_nonfinite = c.first_bad == ~0ull ? -1 : static_cast<std::int64_t>(c.first_bad);
-  r->num_recomputed = n;
   return Status::Ok();
 }
 

@@ -4,7 +4,6 @@
 
 #include <cstdio>
 #include <cstdlib>
-#include <cstring>
 
 #include "backends/cuda/cuda_check.cuh"
 #include "backends/cuda/refine_cuda_kernel.cuh"
@@ -31,28 +30,19 @@ Status SolveRefine(const Context& ctx, const slam::RefineProblem& p, const Refin
     const int t = v ? std::atoi(v) : 0;
     return t == 1 || t == 2 || t == 4 ? t : 4;
   }();
-  // NRSLAM_REFINE_CUDA_NODE_PRODUCT=lanes: the node product split by nodes (NRSLAM_REFINE_CUDA_TPN
-  // lanes each), as before the balanced split by entries (the default). Read per call so that a
-  // test can compare both.
-  const bool balanced = [] {
-    const char* v = std::getenv("NRSLAM_REFINE_CUDA_NODE_PRODUCT");
-    return !(v != nullptr && std::strcmp(v, "lanes") == 0);
-  }();
   float kernel_ms = 0;
   long long cycles[refine_detail::kPhases] = {};
   NRSLAM_CUDA_RETURN_IF_ERROR(refine_detail::RunRefineSolve(static_cast<cudaStream_t>(ctx.impl().stream), p,
                                                             layout, o, state, summary, profile ? &kernel_ms : nullptr,
-                                                            true, profile ? cycles : nullptr, threads, tpn_limit,
-                                                            balanced));
+                                                            true, profile ? cycles : nullptr, threads, tpn_limit));
   if (profile) {
     int khz = 0;
     cudaDeviceGetAttribute(&khz, cudaDevAttrClockRate, ctx.cuda_device());
     const double us = khz > 0 ? 1e3 / khz : 0;  // microseconds per cycle
     std::fprintf(stderr,
-                 "refine cuda profile (nodes %d, matches %zu, %d threads, %s node product): kernel %.3f ms, %d iterations, "
-                 "%d PCG; thread 0 us: "
+                 "refine cuda profile (nodes %d, matches %zu, %d threads): kernel %.3f ms, %d iterations, %d PCG; thread 0 us: "
                  "linearise %.1f, setup %.1f, match product %.1f, node product %.1f, update %.1f, step %.1f\n",
-                 p.num_nodes, p.matches.size(), threads, balanced ? "balanced" : "lanes", kernel_ms, summary->iterations, summary->pcg_iterations_total,
+                 p.num_nodes, p.matches.size(), threads, kernel_ms, summary->iterations, summary->pcg_iterations_total,
                  cycles[0] * us, cycles[1] * us, cycles[2] * us, cycles[3] * us, cycles[4] * us, cycles[5] * us);
   }
   return Status::Ok();

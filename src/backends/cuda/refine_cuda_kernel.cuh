@@ -70,12 +70,6 @@ struct Args {
   int smem_vectors;  // 1: the PCG vectors and u_m live in dynamic shared memory
   int profile;       // 1: time the phases (thread 0, clock64) into Output::cycles
   int tpn;           // threads per node in the node product: 1, 2 or 4 (adjacent lanes of a warp)
-  // Balanced node product (NodeProductBalanced): 1 = on. E = total node-list entries (match + ARAP);
-  // nacc (3N), nhead and ntail (3 per thread) hold the partial sums (shared memory when the vectors
-  // are, see the kernel).
-  int balanced;
-  int E;
-  double *nacc, *nhead, *ntail;
 };
 
 // Phase timer of thread 0 (a no-op unless profiling): Lap(k) books the cycles since the last lap.
@@ -320,109 +314,6 @@ __device__ double NodeProductLocal(const Args& a, const double* v, const double*
   return dot;
 }
 
-// The entries of this thread in the balanced node product: [begin, end) of the node lists laid
-// end to end (node i's match entries, then its ARAP entries, from es_i = ms_i + as_i), and the node
-// holding `begin`.
-struct EntryRange {
-  int begin = 0, end = 0, node = 0;
-};
-
-template <int kThreads>
-__device__ EntryRange ThreadEntries(const Args& a) {
-  EntryRange r;
-  const long long E = a.E;
-  r.begin = static_cast<int>(threadIdx.x * E / kThreads);
-  r.end = static_cast<int>((threadIdx.x + 1) * E / kThreads);
-  if (r.begin >= r.end) return r;
-  // Largest i with es_i <= begin (then es_{i+1} > begin: node i is not empty).
-  int lo = 0, hi = a.N - 1;
-  while (lo < hi) {
-    const int mid = (lo + hi + 1) / 2;
-    if (a.ms[mid] + a.as[mid] <= r.begin)
-      lo = mid;
-    else
-      hi = mid - 1;
-  }
-  r.node = lo;
-  return r;
-}
-
-// The thread owning entry x: ranges begin at floor(t E / T), so the owner is the largest t with
-// t E < (x + 1) T.
-template <int kThreads>
-__device__ __forceinline__ int EntryOwner(int x, int E) {
-  return static_cast<int>(((static_cast<long long>(x) + 1) * kThreads - 1) / E);
-}
-
-// The same product as NodeProductLocal, with the work split by entries instead of by nodes: each
-// thread takes E / T consecutive entries of the concatenated node lists (so a node with long lists
-// no longer sets the pass's latency), writes the sums of the nodes it holds completely to nacc and
-// its partial sums of the nodes it shares with neighbouring threads to nhead / ntail; after a
-// barrier each node combines its pieces in thread order (a fixed order: the same result on every
-// run) and adds the diagonal and Schur terms. Returns v . out (this thread's share).
-template <int kThreads>
-__device__ double NodeProductBalanced(const Args& a, const double* v, const double* y, double lambda, double* out,
-                                      const EntryRange& my) {
-  int e = my.begin, i = my.node;
-  while (e < my.end) {
-    const int es = a.ms[i] + a.as[i];
-    const int es_next = a.ms[i + 1] + a.as[i + 1];
-    const int stop = min(es_next, my.end);
-    const int match_end = es + (a.ms[i + 1] - a.ms[i]);  // first ARAP entry of node i
-    double o[3] = {0, 0, 0};
-    for (; e < min(stop, match_end); ++e) {
-      const int k = a.ms[i] + (e - es);
-      const int m = a.mi[k];
-      const double w = a.mw[k];
-      for (int c = 0; c < 3; ++c) o[c] -= w * a.u[3 * m + c];
-    }
-    if (e < stop) {
-      const double* vi = v + 3 * i;
-      for (; e < stop; ++e) {
-        const int k = a.as[i] + (e - match_end);
-        const double* vj = v + 3 * a.ao[k];
-        const double we = a.lam_arap * a.aw[k];
-        for (int c = 0; c < 3; ++c) o[c] += we * (vi[c] - vj[c]);
-      }
-    }
-    const bool starts_inside = es >= my.begin, ends_inside = es_next <= my.end;
-    double* dst = starts_inside && ends_inside ? a.nacc + 3 * i
-                  : starts_inside              ? a.ntail + 3 * threadIdx.x
-                                               : a.nhead + 3 * threadIdx.x;
-    for (int c = 0; c < 3; ++c) dst[c] = o[c];
-    ++i;
-  }
-  __syncthreads();
-  double dot = 0;
-  for (int n = threadIdx.x; n < a.N; n += kThreads) {
-    const int es = a.ms[n] + a.as[n], es_next = a.ms[n + 1] + a.as[n + 1];
-    double o[3] = {0, 0, 0};
-    if (es < es_next) {
-      const int t0 = EntryOwner<kThreads>(es, a.E), t1 = EntryOwner<kThreads>(es_next - 1, a.E);
-      if (t0 == t1) {
-        for (int c = 0; c < 3; ++c) o[c] = a.nacc[3 * n + c];
-      } else {
-        for (int c = 0; c < 3; ++c) o[c] = a.ntail[3 * t0 + c];
-        for (int t = t0 + 1; t <= t1; ++t)
-          for (int c = 0; c < 3; ++c) o[c] += a.nhead[3 * t + c];
-      }
-    }
-    if (y != nullptr) {  // minus the Schur pose correction (B^T y)_n = s_n x y_phi - q_n y_rho
-      double cc[3];
-      kr::SchurCoupleT(a.s + 3 * n, a.q[n], y, cc);
-      for (int c = 0; c < 3; ++c) o[c] -= cc[c];
-    }
-    const double* vn = v + 3 * n;
-    const double diag = a.mu + lambda * ClampDiag(a.c[n]);
-    for (int c = 0; c < 3; ++c) {
-      o[c] += diag * vn[c];
-      out[3 * n + c] = o[c];
-      dot += vn[c] * o[c];
-    }
-  }
-  return dot;
-}
-
 template <int kThreads>
 __global__ void __launch_bounds__(kThreads) GnSolveKernel(Args args) {
   __shared__ Shared<kThreads> sh;
@@ -441,15 +332,9 @@ __global__ void __launch_bounds__(kThreads) GnSolveKernel(Args args) {
       sa.pp = p + 3 * nvec;
       sa.pq = p + 4 * nvec;
       sa.u = p + 5 * nvec;
-      if (args.balanced) {
-        sa.nacc = p + 5 * nvec + 3 * args.M;
-        sa.nhead = sa.nacc + 3 * args.N;
-        sa.ntail = sa.nhead + 3 * kThreads;
-      }
     }
   }
   __syncthreads();
-  const EntryRange my_entries = args.balanced ? ThreadEntries<kThreads>(sa) : EntryRange{};
   const Args& a = sa;
   const int tid = threadIdx.x;
   const int N = a.N, n3 = 3 * N;
@@ -549,14 +434,12 @@ __global__ void __launch_bounds__(kThreads) GnSolveKernel(Args args) {
             double t[6], yy[6];
             for (int k = 0; k < 6; ++k) t[k] = sh.res[k];
             kr::SymMul6(sh.Ainv, t, yy);
-            dot[0] = a.balanced ? NodeProductBalanced<kThreads>(a, a.pp, yy, lambda, a.pq, my_entries)
-                                : NodeProductLocal<kThreads>(a, a.pp, yy, lambda, a.pq);
+            dot[0] = NodeProductLocal<kThreads>(a, a.pp, yy, lambda, a.pq);
           } else {
             MatchProduct(a, a.pp, a.pp + n3, sh);
             double t[6];
             for (int k = 0; k < 6; ++k) t[k] = sh.res[k];
-            dot[0] = a.balanced ? NodeProductBalanced<kThreads>(a, a.pp, nullptr, lambda, a.pq, my_entries)
-                                : NodeProductLocal<kThreads>(a, a.pp, nullptr, lambda, a.pq);
+            dot[0] = NodeProductLocal<kThreads>(a, a.pp, nullptr, lambda, a.pq);
             if (tid == 0)
               for (int k = 0; k < 6; ++k) {
                 const double o = t[k] + lambda * ClampDiag(sh.hpp[kr::Sym6(k, k)]) * a.pp[n3 + k];
@@ -716,7 +599,7 @@ inline std::size_t Align(std::size_t v) { return (v + 255) & ~std::size_t(255); 
 inline cudaError_t RunRefineSolve(cudaStream_t stream, const slam::RefineProblem& p, const RefineLayout& l,
                                   const slam::GnOptions& o, slam::RefineState* state, slam::SolveSummary* summary,
                                   float* kernel_ms = nullptr, bool allow_smem = true, long long* phase_cycles = nullptr,
-                                  int threads = kDefaultThreads, int tpn_limit = 4, bool balanced = true) {
+                                  int threads = kDefaultThreads, int tpn_limit = 4) {
   if (threads != 256 && threads != 512 && threads != 1024) return cudaErrorInvalidValue;
   const std::size_t M = p.matches.size(), N = static_cast<std::size_t>(p.num_nodes);
   const std::size_t nnz = l.match_index.size(), nnza = l.arap_other.size();
@@ -748,9 +631,6 @@ inline cudaError_t RunRefineSolve(cudaStream_t stream, const slam::RefineProblem
   const std::size_t o_minv = take(6 * N * sizeof(double));
   const std::size_t nvb = (3 * N + 6) * sizeof(double);
   const std::size_t o_px = take(nvb), o_pr = take(nvb), o_pz = take(nvb), o_pp = take(nvb), o_pq = take(nvb);
-  const std::size_t o_nacc = take(3 * N * sizeof(double));
-  const std::size_t o_nhead = take(3 * static_cast<std::size_t>(threads) * sizeof(double));
-  const std::size_t o_ntail = take(3 * static_cast<std::size_t>(threads) * sizeof(double));
   const std::size_t o_out = take(sizeof(Output));
   const std::size_t o_dout = take(N * sizeof(Float3));
   const std::size_t total = off;
@@ -807,11 +687,6 @@ inline cudaError_t RunRefineSolve(cudaStream_t stream, const slam::RefineProblem
   a.pz = reinterpret_cast<double*>(dev + o_pz);
   a.pp = reinterpret_cast<double*>(dev + o_pp);
   a.pq = reinterpret_cast<double*>(dev + o_pq);
-  a.balanced = balanced ? 1 : 0;
-  a.E = static_cast<int>(nnz + nnza);
-  a.nacc = reinterpret_cast<double*>(dev + o_nacc);
-  a.nhead = reinterpret_cast<double*>(dev + o_nhead);
-  a.ntail = reinterpret_cast<double*>(dev + o_ntail);
   a.lam_arap = p.lambda;
   a.mu = p.prior;
   a.delta = p.huber_delta;
@@ -832,8 +707,7 @@ inline cudaError_t RunRefineSolve(cudaStream_t stream, const slam::RefineProblem
   // caps it (1 = one thread per node, the layout before the split).
   a.tpn = 1;
   while (a.tpn < 4 && a.tpn < tpn_limit && 2 * a.tpn * static_cast<long long>(N) <= threads) a.tpn *= 2;
-  const std::size_t smem_bytes =
-      (5 * (3 * N + 6) + 3 * M + (balanced ? 3 * N + 6 * static_cast<std::size_t>(threads) : 0)) * sizeof(double);
+  const std::size_t smem_bytes = (5 * (3 * N + 6) + 3 * M) * sizeof(double);
   a.smem_vectors = allow_smem && smem_bytes <= 200 * 1024 ? 1 : 0;
   const void* kernel = threads == 256   ? reinterpret_cast<const void*>(&GnSolveKernel<256>)
                        : threads == 1024 ? reinterpret_cast<const void*>(&GnSolveKernel<1024>)

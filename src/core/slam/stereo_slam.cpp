@@ -279,13 +279,12 @@ struct StereoSlam::Impl {
                                                       const std::vector<Float3>& d, int iterations,
                                                       HostSkinning* skin_out) {
     // x0 <- world - D(x0), `iterations` times from x0 = world, then the skinning of the final x0:
-    // one pass over the points on the context's backend (DeformationGraph::InverseWarp: the host's
-    // parallel loop on a CPU context, one staged kernel on CUDA).
+    // one parallel pass over the points (DeformationGraph::InverseWarpOnHost).
     std::vector<Eigen::Vector3f> x0;
     HostSkinning skin;
     skin.k = graph->options().nodes_per_point;
     skin.num_nodes = static_cast<std::size_t>(graph->num_nodes());
-    NRSLAM_RETURN_IF_ERROR(graph->InverseWarp(world, d, iterations, &x0, &skin.ids, &skin.w));
+    NRSLAM_RETURN_IF_ERROR(graph->InverseWarpOnHost(world, d, iterations, &x0, &skin.ids, &skin.w));
     if (skin_out) *skin_out = std::move(skin);
     return x0;
   }
