@@ -91,6 +91,26 @@ TEST_CASE("GnOptions.Validate names the bad field", "[slam][refine]") {
   CHECK(o.Validate().message().find("max_iterations") != std::string::npos);
 }
 
+TEST_CASE("The reported final cost is EvaluateCost of the returned state", "[slam][refine]") {
+  // A few matches and no outliers: the fit is nearly exact, so the residuals are small next to the
+  // skinning terms w_k d_k. EvaluateCost once formed w_k d_k in float and differed from the solver's
+  // double-precision cost by 2.5e-9 relative here.
+  for (int matches : {500, 40}) {
+    for (double outliers : {0.1, 0.0}) {
+      SyntheticRefineOptions so;
+      so.num_matches = matches;
+      so.outlier_fraction = outliers;
+      const SyntheticRefine s = MakeSyntheticRefine(so);
+      RefineState st = s.initial;
+      auto r = SolveGaussNewton(test::CpuContext(), s.problem, GnOptions{}, &st);
+      REQUIRE(r.ok());
+      INFO(matches << " matches, outliers " << outliers);
+      CHECK(EvaluateCost(s.problem, st) == Approx(r->final_cost).epsilon(1e-12));
+      CHECK(EvaluateCost(s.problem, s.initial) == Approx(r->initial_cost).epsilon(1e-12));
+    }
+  }
+}
+
 TEST_CASE("Pure rigid motion is recovered exactly", "[slam][refine]") {
   const Context ctx = test::CpuContext();
   SyntheticRefineOptions so;

@@ -64,10 +64,13 @@ inline void MatchResidual(const MatchEdge& m, const RefineState& s, double r[3])
   for (int i = 0; i < 3; ++i) r[i] = s.R[0 * 3 + i] * q[0] + s.R[1 * 3 + i] * q[1] + s.R[2 * 3 + i] * q[2] - m.c[i];
   for (int k = 0; k < kMaxEdgeNodes; ++k) {
     if (m.node[k] < 0) continue;
+    // In double, as the solvers do (a float product w * d rounded each term to ~6e-8 relative: on a
+    // near-exact problem the cost differed from the solvers' by 2.5e-9 relative).
     const Float3& d = s.d[static_cast<std::size_t>(m.node[k])];
-    r[0] -= m.w[k] * d.x;
-    r[1] -= m.w[k] * d.y;
-    r[2] -= m.w[k] * d.z;
+    const double w = m.w[k];
+    r[0] -= w * d.x;
+    r[1] -= w * d.y;
+    r[2] -= w * d.z;
   }
 }
 
