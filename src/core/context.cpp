@@ -65,19 +65,27 @@ Expected<BackendKind> ResolveBackend(std::optional<BackendKind> requested) {
   return BackendKind::kCuda;
 }
 
+namespace {
+// The integer value of environment variable `name` (>= min_value, which is >= 0), -1 when it is
+// unset or empty, or an error naming the variable and what it must be.
+Expected<int> EnvInt(const char* name, int min_value, const char* must_be) {
+  const char* env = std::getenv(name);
+  if (env == nullptr || *env == '\0') return -1;
+  int v = 0;
+  const char* end = env + std::char_traits<char>::length(env);
+  auto [ptr, ec] = std::from_chars(env, end, v);
+  if (ec != std::errc() || ptr != end || v < min_value)
+    return InvalidArgument(std::string("environment variable ") + name + " = '" + env + "': must be " + must_be);
+  return v;
+}
+}  // namespace
+
 Expected<int> ResolveNumThreads(int requested) {
   if (requested < 0)
     return InvalidArgument("num_threads = " + std::to_string(requested) + ": must be >= 0");
   if (requested > 0) return requested;
-  if (const char* env = std::getenv("NRSLAM_NUM_THREADS"); env != nullptr && *env != '\0') {
-    int v = 0;
-    const char* end = env + std::char_traits<char>::length(env);
-    auto [ptr, ec] = std::from_chars(env, end, v);
-    if (ec != std::errc() || ptr != end || v < 1)
-      return InvalidArgument(std::string("environment variable NRSLAM_NUM_THREADS = '") + env +
-                             "': must be a positive integer");
-    return v;
-  }
+  auto env = EnvInt("NRSLAM_NUM_THREADS", 1, "a positive integer");
+  if (!env.ok() || *env >= 0) return env;
   return std::max(1, tbb::info::default_concurrency());
 }
 
@@ -85,15 +93,8 @@ Expected<int> ResolveCudaPoolKeepMb(int requested) {
   if (requested < -1)
     return InvalidArgument("cuda_pool_keep_mb = " + std::to_string(requested) + ": must be >= -1");
   if (requested >= 0) return requested;
-  if (const char* env = std::getenv("NRSLAM_CUDA_POOL_KEEP_MB"); env != nullptr && *env != '\0') {
-    int v = 0;
-    const char* end = env + std::char_traits<char>::length(env);
-    auto [ptr, ec] = std::from_chars(env, end, v);
-    if (ec != std::errc() || ptr != end || v < 0)
-      return InvalidArgument(std::string("environment variable NRSLAM_CUDA_POOL_KEEP_MB = '") + env +
-                             "': must be a non-negative integer (MiB)");
-    return v;
-  }
+  auto env = EnvInt("NRSLAM_CUDA_POOL_KEEP_MB", 0, "a non-negative integer (MiB)");
+  if (!env.ok() || *env >= 0) return env;
   return 256;
 }
 

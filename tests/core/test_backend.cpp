@@ -117,8 +117,10 @@ TEST_CASE("the CUDA pool keep size: option, NRSLAM_CUDA_POOL_KEEP_MB, default", 
     REQUIRE_FALSE(r.ok());
     CHECK(r.status().code() == StatusCode::kInvalidArgument);
     CHECK(r.status().message().find("NRSLAM_CUDA_POOL_KEEP_MB") != std::string::npos);
-    // A CPU context does not consult it.
-    CHECK(Context::Cpu(1).valid());
+    // A CPU context does not consult it (Context::Create, which, unlike Context::Cpu, has no fallback).
+    ContextOptions cpu;
+    cpu.backend = BackendKind::kCpu;
+    CHECK(Context::Create(cpu).ok());
   }
   auto r = ResolveCudaPoolKeepMb(-2);
   REQUIRE_FALSE(r.ok());

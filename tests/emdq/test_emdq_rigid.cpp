@@ -28,18 +28,53 @@ Eigen::Vector2d Apply(const Eigen::Matrix3d& H, const Eigen::Vector2d& x) {
   return p.head<2>() / p.z();
 }
 
+// The MAGSAC "adam" homography (x1 ~ H x2).
+Eigen::Matrix3d AdamHomography() {
+  Eigen::Matrix3d H;
+  H << 4.5663421375731392, 0.13277587806759031, -566.39993060908751, 1.0716655877084331, 2.9098554624375348,
+      -349.19085622748565, 0.0055600501458398744, 0.00011047941262746575, 1;
+  return H;
+}
+
+// n gross outliers (x2 drawn by ux / uy, x1 > 40 px off H x2), label 0, appended to *p.
+void AddGrossOutliers(const Eigen::Matrix3d& H, int n, std::uniform_real_distribution<double>& ux,
+                      std::uniform_real_distribution<double>& uy, std::mt19937_64& rng, Pair* p) {
+  std::uniform_real_distribution<double> ox(50, 500), oy(10, 450);
+  for (int i = 0; i < n; ++i) {
+    const Eigen::Vector2d x2(ux(rng), uy(rng));
+    const Eigen::Vector2d f = Apply(H, x2);
+    Eigen::Vector2d x1;
+    do x1 = Eigen::Vector2d(ox(rng), oy(rng));
+    while ((x1 - f).norm() < 40);
+    p->x1.push_back(x1);
+    p->x2.push_back(x2);
+    p->label.push_back(0);
+  }
+}
+
+// The matches in a random order (the generators append the classes in blocks).
+Pair Shuffled(const Pair& p, std::mt19937_64& rng) {
+  std::vector<int> order(p.x1.size());
+  for (std::size_t i = 0; i < order.size(); ++i) order[i] = static_cast<int>(i);
+  std::shuffle(order.begin(), order.end(), rng);
+  Pair q;
+  for (int i : order) {
+    q.x1.push_back(p.x1[i]);
+    q.x2.push_back(p.x2[i]);
+    q.label.push_back(p.label[i]);
+  }
+  return q;
+}
+
 // A planar scene under strong perspective (the MAGSAC "adam" homography, x1 ~ H x2: the local scale
 // changes by about x2 across the frame) with n_in inliers (noise px per axis), n_clusters clusters of
 // `cluster_size` mutually consistent mismatches (all members of a cluster are shifted by the same
 // 8-15 px vector off the homography, within 25 px of the cluster's centre in X2: a local fit through
 // them follows them) and n_out gross outliers (> 40 px off).
 Pair PlanarWithClusters(int n_in, int n_clusters, int cluster_size, int n_out, double noise, std::uint64_t seed) {
-  Eigen::Matrix3d H;
-  H << 4.5663421375731392, 0.13277587806759031, -566.39993060908751, 1.0716655877084331, 2.9098554624375348,
-      -349.19085622748565, 0.0055600501458398744, 0.00011047941262746575, 1;
+  const Eigen::Matrix3d H = AdamHomography();
   std::mt19937_64 rng(seed);
   std::uniform_real_distribution<double> ux(150, 520), uy(40, 420), ang(0, 2 * M_PI), off(8, 15), cr(0, 25);
-  std::uniform_real_distribution<double> ox(50, 500), oy(10, 450);
   std::normal_distribution<double> nz(0, noise);
   Pair p;
   auto add = [&](const Eigen::Vector2d& a, const Eigen::Vector2d& b, int l) {
@@ -61,24 +96,8 @@ Pair PlanarWithClusters(int n_in, int n_clusters, int cluster_size, int n_out, d
       add(Apply(H, x2) + shift + Eigen::Vector2d(nz(rng), nz(rng)), x2, 2 + k);
     }
   }
-  for (int i = 0; i < n_out; ++i) {
-    const Eigen::Vector2d x2(ux(rng), uy(rng));
-    const Eigen::Vector2d f = Apply(H, x2);
-    Eigen::Vector2d x1;
-    do x1 = Eigen::Vector2d(ox(rng), oy(rng));
-    while ((x1 - f).norm() < 40);
-    add(x1, x2, 0);
-  }
-  std::vector<int> order(p.x1.size());
-  for (std::size_t i = 0; i < order.size(); ++i) order[i] = static_cast<int>(i);
-  std::shuffle(order.begin(), order.end(), rng);
-  Pair q;
-  for (int i : order) {
-    q.x1.push_back(p.x1[i]);
-    q.x2.push_back(p.x2[i]);
-    q.label.push_back(p.label[i]);
-  }
-  return q;
+  AddGrossOutliers(H, n_out, ux, uy, rng, &p);
+  return Shuffled(p, rng);
 }
 
 struct Counts {
@@ -358,13 +377,10 @@ namespace {
 // shift off the homography, within 30 px of the cluster centre), n_near scattered near misses
 // (each 7-30 px off in its own direction) and n_out gross outliers (> 40 px off).
 Pair FewWithCluster(int n_in, int cluster_size, int n_near, int n_out, double noise, std::uint64_t seed) {
-  Eigen::Matrix3d H;
-  H << 4.5663421375731392, 0.13277587806759031, -566.39993060908751, 1.0716655877084331, 2.9098554624375348,
-      -349.19085622748565, 0.0055600501458398744, 0.00011047941262746575, 1;
+  const Eigen::Matrix3d H = AdamHomography();
   std::mt19937_64 rng(seed);
   std::uniform_real_distribution<double> ux(150, 520), uy(40, 420), cx(200, 470), cy(100, 360), ang(0, 2 * M_PI);
   std::uniform_real_distribution<double> near_in(-40, 40), near_cl(-30, 30), shift(10, 20), miss(7, 30);
-  std::uniform_real_distribution<double> ox(50, 500), oy(10, 450);
   std::normal_distribution<double> nz(0, noise);
   Pair p;
   auto add = [&](const Eigen::Vector2d& a, const Eigen::Vector2d& b, int l) {
@@ -389,24 +405,8 @@ Pair FewWithCluster(int n_in, int cluster_size, int n_near, int n_out, double no
     const double b = ang(rng), m = miss(rng);
     add(Apply(H, x2) + m * Eigen::Vector2d(std::cos(b), std::sin(b)), x2, 0);
   }
-  for (int k = 0; k < n_out; ++k) {
-    const Eigen::Vector2d x2(ux(rng), uy(rng));
-    const Eigen::Vector2d f = Apply(H, x2);
-    Eigen::Vector2d x1;
-    do x1 = Eigen::Vector2d(ox(rng), oy(rng));
-    while ((x1 - f).norm() < 40);
-    add(x1, x2, 0);
-  }
-  std::vector<int> order(p.x1.size());
-  for (std::size_t i = 0; i < order.size(); ++i) order[i] = static_cast<int>(i);
-  std::shuffle(order.begin(), order.end(), rng);
-  Pair q;
-  for (int i : order) {
-    q.x1.push_back(p.x1[i]);
-    q.x2.push_back(p.x2[i]);
-    q.label.push_back(p.label[i]);
-  }
-  return q;
+  AddGrossOutliers(H, n_out, ux, uy, rng, &p);
+  return Shuffled(p, rng);
 }
 
 // Rigid() is the least-squares refinement; the consensus setting measured in docs/emdq.md (chosen on
