@@ -78,10 +78,24 @@ Status InverseWarp(const Context& ctx, const InverseWarpArgs& ia, SkinningResult
           ia.canonical[i] = y;
           continue;
         }
-        bool bound = true;
-        const Float3 x = kernels::InverseWarpPoint(a.grid, y, a.k, a.max_d2, a.inv_two_sigma2, a.min_weight,
-                                                   a.continuous, ia.displacements, ia.iterations, oi, ow, &bound);
-        if (!bound) ++local_unbound;
+        Float3 x = y;
+        int c = 0;
+        for (int it = 0; it <= ia.iterations; ++it) {
+          c = kernels::KnnQuery(a.grid, x, a.continuous ? a.k + 1 : a.k, a.max_d2, -1, ids, d2);
+          kernels::SkinningWeights(c, a.k, d2, ids, a.inv_two_sigma2, a.min_weight, a.continuous, a.max_d2, oi, ow);
+          if (it == ia.iterations) break;  // the final skinning, of the final x
+          double o[3] = {0, 0, 0};
+          for (int k = 0; k < a.k; ++k) {
+            if (oi[k] < 0) continue;
+            const double w = ow[k];
+            const Float3 d = ia.displacements[oi[k]];
+            o[0] += w * static_cast<double>(d.x);
+            o[1] += w * static_cast<double>(d.y);
+            o[2] += w * static_cast<double>(d.z);
+          }
+          x = {y.x - static_cast<float>(o[0]), y.y - static_cast<float>(o[1]), y.z - static_cast<float>(o[2])};
+        }
+        if (c == 0) ++local_unbound;
         ia.canonical[i] = x;
       }
       unbound += local_unbound;

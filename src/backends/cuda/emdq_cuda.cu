@@ -425,7 +425,8 @@ __device__ void WarpSmallestK(int n, int k, int top_bit, Dist dist, ToKey to_key
   int rank = k;               // its rank among the keys that match the prefix
   int matching = n;           // keys whose decided bits equal the prefix
   // Stops as soon as every key matching the prefix is among the k smallest (matching == rank):
-  // the set is then decided by the top bits alone (usually after 10-20 of the bits, not all).
+  // the set is then decided by the top bits alone (for 3D distances at N = 500, k = 32: after 16
+  // of the 63 bits on average, docs/emdq.md).
   for (int bit = top_bit; bit >= 0 && matching > rank; --bit) {
     const Key probe = Key(1) << bit;
     int zeros = 0;

@@ -160,35 +160,6 @@ NRSLAM_HD void SkinningWeights(int count, int k, const float* d2s, const std::in
   }
 }
 
-// The inverse warp of one finite world point y: x <- y - D(x), `iterations` times from x = y (D the
-// displacement blend of x's skinning), then the skinning of the final x into oi / ow (k entries).
-// Returns the final x; *bound is false when that skinning found no node.
-NRSLAM_HD Float3 InverseWarpPoint(const NodeGridView& g, const Float3& y, int k, float max_d2, float inv_two_sigma2,
-                                  float min_weight, bool continuous, const Float3* disp, int iterations,
-                                  std::int32_t* oi, float* ow, bool* bound) {
-  std::int32_t ids[kMaxK + 1];
-  float d2[kMaxK + 1];
-  Float3 x = y;
-  int c = 0;
-  for (int it = 0; it <= iterations; ++it) {
-    c = KnnQuery(g, x, continuous ? k + 1 : k, max_d2, -1, ids, d2);
-    SkinningWeights(c, k, d2, ids, inv_two_sigma2, min_weight, continuous, max_d2, oi, ow);
-    if (it == iterations) break;  // the final skinning, of the final x
-    double o[3] = {0, 0, 0};
-    for (int j = 0; j < k; ++j) {
-      if (oi[j] < 0) continue;
-      const double w = ow[j];
-      const Float3 d = disp[oi[j]];
-      o[0] += w * static_cast<double>(d.x);
-      o[1] += w * static_cast<double>(d.y);
-      o[2] += w * static_cast<double>(d.z);
-    }
-    x = {y.x - static_cast<float>(o[0]), y.y - static_cast<float>(o[1]), y.z - static_cast<float>(o[2])};
-  }
-  *bound = c != 0;
-  return x;
-}
-
 NRSLAM_HD Float3 WarpByDisplacement(const Float3& p, const std::int32_t* ids, const float* w, int k,
                                     const Float3* disp) {
   float x = p.x, y = p.y, z = p.z;
