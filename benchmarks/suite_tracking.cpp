@@ -35,8 +35,10 @@ void Run(const SuiteEnv& env, Reporter& reporter) {
     std::vector<RefineSolver> solvers{def};
     if (!env.quick)
       for (RefineSolver s : {RefineSolver::kCeresCgnr, RefineSolver::kCeresEigenSparse, RefineSolver::kCeresSuiteSparse,
-                             RefineSolver::kGaussNewtonPcg})
-        if (s != ResolveRefineSolver(def, ctx)) solvers.push_back(s);  // the default ran already
+                             RefineSolver::kGaussNewtonPcg, RefineSolver::kGaussNewtonCholesky})
+        if (s != ResolveRefineSolver(def, ctx) &&  // the default ran already
+            !(s == RefineSolver::kGaussNewtonCholesky && ctx.backend() != BackendKind::kCpu))  // CPU only
+          solvers.push_back(s);
     for (RefineSolver solver : solvers) {
       StereoSlamOptions o = StereoSlamOptions::Default();
       o.refine.solver = solver;

@@ -4,7 +4,7 @@
 //   nrslam_stereo_slam [--input DIR|VIDEO] [--format auto|nrslam|scared|image_folders|side_by_side]
 //                      [--calibration FILE] [--out DIR] [--backend auto|cpu|cuda] [--max-frames N]
 //                      [--variant full|emdq-only|refine-only] [--preset default|paper]
-//                      [--solver auto|ceres-cgnr|ceres-eigen-sparse|ceres-suitesparse|gn-pcg]
+//                      [--solver auto|ceres-cgnr|ceres-eigen-sparse|ceres-suitesparse|gn-pcg|gn-cholesky]
 //                      [--threads N] [--quiet] [--render-every K]
 //                      [--template-fusion on|off] [--fusion-truncation M] [--fusion-cap W]
 //                      [--fused-reference-depth on|off] [--mosaic on|off]
@@ -57,7 +57,7 @@ void Usage() {
   std::cerr << "usage: nrslam_stereo_slam [--input DIR|VIDEO] [--format F] [--calibration FILE] [--out DIR]\n"
                "                          [--backend auto|cpu|cuda] [--max-frames N]\n"
                "                          [--variant full|emdq-only|refine-only] [--preset default|paper]\n"
-               "                          [--solver auto|ceres-cgnr|ceres-eigen-sparse|ceres-suitesparse|gn-pcg]\n"
+               "                          [--solver auto|ceres-cgnr|ceres-eigen-sparse|ceres-suitesparse|gn-pcg|gn-cholesky]\n"
                "                          [--refine-prior W]   weight of the displacement prior (default 1e-3)\n"
                "                          [--features orb|sift|akaze|native-orb]  front end on every backend\n"
                "                             (default: orb on the CPU, native-orb on the GPU with a CUDA backend)\n"

@@ -9,6 +9,8 @@
 
 #include "../../src/core/slam/gn_solver.hpp"
 #include "../../src/core/slam/synthetic_refine.hpp"
+#include "nrslam/sim/tissue_scene.hpp"
+#include "nrslam/slam/stereo_slam.hpp"
 #include "support/test_support.hpp"
 
 using namespace nrslam;
@@ -88,4 +90,31 @@ TEST_CASE("CUDA refinement solver rejects bad input before any device work", "[c
   REQUIRE_FALSE(r.ok());
   CHECK(r.status().code() == StatusCode::kOutOfRange);
   CHECK(r.status().message().find("matches[17].node[3]") != std::string::npos);
+}
+
+TEST_CASE("The exact Cholesky linear solver is CPU only: a CUDA context says so", "[cuda][slam][refine]") {
+  const Context gpu = test::CudaContext();
+  const SyntheticRefine s = MakeSyntheticRefine();
+  GnOptions o;
+  o.linear_solver = GnLinearSolver::kCholesky;
+  RefineState st = s.initial;
+  auto r = SolveGaussNewton(gpu, s.problem, o, &st);
+  REQUIRE_FALSE(r.ok());
+  CHECK(r.status().code() == StatusCode::kUnavailable);
+  CHECK(r.status().message().find("CPU backend only") != std::string::npos);
+  bool unchanged = true;  // nothing changed
+  for (std::size_t i = 0; i < st.d.size(); ++i)
+    unchanged = unchanged && st.d[i].x == s.initial.d[i].x && st.d[i].y == s.initial.d[i].y && st.d[i].z == s.initial.d[i].z;
+  CHECK(unchanged);
+  // The pipeline refuses it when created, not at the first frame; auto resolves to GN/PCG there.
+  StereoSlamOptions so = StereoSlamOptions::Default();
+  so.refine.solver = RefineSolver::kGaussNewtonCholesky;
+  sim::TissueSceneOptions to;
+  auto scene = sim::TissueScene::Create(test::CpuContext(), to);
+  REQUIRE(scene.ok());
+  auto slam = StereoSlam::Create(gpu, scene->rig(), so);
+  REQUIRE_FALSE(slam.ok());
+  CHECK(slam.status().code() == StatusCode::kUnavailable);
+  CHECK(slam.status().message().find("gn-cholesky") != std::string::npos);
+  CHECK(ResolveRefineSolver(RefineSolver::kAuto, gpu) == RefineSolver::kGaussNewtonPcg);
 }

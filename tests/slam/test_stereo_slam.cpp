@@ -104,6 +104,32 @@ TEST_CASE("StereoSlam: native ORB and GN/PCG (the CUDA defaults) recover a rigid
   }
 }
 
+// The CPU's exact Gauss-Newton refinement (gn-cholesky) in the pipeline: same scan, same bounds.
+TEST_CASE("StereoSlam: GN/Cholesky refinement recovers a rigid scan on the CPU", "[slam]") {
+  auto ctx = test::CpuContext();
+  auto so = SmallScene();
+  so.trajectory = sim::Trajectory::kScan;
+  so.camera_speed_m_per_frame = 0.0006;
+  StereoSlamOptions o = SmallOptions();
+  o.refine.solver = RefineSolver::kGaussNewtonCholesky;
+  auto run = RunScene(ctx, so, o, 10);
+  for (std::size_t i = 0; i < run.frames.size(); ++i) {
+    const auto& f = run.frames[i];
+    INFO("frame " << i << " " << ToString(f.status) << " " << f.reason);
+    CHECK(f.status == TrackingStatus::kOk);
+    if (i > 0) {
+      CHECK(f.refine.ran);
+      CHECK(f.refine.accepted);
+      CHECK(f.refine.solver == "gn-cholesky");
+      CHECK(f.refine.final_cost <= f.refine.initial_cost);
+    }
+    CHECK(MaxDisplacement(f) < 4e-4);
+    const SE3& gt = *run.gt[i].gt_T_world_camera;
+    CHECK(f.T_world_camera.DistanceTo(gt) < 3e-4);
+    CHECK(f.T_world_camera.AngleTo(gt) < 0.3 * M_PI / 180);
+  }
+}
+
 // Largest error of the predicted camera-frame node positions R_t (x_i0 + d_i) + t_t against the
 // truth, over nodes that project well inside the view.
 double NodeCameraError(const sim::TissueScene& scene, const StereoSlam& slam, const StereoSlamFrame& r,
@@ -265,9 +291,10 @@ TEST_CASE("StereoSlamOptions validation names the field; variants differ by one 
   CHECK(ParseSlamVariant("emdq-only").value() == SlamVariant::kEmdqOnly);
   CHECK(!ParseSlamVariant("fast").ok());
   auto ctx = test::CpuContext();
-  // The refinement solver: auto by default, Ceres on the CPU backend; explicit choices are kept.
+  // The refinement solver: auto by default, GN/Cholesky on the CPU backend; explicit choices are kept.
   CHECK(full.refine.solver == RefineSolver::kAuto);
-  CHECK(ResolveRefineSolver(RefineSolver::kAuto, ctx) == RefineSolver::kCeresEigenSparse);
+  CHECK(ResolveRefineSolver(RefineSolver::kAuto, ctx) == RefineSolver::kGaussNewtonCholesky);
+  CHECK(ResolveRefineSolver(RefineSolver::kCeresEigenSparse, ctx) == RefineSolver::kCeresEigenSparse);
   CHECK(ResolveRefineSolver(RefineSolver::kGaussNewtonPcg, ctx) == RefineSolver::kGaussNewtonPcg);
   CHECK(ResolveRefineSolver(RefineSolver::kCeresCgnr, ctx) == RefineSolver::kCeresCgnr);
   CHECK(ParseRefineSolver("auto").value() == RefineSolver::kAuto);

@@ -65,12 +65,14 @@ NRSLAM_EXPORT Expected<SlamVariant> ParseSlamVariant(std::string_view text);
 
 // Linear solver of the refinement.
 enum class RefineSolver {
-  kAuto,                   // by the context: Ceres (Eigen sparse Cholesky) on the CPU backend,
+  kAuto,                   // by the context: kGaussNewtonCholesky on the CPU backend,
                            // kGaussNewtonPcg on CUDA so that the refinement stays on the GPU
   kCeresCgnr,              // Ceres, CGNR with Jacobi preconditioner
   kCeresEigenSparse,       // Ceres, SPARSE_NORMAL_CHOLESKY with Eigen's sparse Cholesky
   kCeresSuiteSparse,       // Ceres, SPARSE_NORMAL_CHOLESKY with SuiteSparse (CHOLMOD)
   kGaussNewtonPcg,         // nrslam's Gauss-Newton / PCG (the CUDA backend's solver), when built in
+  kGaussNewtonCholesky,    // nrslam's Gauss-Newton with an exact sparse Cholesky step (CPU backend only;
+                           // the same steps as Ceres' sparse normal Cholesky at a fraction of the cost)
 };
 NRSLAM_EXPORT std::string_view ToString(RefineSolver s);
 NRSLAM_EXPORT Expected<RefineSolver> ParseRefineSolver(std::string_view text);
@@ -114,11 +116,12 @@ struct NRSLAM_EXPORT SlamTrackingOptions {
 };
 
 struct NRSLAM_EXPORT SlamRefineOptions {
-  // Default by measurement (nrslam_bench --suite tracking, docs/stereo_slam.md): kAuto. Of Ceres'
-  // linear solvers, Eigen's sparse Cholesky is the fastest here (exact steps: 1-2 LM iterations
-  // where CGNR takes 5-6), and it is what kAuto runs on the CPU backend. kGaussNewtonPcg (nrslam's
-  // solver) reaches the same cost (within 1 %) several times faster; on a CUDA context kAuto runs it
-  // on the GPU (H100: 1.7 ms, against 8.8 ms for Ceres on the host).
+  // Default by measurement (nrslam_bench --suite tracking, docs/stereo_slam.md): kAuto. On the CPU
+  // backend it runs kGaussNewtonCholesky: exact Levenberg-Marquardt steps like Ceres' sparse normal
+  // Cholesky (the fastest of Ceres' linear solvers here; same minimum, same accuracy on the GT
+  // sequences) at about a sixth of Ceres' time, because its one sparse factor is of the node graph's
+  // N x N matrix instead of the 3N x 3N block matrix. On a CUDA context kAuto runs kGaussNewtonPcg
+  // on the GPU (same cost as Ceres within 1 %). Ceres stays selectable and is the tests' reference.
   RefineSolver solver = RefineSolver::kAuto;
   int max_iterations = 6;        // >= 1
   double max_time_ms = 0;        // Ceres time budget per frame, ms; 0 = none. >= 0

@@ -25,7 +25,9 @@ Status SolveRefine(const Context& ctx, const slam::RefineProblem& p, const Refin
                    const slam::GnOptions& o, slam::RefineState* state, slam::SolveSummary* summary) {
   Status s;
   const TbbRunner run;
-  ctx.impl().Run([&] { s = SolveRefineWith(run, ctx.num_threads(), p, layout, o, state, summary); });
+  std::unique_ptr<NodeCholesky> chol;
+  if (o.linear_solver == slam::GnLinearSolver::kCholesky) chol = MakeNodeCholesky();
+  ctx.impl().Run([&] { s = SolveRefineWith(run, ctx.num_threads(), p, layout, o, state, summary, chol.get()); });
   return s;
 }
 

@@ -12,6 +12,7 @@
 #include <string>
 #include <vector>
 
+#include "backends/cpu/refine_node_cholesky.hpp"
 #include "backends/refine_layout.hpp"
 #include "kernels/refine_kernels.hpp"
 #include "slam/gn_solver.hpp"
@@ -33,8 +34,9 @@ struct Partial {
 template <typename Runner>
 class Solver {
  public:
-  Solver(const Runner& run, int threads, const slam::RefineProblem& p, const RefineLayout& l, const slam::GnOptions& o)
-      : run_(run), p_(p), l_(l), o_(o), M_(static_cast<int>(p.matches.size())), N_(p.num_nodes) {
+  Solver(const Runner& run, int threads, const slam::RefineProblem& p, const RefineLayout& l, const slam::GnOptions& o,
+         NodeCholesky* chol)
+      : run_(run), p_(p), l_(l), o_(o), chol_(chol), M_(static_cast<int>(p.matches.size())), N_(p.num_nodes) {
     threads = std::max(1, threads);
     // Small passes run inline: a TBB dispatch costs more than a few hundred edges of work.
     match_chunks_ = M_ >= 256 ? std::min(4 * threads, (M_ + 127) / 128) : 1;
@@ -58,9 +60,15 @@ class Solver {
     b_.resize(v);
     mpart_.resize(match_chunks_);
     npart_.resize(node_chunks_);
+    if (chol_ != nullptr) {
+      kdiag_.resize(N_);
+      rhs_.resize(static_cast<std::size_t>(N_) * 11);
+    }
   }
 
   Status Run(slam::RefineState* state, slam::SolveSummary* sum) {
+    if (chol_ != nullptr && !chol_->Analyze(p_, l_))
+      return InternalError("the symbolic analysis of the node matrix failed");
     std::memcpy(R_, state->R, sizeof(R_));
     std::memcpy(t_, state->t, sizeof(t_));
     d_ = state->d;
@@ -322,12 +330,85 @@ class Solver {
       for (int k = 0; k < 6; ++k) t[k] += mpart_[c].v[k];
   }
 
-  // PCG on the damped system; leaves the node step in px_[0, 3N) and the pose step in step_pose.
+  // Exact solve of the damped system (GnLinearSolver::kCholesky, refine_node_cholesky.hpp). With
+  // C = K (x) I_3 the node block and B^T_i = [[s_i]_x, -q_i I_3] the coupling of node i with the pose,
+  //   U = C^-1 (-g_d), X = C^-1 B^T,  (A - B X) delta_p = -g_p - B U,  delta_d = U - X delta_p.
+  // Every entry of B^T is 0 or +-(one of s_x, s_y, s_z, q), so X needs only the four solves
+  // K^-1 s_x, K^-1 s_y, K^-1 s_z, K^-1 q: one factor of K, 7 right-hand sides in all.
+  // Leaves delta_d in px_ and zero in pr_ (no residual), delta_p in step_pose.
+  bool SolveStepCholesky(double lambda, const double A[21], double step_pose[6]) {
+    for (int i = 0; i < N_; ++i) kdiag_[i] = c_[i] + lambda * ClampDiag(c_[i]);
+    if (!chol_->Factor(W_.data(), kdiag_.data())) return false;
+    // Columns (column-major, N rows): 0-2 -g_d by axis; 3-5 s_x, s_y, s_z; 6 q.
+    const std::size_t n = static_cast<std::size_t>(N_);
+    double* Z = rhs_.data();
+    double* basis = rhs_.data() + 7 * n;  // s_x, s_y, s_z, q before the solve
+    for (std::size_t i = 0; i < n; ++i) {
+      for (int a = 0; a < 3; ++a) Z[a * n + i] = -g_[3 * i + a];
+      for (int c = 0; c < 3; ++c) Z[(3 + c) * n + i] = basis[c * n + i] = s_[3 * i + c];
+      Z[6 * n + i] = basis[3 * n + i] = q_[i];
+    }
+    chol_->Solve(Z, 7);
+    // B^T[a][k] = sign * basis[idx]: [s]_x rows (0, -s_z, s_y), (s_z, 0, -s_x), (-s_y, s_x, 0); -q I_3.
+    static constexpr int kIdx[3][6] = {{-1, 2, 1, 3, -1, -1}, {2, -1, 0, -1, 3, -1}, {1, 0, -1, -1, -1, 3}};
+    static constexpr double kSign[3][6] = {{0, -1, 1, -1, 0, 0}, {1, 0, -1, 0, -1, 0}, {-1, 1, 0, 0, 0, -1}};
+    double G[4][4], H[4][3];  // basis_u . K^-1 basis_v, basis_u . U_a
+    for (int u = 0; u < 4; ++u) {
+      const double* bu = basis + u * n;
+      for (int v = 0; v < 4; ++v) {
+        const double* zv = Z + (3 + v) * n;
+        double acc = 0;
+        for (std::size_t i = 0; i < n; ++i) acc += bu[i] * zv[i];
+        G[u][v] = acc;
+      }
+      for (int a = 0; a < 3; ++a) {
+        const double* za = Z + a * n;
+        double acc = 0;
+        for (std::size_t i = 0; i < n; ++i) acc += bu[i] * za[i];
+        H[u][a] = acc;
+      }
+    }
+    double S[21], rhs[6];
+    std::copy(A, A + 21, S);
+    for (int k = 0; k < 6; ++k) {
+      rhs[k] = -gp_[k];
+      for (int a = 0; a < 3; ++a) {
+        if (kIdx[a][k] < 0) continue;
+        rhs[k] -= kSign[a][k] * H[kIdx[a][k]][a];
+        for (int l = k; l < 6; ++l)
+          if (kIdx[a][l] >= 0) S[kr::Sym6(k, l)] -= kSign[a][k] * kSign[a][l] * G[kIdx[a][k]][kIdx[a][l]];
+      }
+    }
+    double L[36], Sinv[21];
+    if (!kr::Cholesky6(S, L)) return false;
+    kr::Inverse6(L, Sinv);
+    kr::SymMul6(Sinv, rhs, step_pose);
+    for (int a = 0; a < 3; ++a) {
+      double coef[4] = {0, 0, 0, 0};  // delta_d_a = U_a - sum_l sign_al K^-1 basis_idx(a,l) delta_p_l
+      for (int l = 0; l < 6; ++l)
+        if (kIdx[a][l] >= 0) coef[kIdx[a][l]] += kSign[a][l] * step_pose[l];
+      for (std::size_t i = 0; i < n; ++i) {
+        double v = Z[a * n + i];
+        for (int u = 0; u < 4; ++u) v -= coef[u] * Z[(3 + u) * n + i];
+        px_[3 * i + a] = v;
+        pr_[3 * i + a] = 0;
+      }
+    }
+    return true;
+  }
+
+  // PCG on the damped system (or the exact solve, above); leaves the node step in px_[0, 3N) and the
+  // pose step in step_pose.
   bool SolveStep(double lambda, double step_pose[6], double* pred, slam::SolveSummary* sum) {
     // A = H_pp + lambda D_p.
     double A[21];
     std::copy(hpp_, hpp_ + 21, A);
     for (int k = 0; k < 6; ++k) A[kr::Sym6(k, k)] += lambda * ClampDiag(hpp_[kr::Sym6(k, k)]);
+    if (chol_ != nullptr) {
+      if (!SolveStepCholesky(lambda, A, step_pose)) return false;
+      *pred = PredictedDecrease(lambda, step_pose, px_.data(), pr_.data(), true);
+      return true;
+    }
     double L[36];
     if (!kr::Cholesky6(A, L)) return false;
     double Ainv[21];
@@ -424,9 +505,16 @@ class Solver {
     } else {
       std::copy(x + n3, x + n3 + 6, step_pose);
     }
-    // Predicted decrease of the quadratic model (undamped H):
-    //   -(g.d + 1/2 d.H.d) = -1/2 g.d + 1/2 d.r + 1/2 lambda d.D.d, with r the PCG residual
-    // (zero in the pose rows for the Schur form).
+    *pred = PredictedDecrease(lambda, step_pose, x, r, schur);
+    return true;
+  }
+
+  // Predicted decrease of the quadratic model (undamped H):
+  //   -(g.d + 1/2 d.H.d) = -1/2 g.d + 1/2 d.r + 1/2 lambda d.D.d, with r the linear solve's residual
+  // (zero in the pose rows for the Schur form and everywhere for the exact solve).
+  double PredictedDecrease(double lambda, const double step_pose[6], const double* x, const double* r,
+                           bool schur) const {
+    const int n3 = 3 * N_;
     double gd = 0, dr = 0, dDd = 0;
     for (int i = 0; i < n3; ++i) {
       gd += g_[i] * x[i];
@@ -438,14 +526,14 @@ class Solver {
       dDd += ClampDiag(hpp_[kr::Sym6(k, k)]) * step_pose[k] * step_pose[k];
       if (!schur) dr += x[n3 + k] * r[n3 + k];
     }
-    *pred = -0.5 * gd + 0.5 * dr + 0.5 * lambda * dDd;
-    return true;
+    return -0.5 * gd + 0.5 * dr + 0.5 * lambda * dDd;
   }
 
   const Runner& run_;
   const slam::RefineProblem& p_;
   const RefineLayout& l_;
   const slam::GnOptions& o_;
+  NodeCholesky* chol_;  // null: PCG
   const int M_, N_;
   int match_chunks_ = 1, node_chunks_ = 1;
   double R_[9], t_[3];
@@ -453,6 +541,7 @@ class Solver {
   std::vector<double> x_, wr_, W_, u_;
   std::vector<double> g_, c_, s_, q_, minv_;
   std::vector<double> px_, pr_, pz_, pp_, pq_, b_;
+  std::vector<double> kdiag_, rhs_;  // the exact solve's K diagonal, right-hand sides and basis
   double gp_[6], hpp_[21];
   std::vector<Partial> mpart_;
   std::vector<double> npart_;
@@ -460,11 +549,13 @@ class Solver {
 
 }  // namespace refine_detail
 
-// Runs the whole solve; `run(chunks, f)` must call f(c) once for every c in [0, chunks).
+// Runs the whole solve; `run(chunks, f)` must call f(c) once for every c in [0, chunks). chol: the
+// exact linear solver (o.linear_solver == kCholesky), else null.
 template <typename Runner>
 Status SolveRefineWith(const Runner& run, int threads, const slam::RefineProblem& p, const RefineLayout& layout,
-                       const slam::GnOptions& o, slam::RefineState* state, slam::SolveSummary* summary) {
-  refine_detail::Solver<Runner> solver(run, threads, p, layout, o);
+                       const slam::GnOptions& o, slam::RefineState* state, slam::SolveSummary* summary,
+                       NodeCholesky* chol = nullptr) {
+  refine_detail::Solver<Runner> solver(run, threads, p, layout, o, chol);
   return solver.Run(state, summary);
 }
 

@@ -19,6 +19,14 @@ std::string_view ToString(PoseHandling p) {
   return "unknown";
 }
 
+std::string_view ToString(GnLinearSolver s) {
+  switch (s) {
+    case GnLinearSolver::kPcg: return "pcg";
+    case GnLinearSolver::kCholesky: return "cholesky";
+  }
+  return "unknown";
+}
+
 Status GnOptions::Validate() const {
   constexpr const char* kOwner = "GnOptions";
   NRSLAM_OPTION_GE(kOwner, max_iterations, 1);
@@ -39,14 +47,20 @@ Status GnOptions::Validate() const {
   NRSLAM_OPTION_GE(kOwner, gradient_tolerance, 0);
   if (pose_handling != PoseHandling::kSchur && pose_handling != PoseHandling::kJoint)
     return InvalidArgument("GnOptions.pose_handling: unknown value");
+  if (linear_solver != GnLinearSolver::kPcg && linear_solver != GnLinearSolver::kCholesky)
+    return InvalidArgument("GnOptions.linear_solver: unknown value");
   return Status::Ok();
 }
 
 std::string SolveSummary::BriefReport() const {
   std::ostringstream os;
-  os << "GN/PCG (" << ToString(backend) << ", " << ToString(pose_handling) << "): cost " << initial_cost << " -> "
-     << final_cost << ", " << iterations << " iterations (" << accepted_steps << " accepted), "
-     << pcg_iterations_total << " PCG iterations, " << ms << " ms, " << termination;
+  if (linear_solver == GnLinearSolver::kCholesky)
+    os << "GN/Cholesky (" << ToString(backend) << "): cost " << initial_cost << " -> " << final_cost << ", "
+       << iterations << " iterations (" << accepted_steps << " accepted), " << ms << " ms, " << termination;
+  else
+    os << "GN/PCG (" << ToString(backend) << ", " << ToString(pose_handling) << "): cost " << initial_cost << " -> "
+       << final_cost << ", " << iterations << " iterations (" << accepted_steps << " accepted), "
+       << pcg_iterations_total << " PCG iterations, " << ms << " ms, " << termination;
   return os.str();
 }
 
@@ -141,8 +155,11 @@ Expected<SolveSummary> SolveGaussNewton(const Context& ctx, const RefineProblem&
   SolveSummary summary;
   summary.backend = ctx.backend();
   summary.pose_handling = o.pose_handling;
+  summary.linear_solver = o.linear_solver;
   Status s;
-  if (ctx.backend() == BackendKind::kCuda) {
+  if (ctx.backend() == BackendKind::kCuda && o.linear_solver == GnLinearSolver::kCholesky) {
+    s = Unavailable("linear_solver cholesky runs on the CPU backend only (use pcg on a CUDA context)");
+  } else if (ctx.backend() == BackendKind::kCuda) {
 #if NRSLAM_WITH_CUDA
     s = backends::cuda::SolveRefine(ctx, p, layout, o, state, &summary);
 #else

@@ -28,6 +28,17 @@ namespace nrslam::slam {
 enum class PoseHandling { kSchur, kJoint };
 NRSLAM_EXPORT std::string_view ToString(PoseHandling p);  // "schur", "joint"
 
+// The linear solver of each outer iteration.
+//   kPcg: matrix-free PCG (both backends; the CUDA backend's only solver);
+//   kCholesky: exact, CPU backend only. The node block of the damped system is K (x) I_3 with K the
+//     N x N scalar matrix of the node graph (backends/cpu/refine_node_cholesky.hpp): one sparse
+//     Cholesky factor of K (AMD ordering, analysed once per solve) serves the three axes, and the
+//     pose is eliminated by its 6 x 6 Schur complement. Exact steps, as Ceres' sparse normal
+//     Cholesky takes, at a 27th of that factor's flops. pose_handling and the pcg_* options are
+//     not used.
+enum class GnLinearSolver { kPcg, kCholesky };
+NRSLAM_EXPORT std::string_view ToString(GnLinearSolver s);  // "pcg", "cholesky"
+
 struct NRSLAM_EXPORT GnOptions {
   // Outer (LM) iterations, accepted and rejected steps together. >= 1.
   int max_iterations = 6;
@@ -46,6 +57,8 @@ struct NRSLAM_EXPORT GnOptions {
   double gradient_tolerance = 1e-14;
   // How the pose block enters the linear solve (see the file comment).
   PoseHandling pose_handling = PoseHandling::kSchur;
+  // kCholesky on a CUDA context is kUnavailable.
+  GnLinearSolver linear_solver = GnLinearSolver::kPcg;
 
   Status Validate() const;
 };
@@ -61,6 +74,7 @@ struct NRSLAM_EXPORT SolveSummary {
   double ms = 0;                // wall time of the call, uploads and downloads included
   BackendKind backend = BackendKind::kCpu;
   PoseHandling pose_handling = PoseHandling::kSchur;
+  GnLinearSolver linear_solver = GnLinearSolver::kPcg;
   // "max_iterations", "function_tolerance", "gradient_tolerance", "max_lambda" (no decreasing
   // step found with the largest damping).
   std::string termination;

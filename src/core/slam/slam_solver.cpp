@@ -6,14 +6,18 @@
 namespace nrslam::slam {
 
 Expected<SlamSolver> SlamSolver::Create(const Context& ctx, const SlamSolverOptions& o) {
+  if (o.solver == RefineSolver::kGaussNewtonCholesky && ctx.backend() != BackendKind::kCpu)
+    return Unavailable("SlamSolver: gn-cholesky runs on the CPU backend only (on a " +
+                       std::string(ToString(ctx.backend())) + " context use gn-pcg or auto)");
   return SlamSolver(ctx, o);
 }
 
 
 Expected<SlamSolveSummary> SlamSolver::Solve(const RefineProblem& p, RefineState* state) const {
-  if (o_.solver == RefineSolver::kGaussNewtonPcg) {
+  if (o_.solver == RefineSolver::kGaussNewtonPcg || o_.solver == RefineSolver::kGaussNewtonCholesky) {
     GnOptions go;
     go.max_iterations = o_.max_iterations;
+    if (o_.solver == RefineSolver::kGaussNewtonCholesky) go.linear_solver = GnLinearSolver::kCholesky;
     auto r = SolveGaussNewton(ctx_, p, go, state);
     if (!r.ok()) return r.status();
     SlamSolveSummary s;

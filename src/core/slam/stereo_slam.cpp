@@ -52,21 +52,23 @@ std::string_view ToString(RefineSolver s) {
     case RefineSolver::kCeresEigenSparse: return "ceres-eigen-sparse";
     case RefineSolver::kCeresSuiteSparse: return "ceres-suitesparse";
     case RefineSolver::kGaussNewtonPcg: return "gn-pcg";
+    case RefineSolver::kGaussNewtonCholesky: return "gn-cholesky";
   }
   return "unknown";
 }
 
 Expected<RefineSolver> ParseRefineSolver(std::string_view text) {
   for (RefineSolver s : {RefineSolver::kAuto, RefineSolver::kCeresCgnr, RefineSolver::kCeresEigenSparse,
-                         RefineSolver::kCeresSuiteSparse, RefineSolver::kGaussNewtonPcg})
+                         RefineSolver::kCeresSuiteSparse, RefineSolver::kGaussNewtonPcg,
+                         RefineSolver::kGaussNewtonCholesky})
     if (text == ToString(s)) return s;
   return InvalidArgument("unknown refinement solver '" + std::string(text) +
-                         "' (auto, ceres-cgnr, ceres-eigen-sparse, ceres-suitesparse, gn-pcg)");
+                         "' (auto, ceres-cgnr, ceres-eigen-sparse, ceres-suitesparse, gn-pcg, gn-cholesky)");
 }
 
 RefineSolver ResolveRefineSolver(RefineSolver s, const Context& ctx) {
   if (s != RefineSolver::kAuto) return s;
-  return ctx.backend() == BackendKind::kCuda ? RefineSolver::kGaussNewtonPcg : RefineSolver::kCeresEigenSparse;
+  return ctx.backend() == BackendKind::kCuda ? RefineSolver::kGaussNewtonPcg : RefineSolver::kGaussNewtonCholesky;
 }
 
 StereoSlamOptions StereoSlamOptions::Default() {
