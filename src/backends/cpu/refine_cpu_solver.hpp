@@ -67,7 +67,7 @@ class Solver {
   }
 
   Status Run(slam::RefineState* state, slam::SolveSummary* sum) {
-    if (chol_ != nullptr && !chol_->Analyze(p_, l_))
+    if (chol_ != nullptr && !chol_->Analyze(p_))
       return InternalError("the symbolic analysis of the node matrix failed");
     std::memcpy(R_, state->R, sizeof(R_));
     std::memcpy(t_, state->t, sizeof(t_));

@@ -13,9 +13,8 @@ namespace {
 
 class EigenNodeCholesky final : public NodeCholesky {
  public:
-  bool Analyze(const slam::RefineProblem& p, const RefineLayout& l) override {
+  bool Analyze(const slam::RefineProblem& p) override {
     p_ = &p;
-    l_ = &l;
     const int n = p.num_nodes;
     // Lower-triangle entries (row >= col), one per (match, slot pair), ARAP edge and diagonal; the
     // value slot of each is found after sorting and merging duplicates.
@@ -97,7 +96,6 @@ class EigenNodeCholesky final : public NodeCholesky {
 
  private:
   const slam::RefineProblem* p_ = nullptr;
-  const RefineLayout* l_ = nullptr;
   std::vector<std::pair<std::int8_t, std::int8_t>> match_pairs_;  // slot pairs of each match's node pairs
   std::vector<std::int32_t> pair_start_;  // per match, into match_pairs_
   std::vector<std::int32_t> slot_;        // value index of every pair, ARAP edge and diagonal entry

@@ -14,7 +14,6 @@
 
 #include <memory>
 
-#include "backends/refine_layout.hpp"
 #include "slam/refine_problem.hpp"
 
 namespace nrslam::backends::cpu {
@@ -23,7 +22,7 @@ class NodeCholesky {
  public:
   virtual ~NodeCholesky() = default;
   // Pattern of K for this problem and its fill-reducing (AMD) symbolic analysis; once per solve.
-  virtual bool Analyze(const slam::RefineProblem& p, const RefineLayout& l) = 0;
+  virtual bool Analyze(const slam::RefineProblem& p) = 0;
   // Assembles K from the IRLS weights W (one per match edge) and the diagonal kdiag (one per node)
   // and factors it; false when K is not positive definite.
   virtual bool Factor(const double* W, const double* kdiag) = 0;
