@@ -5,6 +5,7 @@
 // as metrics ms per outer iteration, per PCG iteration, the costs and the iteration counts. The
 // "fixed" cases run exactly 6 outer x 20 PCG iterations (no early stop) so that per-iteration
 // figures compare across backends; the default cases use GnOptions' defaults (early stops on).
+// The "cholesky" cases use the exact linear solver (GnLinearSolver::kCholesky), CPU contexts only.
 #include <algorithm>
 #include <string>
 
@@ -20,6 +21,7 @@ struct RefineCase {
   int nx, ny, matches;
   bool fixed;
   slam::PoseHandling pose;
+  slam::GnLinearSolver linear = slam::GnLinearSolver::kPcg;
 };
 
 void RunRefine(const SuiteEnv& env, Reporter& rep) {
@@ -29,6 +31,9 @@ void RunRefine(const SuiteEnv& env, Reporter& rep) {
       {"nodes300_m500_fixed6x20_joint", 20, 15, 500, true, slam::PoseHandling::kJoint},
       {"nodes1200_m2000", 40, 30, 2000, false, slam::PoseHandling::kSchur},
       {"nodes4800_m8000", 80, 60, 8000, false, slam::PoseHandling::kSchur},
+      {"nodes300_m500_cholesky", 20, 15, 500, false, slam::PoseHandling::kSchur, slam::GnLinearSolver::kCholesky},
+      {"nodes1200_m2000_cholesky", 40, 30, 2000, false, slam::PoseHandling::kSchur, slam::GnLinearSolver::kCholesky},
+      {"nodes4800_m8000_cholesky", 80, 60, 8000, false, slam::PoseHandling::kSchur, slam::GnLinearSolver::kCholesky},
   };
   const int repeats = env.quick ? 5 : 31;
   for (const RefineCase& c : cases) {
@@ -40,12 +45,14 @@ void RunRefine(const SuiteEnv& env, Reporter& rep) {
     const slam::SyntheticRefine s = slam::MakeSyntheticRefine(so);
     slam::GnOptions o;
     o.pose_handling = c.pose;
+    o.linear_solver = c.linear;
     if (c.fixed) {
       o.pcg_tolerance = 1e-30;
       o.function_tolerance = 0;
       o.gradient_tolerance = 0;
     }
     for (const Context& ctx : env.contexts) {
+      if (c.linear == slam::GnLinearSolver::kCholesky && ctx.backend() != BackendKind::kCpu) continue;
       slam::SolveSummary last;
       slam::RefineState st;
       auto samples = TimeRepeated(ctx, 2, repeats, [&] {
@@ -63,6 +70,7 @@ void RunRefine(const SuiteEnv& env, Reporter& rep) {
       r.Metric("nodes", static_cast<double>(s.problem.num_nodes));
       r.Metric("arap_edges", static_cast<double>(s.problem.arap.size()));
       r.Metric("pose_handling", std::string(slam::ToString(c.pose)));
+      r.Metric("linear_solver", std::string(slam::ToString(c.linear)));
       r.Metric("iterations", static_cast<double>(last.iterations));
       r.Metric("accepted_steps", static_cast<double>(last.accepted_steps));
       r.Metric("pcg_iterations_total", static_cast<double>(last.pcg_iterations_total));
@@ -82,7 +90,7 @@ void RunRefine(const SuiteEnv& env, Reporter& rep) {
 
 }  // namespace
 
-NRSLAM_BENCH_SUITE("refine", "Gauss-Newton / PCG refinement: 500 matches / 300 nodes and larger, per solve and per iteration",
+NRSLAM_BENCH_SUITE("refine", "Gauss-Newton refinement (PCG; exact Cholesky on the CPU): 500 matches / 300 nodes and larger, per solve and per iteration",
                    RunRefine);
 
 }  // namespace nrslam::bench

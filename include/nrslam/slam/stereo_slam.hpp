@@ -119,8 +119,9 @@ struct NRSLAM_EXPORT SlamRefineOptions {
   // Default by measurement (nrslam_bench --suite tracking, docs/stereo_slam.md): kAuto. On the CPU
   // backend it runs kGaussNewtonCholesky: exact Levenberg-Marquardt steps like Ceres' sparse normal
   // Cholesky (the fastest of Ceres' linear solvers here; same minimum, same accuracy on the GT
-  // sequences) at about a sixth of Ceres' time, because its one sparse factor is of the node graph's
-  // N x N matrix instead of the 3N x 3N block matrix. On a CUDA context kAuto runs kGaussNewtonPcg
+  // sequences) at about a tenth of Ceres' time (tracking bench: 1.1-1.4 against 13-14 ms), because
+  // its one sparse factor is of the node graph's N x N matrix instead of the 3N x 3N block matrix.
+  // (For graphs of thousands of nodes kGaussNewtonPcg is faster: docs/refine_solver.md.) On a CUDA context kAuto runs kGaussNewtonPcg
   // on the GPU (same cost as Ceres within 1 %). Ceres stays selectable and is the tests' reference.
   RefineSolver solver = RefineSolver::kAuto;
   int max_iterations = 6;        // >= 1

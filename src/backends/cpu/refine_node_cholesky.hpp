@@ -6,10 +6,11 @@
 // axes). K is the N x N scalar matrix
 //   K_ij = sum_m W_m w_mi w_mj - lambda sum_{e = (i, j)} w_e          (i != j)
 //   K_ii = c_i + lambda_LM clamp(c_i)                                  (given by the caller)
-// so one sparse Cholesky factor of K serves all three axes: 27 times fewer flops than a factor of
-// the 3N x 3N block matrix (what Ceres' sparse normal Cholesky factors). The pose is eliminated on
-// top of it (6 x 6 Schur complement, refine_cpu_solver.hpp). Plain declarations only: the Eigen
-// implementation is in refine_node_cholesky.cpp (this header is also included by CUDA code).
+// so one sparse Cholesky factor of K serves all three axes: 17 times fewer flops than a factor of
+// the 3N x 3N block matrix (what Ceres' sparse normal Cholesky factors) on the tracking bench's
+// problem, 0.12 against 2.0 Mflop. The pose is eliminated on top of it (6 x 6 Schur complement,
+// refine_cpu_solver.hpp). Plain declarations only: the Eigen implementation is in
+// refine_node_cholesky.cpp (this header is also included by CUDA code).
 #pragma once
 
 #include <memory>

@@ -34,8 +34,8 @@ NRSLAM_EXPORT std::string_view ToString(PoseHandling p);  // "schur", "joint"
 //     N x N scalar matrix of the node graph (backends/cpu/refine_node_cholesky.hpp): one sparse
 //     Cholesky factor of K (AMD ordering, analysed once per solve) serves the three axes, and the
 //     pose is eliminated by its 6 x 6 Schur complement. Exact steps, as Ceres' sparse normal
-//     Cholesky takes, at a 27th of that factor's flops. pose_handling and the pcg_* options are
-//     not used.
+//     Cholesky takes, at a 17th of that factor's flops on the tracking bench's problem.
+//     pose_handling and the pcg_* options are not used.
 enum class GnLinearSolver { kPcg, kCholesky };
 NRSLAM_EXPORT std::string_view ToString(GnLinearSolver s);  // "pcg", "cholesky"
 
