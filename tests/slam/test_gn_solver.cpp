@@ -336,3 +336,37 @@ TEST_CASE("Bad refinement inputs give typed errors naming the edge", "[slam][ref
     CHECK(SolveGaussNewton(Context{}, s.problem, GnOptions{}, &st).status().code() == StatusCode::kInvalidArgument);
   }
 }
+
+TEST_CASE("A time budget stops the CPU solve after the iteration in which it ran out", "[slam][refine]") {
+  const SyntheticRefine s = Problem(2e-4, 0.1);
+  for (GnLinearSolver ls : {GnLinearSolver::kPcg, GnLinearSolver::kCholesky}) {
+    INFO(ToString(ls));
+    GnOptions o;
+    o.linear_solver = ls;
+    RefineState full = s.initial;
+    auto rf = SolveGaussNewton(test::CpuContext(), s.problem, o, &full);
+    REQUIRE(rf.ok());
+    REQUIRE(rf->iterations > 1);
+    o.max_time_ms = 1e-9;  // gone before the first iteration ends: exactly one runs
+    RefineState st = s.initial;
+    auto r = SolveGaussNewton(test::CpuContext(), s.problem, o, &st);
+    REQUIRE(r.ok());
+    CHECK(r->iterations == 1);
+    CHECK(r->termination == "max_time");
+    CHECK(r->final_cost < r->initial_cost);
+    CHECK(r->final_cost > rf->final_cost);
+    CHECK(EvaluateCost(s.problem, st) == Approx(r->final_cost).epsilon(1e-12));
+    o.max_time_ms = 1e6;  // never reached: the same answer as without a budget
+    RefineState same = s.initial;
+    auto rs = SolveGaussNewton(test::CpuContext(), s.problem, o, &same);
+    REQUIRE(rs.ok());
+    CHECK(rs->final_cost == rf->final_cost);
+    CHECK(rs->termination == rf->termination);
+  }
+  GnOptions bad;
+  bad.max_time_ms = -1;
+  CHECK(bad.Validate().code() == StatusCode::kInvalidArgument);
+  CHECK(bad.Validate().message().find("max_time_ms") != std::string::npos);
+  bad.max_time_ms = std::numeric_limits<double>::quiet_NaN();
+  CHECK(bad.Validate().message().find("max_time_ms") != std::string::npos);
+}

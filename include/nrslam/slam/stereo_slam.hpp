@@ -125,7 +125,9 @@ struct NRSLAM_EXPORT SlamRefineOptions {
   // on the GPU (same cost as Ceres within 1 %). Ceres stays selectable and is the tests' reference.
   RefineSolver solver = RefineSolver::kAuto;
   int max_iterations = 6;        // >= 1
-  double max_time_ms = 0;        // Ceres time budget per frame, ms; 0 = none. >= 0
+  // Time budget of the refinement per frame, ms (Ceres and the CPU's GN solvers stop after the
+  // iteration in which it ran out; the CUDA kernel does not apply it); 0 = none. >= 0
+  double max_time_ms = 0;
   double arap_weight = 1.0;      // lambda, > 0
   // Huber scale of sqrt(w_m) |r_m|, metres; 0 = plain least squares. >= 0
   double huber_delta = 0.0015;

@@ -7,6 +7,7 @@
 #pragma once
 
 #include <algorithm>
+#include <chrono>
 #include <cmath>
 #include <cstring>
 #include <string>
@@ -67,6 +68,7 @@ class Solver {
   }
 
   Status Run(slam::RefineState* state, slam::SolveSummary* sum) {
+    const auto t_start = std::chrono::steady_clock::now();
     if (chol_ != nullptr && !chol_->Analyze(p_))
       return InternalError("the symbolic analysis of the node matrix failed");
     std::memcpy(R_, state->R, sizeof(R_));
@@ -134,6 +136,13 @@ class Solver {
         }
         lambda = std::min(o_.max_lambda, lambda * nu);
         nu *= 2;
+      }
+      if (o_.max_time_ms > 0 && it + 1 < o_.max_iterations &&
+          std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t_start).count() >=
+              o_.max_time_ms) {
+        ++it;
+        termination = "max_time";
+        break;
       }
     }
     sum->iterations = it;

@@ -45,6 +45,8 @@ Status GnOptions::Validate() const {
   NRSLAM_OPTION_GE(kOwner, function_tolerance, 0);
   NRSLAM_OPTION_FINITE(kOwner, gradient_tolerance);
   NRSLAM_OPTION_GE(kOwner, gradient_tolerance, 0);
+  NRSLAM_OPTION_FINITE(kOwner, max_time_ms);
+  NRSLAM_OPTION_GE(kOwner, max_time_ms, 0);
   if (pose_handling != PoseHandling::kSchur && pose_handling != PoseHandling::kJoint)
     return InvalidArgument("GnOptions.pose_handling: unknown value");
   if (linear_solver != GnLinearSolver::kPcg && linear_solver != GnLinearSolver::kCholesky)

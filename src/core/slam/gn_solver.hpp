@@ -59,6 +59,10 @@ struct NRSLAM_EXPORT GnOptions {
   PoseHandling pose_handling = PoseHandling::kSchur;
   // kCholesky on a CUDA context is kUnavailable.
   GnLinearSolver linear_solver = GnLinearSolver::kPcg;
+  // Time budget of the solve, ms: on the CPU backend the solve stops after the outer iteration
+  // during which the budget ran out ("max_time"; at least one iteration runs, as in Ceres). The CUDA
+  // kernel does not apply it. 0 = none. >= 0.
+  double max_time_ms = 0;
 
   Status Validate() const;
 };
@@ -76,7 +80,7 @@ struct NRSLAM_EXPORT SolveSummary {
   PoseHandling pose_handling = PoseHandling::kSchur;
   GnLinearSolver linear_solver = GnLinearSolver::kPcg;
   // "max_iterations", "function_tolerance", "gradient_tolerance", "max_lambda" (no decreasing
-  // step found with the largest damping).
+  // step found with the largest damping), "max_time" (GnOptions::max_time_ms, CPU).
   std::string termination;
 
   std::string BriefReport() const;

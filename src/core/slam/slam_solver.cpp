@@ -17,6 +17,7 @@ Expected<SlamSolveSummary> SlamSolver::Solve(const RefineProblem& p, RefineState
   if (o_.solver == RefineSolver::kGaussNewtonPcg || o_.solver == RefineSolver::kGaussNewtonCholesky) {
     GnOptions go;
     go.max_iterations = o_.max_iterations;
+    go.max_time_ms = o_.max_time_ms;
     if (o_.solver == RefineSolver::kGaussNewtonCholesky) go.linear_solver = GnLinearSolver::kCholesky;
     auto r = SolveGaussNewton(ctx_, p, go, state);
     if (!r.ok()) return r.status();
