@@ -5,7 +5,7 @@
 //                      [--calibration FILE] [--out DIR] [--backend auto|cpu|cuda] [--max-frames N]
 //                      [--variant full|emdq-only|refine-only] [--preset default|paper]
 //                      [--solver auto|ceres-cgnr|ceres-eigen-sparse|ceres-suitesparse|gn-pcg|gn-cholesky]
-//                      [--threads N] [--quiet] [--render-every K]
+//                      [--threads N] [--quiet] [--render-every K] [--keyframes N]
 //                      [--template-fusion on|off] [--fusion-truncation M] [--fusion-cap W]
 //                      [--fused-reference-depth on|off] [--mosaic on|off]
 //                      [--sim-frames N] [--sim-deformation breathing,heartbeat,tool|none]
@@ -20,7 +20,8 @@
 //                   counts, backend, the options that ran, and with ground truth
 //                   tracking_error_mm {mean, median, p95} (sparse tracking template),
 //                   mosaic_tracking_error_mm (the mosaic's points), ate_mm, mosaic_surface_error_mm.
-//   frames.csv      per frame: index, status, ms, matches, inliers, nodes, error, reason.
+//   frames.csv      per frame: index, status, ms, matches, inliers, nodes, error, reason, the
+//                   reference frame of its matches and whether it was relocalised on a keyframe.
 //   mosaic.ply      the mosaic's canonical points x_p0 (world frame of trajectory.txt, metres),
 //                   normals and colours; mosaic_mesh.ply a mesh of it seen from the overview camera.
 //   renders/        final_camera.png (the mosaic from the last camera, deformed), overview.png
@@ -33,6 +34,7 @@
 #include <filesystem>
 #include <fstream>
 #include <iostream>
+#include <limits>
 #include <map>
 #include <numeric>
 #include <sstream>
@@ -62,6 +64,8 @@ void Usage() {
                "                          [--features orb|sift|akaze|native-orb]  front end on every backend\n"
                "                             (default: orb on the CPU, native-orb on the GPU with a CUDA backend)\n"
                "                          [--threads N] [--quiet] [--render-every K]\n"
+               "                          [--keyframes N]  relocalisation keyframes kept (default 8; 0: lost frames\n"
+               "                             are retried against the last tracked frame only)\n"
                "                          [--template-fusion on|off] depth fusion into the template points (default on)\n"
                "                          [--fusion-truncation M] [--fusion-cap W]  its band (metres) and weight cap\n"
                "                          [--fused-reference-depth on|off] matches lifted with the template-corrected\n"
@@ -157,7 +161,11 @@ std::string OptionsJson(const StereoSlamOptions& o, const std::string& preset, c
     << Num(o.tracking.min_inlier_ratio) << ", \"degraded_inlier_ratio\": " << Num(o.tracking.degraded_inlier_ratio)
     << ", \"uncertainty_gate\": " << Num(o.tracking.uncertainty_gate) << ", \"min_depth_m\": " << Num(o.tracking.min_depth)
     << ", \"max_depth_m\": " << Num(o.tracking.max_depth) << ", \"rigid_fit_robust_scale_m\": "
-    << Num(o.tracking.rigid_fit_robust_scale) << ", \"anchored_split\": " << (o.tracking.anchored_split ? "true" : "false") << "}"
+    << Num(o.tracking.rigid_fit_robust_scale) << ", \"anchored_split\": " << (o.tracking.anchored_split ? "true" : "false")
+    << ", \"relocalisation_keyframes\": " << o.tracking.relocalisation_keyframes << ", \"keyframe_min_translation_m\": "
+    << Num(o.tracking.keyframe_min_translation) << ", \"keyframe_min_rotation_deg\": "
+    << Num(o.tracking.keyframe_min_rotation_deg) << ", \"relocalisation_candidates\": "
+    << o.tracking.relocalisation_candidates << "}"
     << ", \"refine\": {\"solver\": \"" << ToString(ResolveRefineSolver(o.refine.solver, ctx)) << "\", \"solver_option\": \""
     << ToString(o.refine.solver) << "\", \"max_iterations\": " << o.refine.max_iterations
     << ", \"arap_weight\": " << Num(o.refine.arap_weight) << ", \"huber_delta_m\": " << Num(o.refine.huber_delta)
@@ -178,7 +186,8 @@ int main(int argc, char** argv) {
   std::string input, format_s = "auto", calibration, out = "out/stereo_slam", backend_s = "auto", variant_s = "full",
               preset = "default", solver_s, prior_s, features_s, sim_def = "breathing", sim_traj = "scan",
               fusion_s, fusion_trunc_s, fusion_cap_s, fused_ref_s, mosaic_s;
-  long long max_frames = -1, threads = 0, sim_frames = 60, sim_seed = 1, render_every = 0;
+  constexpr long long kUnset = std::numeric_limits<long long>::min();
+  long long max_frames = -1, keyframes = kUnset, threads = 0, sim_frames = 60, sim_seed = 1, render_every = 0;
   bool quiet = false;
   for (int i = 1; i < argc; ++i) {
     const std::string a = argv[i];
@@ -216,6 +225,7 @@ int main(int argc, char** argv) {
     else if (a == "--sim-trajectory") sim_traj = v;
     else if (a == "--max-frames") num = &max_frames;
     else if (a == "--threads") num = &threads;
+    else if (a == "--keyframes") num = &keyframes;
     else if (a == "--sim-frames") num = &sim_frames;
     else if (a == "--sim-seed") num = &sim_seed;
     else if (a == "--render-every") num = &render_every;
@@ -228,6 +238,10 @@ int main(int argc, char** argv) {
       std::cerr << "nrslam_stereo_slam: " << a << " expects an integer, got '" << v << "'\n";
       return 2;
     }
+  }
+  if (keyframes != kUnset && keyframes < 0) {
+    std::cerr << "nrslam_stereo_slam: --keyframes must be >= 0, got " << keyframes << "\n";
+    return 2;
   }
   if (sim_frames < 1 || sim_seed < 0 || threads < 0 || render_every < 0) {
     std::cerr << "nrslam_stereo_slam: --sim-frames must be >= 1, --sim-seed, --threads and --render-every >= 0\n";
@@ -273,6 +287,7 @@ int main(int argc, char** argv) {
     if (end == text->c_str() || *end != '\0') return Fail(std::string(flag) + ": expects a number, got '" + *text + "'");
     *field = x;  // range checked by StereoSlamOptions::Validate
   }
+  if (keyframes != kUnset) base.tracking.relocalisation_keyframes = static_cast<int>(std::min(keyframes, 1LL << 20));
   StereoSlamOptions opt = StereoSlamOptions::ForVariant(*variant, base);
 
   ContextOptions copt;
@@ -331,7 +346,7 @@ int main(int argc, char** argv) {
   std::ofstream csv(out + "/frames.csv");
   if (!csv) return Fail(out + "/frames.csv: cannot write");
   csv << "index,timestamp,status,ms,matches,inliers,nodes,refine_initial_cost,refine_final_cost,error_mm,points_in_view,"
-         "position_error_mm,reason\n";
+         "position_error_mm,reason,reference,relocalised\n";
 
   if (!quiet)
     std::cerr << "nrslam_stereo_slam: " << source->description() << ", " << frames << " frames, variant "
@@ -341,6 +356,7 @@ int main(int argc, char** argv) {
   std::map<std::string, std::vector<double>> stage_ms;
   std::map<std::string, int> status_counts{{"ok", 0}, {"degraded", 0}, {"lost", 0}};
   bool any_cuda_stage = false, any_gt = false;
+  int relocalised_frames = 0;
   const auto wall0 = std::chrono::steady_clock::now();
   for (int i = 0; i < frames; ++i) {
     auto frame = source->Read(i);
@@ -376,7 +392,9 @@ int main(int argc, char** argv) {
     csv << i << "," << Num(frame->timestamp) << "," << ToString(r->status) << "," << Num(process_ms) << ","
         << r->matches.size() << "," << r->num_inliers << "," << r->num_nodes << "," << Num(r->refine.initial_cost) << ","
         << Num(r->refine.final_cost) << "," << Num(fe.mean_mm) << "," << fe.points_in_view << ","
-        << Num(fe.position_error_mm) << ",\"" << JsonEscape(r->reason) << "\"\n";
+        << Num(fe.position_error_mm) << ",\"" << JsonEscape(r->reason) << "\"," << r->reference_index << ","
+        << (r->relocalised ? 1 : 0) << "\n";
+    relocalised_frames += r->relocalised;
     if (!quiet) {
       const double wall = std::chrono::duration<double>(std::chrono::steady_clock::now() - wall0).count();
       const int done = i + 1, bar = 30, filled = done * bar / frames;
@@ -420,6 +438,7 @@ int main(int argc, char** argv) {
   }
   j << "},\n  \"status_counts\": {\"ok\": " << status_counts["ok"] << ", \"degraded\": " << status_counts["degraded"]
     << ", \"lost\": " << status_counts["lost"] << "},\n"
+    << "  \"relocalised_frames\": " << relocalised_frames << ",\n"
     << "  \"backend\": \"" << ToString(ctx->backend()) << "\",\n"
     << "  \"device\": \"" << JsonEscape(ctx->device_name()) << "\",\n"
     << "  \"stages_on_device\": " << (any_cuda_stage ? "true" : "false") << ",\n"

@@ -21,10 +21,13 @@
 //   6. template growth: pixels no template point reaches become template points, and nodes are
 //      added where they are not covered (new nodes take the displacement of their neighbours).
 // Tracking status: kLost when the frame cannot be placed (too few matches, low EMDQ inlier ratio,
-// no nodes in view, depth missing); the pose is then the last good one and the next frame is
-// matched against the last tracked frame again (relocalisation against the existing template, same
-// world frame). kDegraded when tracking worked but a warning threshold was crossed or the
-// refinement was rejected. Thresholds are documented defaults (docs/stereo_slam.md).
+// no nodes in view, implausible motion, depth missing); the pose is then the last good one.
+// Relocalisation (same world frame): a frame that cannot be placed against the last tracked frame
+// is matched against the stored keyframes (SlamTrackingOptions::relocalisation_keyframes: tracked
+// frames that moved far enough from the previous keyframe) and tracked against the ones that share
+// the most matches with it; a frame no reference places is lost. kDegraded when tracking worked but
+// a warning threshold was crossed or the refinement was rejected. Thresholds are documented
+// defaults (docs/stereo_slam.md).
 #pragma once
 
 #include <Eigen/Core>
@@ -113,6 +116,19 @@ struct NRSLAM_EXPORT SlamTrackingOptions {
   //     errors do not accumulate. The pose and displacement updates are eq. 3 and the corrected eq. 4
   //     either way (they reproduce x^c_{i,t+1} exactly for any fitted motion).
   bool anchored_split = true;
+  // Relocalisation keyframes. A frame tracked with status kOk becomes a keyframe when its camera is
+  // at least keyframe_min_translation (metres) or keyframe_min_rotation_deg from the newest
+  // keyframe's (the first frame is one); the oldest is dropped beyond relocalisation_keyframes.
+  // A keyframe keeps that frame's features, depth map, pose and node displacements (at 640 x 480
+  // about 1.3 MB). When a frame with depth cannot be placed against the last tracked frame, its
+  // features are matched against every keyframe but that one, and full tracking (EMDQ, rigid split,
+  // refinement, every loss check) is tried against the relocalisation_candidates keyframes with the
+  // most matches (at least min_matches); the first that places the frame becomes its reference.
+  // 0 keyframes: lost frames are retried against the last tracked frame only. >= 0
+  int relocalisation_keyframes = 8;
+  double keyframe_min_translation = 0.005;  // > 0
+  double keyframe_min_rotation_deg = 10.0;  // > 0
+  int relocalisation_candidates = 2;        // >= 1
 };
 
 struct NRSLAM_EXPORT SlamRefineOptions {
@@ -256,6 +272,11 @@ struct StereoSlamFrame {
   SlamRefineSummary refine;
   std::vector<SlamNewPoint> new_points;
   int points_fused = 0;          // template points that merged this frame's depth (fuse_depth)
+  // The frame (index) whose features this frame's matches came from: the last tracked frame, or a
+  // keyframe when relocalised is true (-1: none, e.g. the first frame or depth missing).
+  int reference_index = -1;
+  bool relocalised = false;
+  int keyframes_tried = 0;       // keyframes tracked against after the last tracked frame failed
   std::vector<SlamStageTime> timings;
   double total_ms = 0;           // sum of the stages
   BackendKind backend = BackendKind::kCpu;  // what the frame's stages ran on (cpu if any fell back)
@@ -302,6 +323,8 @@ class NRSLAM_EXPORT StereoSlam {
   // Fusion weight of each template point (1 when created, + 1 per fused frame, capped at
   // SlamTemplateOptions::fusion_weight_cap); same order as template_points().
   const std::vector<float>& template_weights() const;
+  // Frame indices of the stored relocalisation keyframes, oldest first.
+  std::vector<int> keyframe_indices() const;
   // Current (deformed) world positions x_0 + sum_i w_i d_i of all template points.
   Expected<std::vector<Eigen::Vector3f>> DeformedTemplatePoints() const;
   // The same for any canonical points (world frame, metres), e.g. the mosaic's; empty before

@@ -4,6 +4,7 @@
 #include <algorithm>
 #include <chrono>
 #include <cmath>
+#include <deque>
 #include <opencv2/imgproc.hpp>
 #include <optional>
 #include <tbb/blocked_range.h>
@@ -129,6 +130,12 @@ Status StereoSlamOptions::Validate() const {
     NRSLAM_CHECK_OPTION(kOwner, tracking.min_tracked_nodes, tracking.min_tracked_nodes >= 3, ">= 3");
     NRSLAM_CHECK_OPTION(kOwner, tracking.max_translation_step, tracking.max_translation_step > 0, "> 0");
     NRSLAM_CHECK_OPTION(kOwner, tracking.max_rotation_step_deg, tracking.max_rotation_step_deg > 0, "> 0");
+    NRSLAM_CHECK_OPTION(kOwner, tracking.relocalisation_keyframes, tracking.relocalisation_keyframes >= 0, ">= 0");
+    NRSLAM_CHECK_OPTION(kOwner, tracking.keyframe_min_translation,
+                        tracking.keyframe_min_translation > 0 && std::isfinite(tracking.keyframe_min_translation), "> 0");
+    NRSLAM_CHECK_OPTION(kOwner, tracking.keyframe_min_rotation_deg,
+                        tracking.keyframe_min_rotation_deg > 0 && std::isfinite(tracking.keyframe_min_rotation_deg), "> 0");
+    NRSLAM_CHECK_OPTION(kOwner, tracking.relocalisation_candidates, tracking.relocalisation_candidates >= 1, ">= 1");
     NRSLAM_CHECK_OPTION(kOwner, tracking.rigid_fit_robust_scale, tracking.rigid_fit_robust_scale >= 0 && std::isfinite(tracking.rigid_fit_robust_scale), ">= 0");
   }
   {
@@ -270,6 +277,34 @@ struct StereoSlam::Impl {
   DepthCorrection ref_correction;       // of ref_depth by the fused template; empty: none
   Pose ref_pose;
   std::vector<Float3> ref_disp;
+  int ref_index = -1;                  // frame index of the reference
+
+  // A tracking reference: a frame's features, depth (and its template correction), pose and node
+  // displacements. Relocalisation keyframes are stored as such, oldest first.
+  struct Reference {
+    int index = -1;
+    FeatureSet features;
+    cv::Mat depth;
+    DepthCorrection correction;
+    Pose pose;
+    std::vector<Float3> disp;
+  };
+  std::deque<Reference> keyframes;
+  // This frame's features, detected once and shared by the relocalisation attempts.
+  std::optional<FeatureSet> frame_features;
+
+  Reference TakeReference() {
+    return {ref_index, std::move(ref_features), std::move(ref_depth), std::move(ref_correction), ref_pose,
+            std::move(ref_disp)};
+  }
+  void PutReference(Reference r) {
+    ref_index = r.index;
+    ref_features = std::move(r.features);
+    ref_depth = std::move(r.depth);
+    ref_correction = std::move(r.correction);
+    ref_pose = r.pose;
+    ref_disp = std::move(r.disp);
+  }
 
   Impl(Context c, const StereoRig& r, const StereoSlamOptions& o, FeatureMatcher f, Emdq e, slam::SlamSolver s)
       : ctx(std::move(c)), rig(r), opt(o), features(std::move(f)), emdq(std::move(e)), solver(std::move(s)) {}
@@ -509,14 +544,18 @@ struct StereoSlam::Impl {
     if (valid_fraction < opt.tracking.min_depth_fraction)
       return lost("depth missing: " + std::to_string(valid_fraction * 100) + " % of the pixels have depth");
 
+    out.reference_index = ref_index;
     auto t0 = Clock::now();
-    auto cur_features = features.Detect(grey);
-    if (!cur_features.ok()) return cur_features.status();
-    auto fm = features.Match(ref_features, *cur_features);
+    if (!frame_features) {
+      auto cf = features.Detect(grey);
+      if (!cf.ok()) return cf.status();
+      frame_features = std::move(cf).value();
+    }
+    auto fm = features.Match(ref_features, *frame_features);
     if (!fm.ok()) return fm.status();
     const BackendKind feature_backend =
-        cur_features->backend == BackendKind::kCuda && fm->backend == BackendKind::kCuda ? BackendKind::kCuda
-                                                                                         : BackendKind::kCpu;
+        frame_features->backend == BackendKind::kCuda && fm->backend == BackendKind::kCuda ? BackendKind::kCuda
+                                                                                           : BackendKind::kCpu;
     out.timings.push_back({"features", MsSince(t0), feature_backend});
     t0 = Clock::now();
     auto lifted = LiftMatchesTo3D(*fm, ref_depth, depth, rig.left, rig.left, 1.0, opt.tracking.min_depth,
@@ -671,7 +710,9 @@ struct StereoSlam::Impl {
     ref_pose = pose;
     ref_disp = disp;
     ref_depth = depth;
-    ref_features = std::move(cur_features).value();
+    ref_features = std::move(*frame_features);
+    frame_features.reset();
+    ref_index = out.index;
     if (opt.templ.fuse_depth) {
       t0 = Clock::now();
       ref_correction = {};
@@ -687,6 +728,100 @@ struct StereoSlam::Impl {
     out.reason = degraded_why;
     out.T_world_camera = pose.T_world_camera();
     return out;
+  }
+
+  // After a frame tracked with status ok (or the first frame): stores the reference it became as a
+  // keyframe when its camera moved far enough from the newest keyframe's.
+  void MaybeAddKeyframe() {
+    const int cap = opt.tracking.relocalisation_keyframes;
+    if (cap <= 0 || ref_index < 0) return;
+    if (!keyframes.empty()) {
+      const Reference& last = keyframes.back();
+      const Eigen::Vector3d dc = ref_pose.T_world_camera().translation() - last.pose.T_world_camera().translation();
+      const double rot = RotationAngleDeg(ref_pose.R * last.pose.R.transpose());
+      if (dc.norm() < opt.tracking.keyframe_min_translation && rot < opt.tracking.keyframe_min_rotation_deg) return;
+    }
+    // The depth is copied: StereoSlamFrame::depth hands the frame's map to the caller.
+    keyframes.push_back({ref_index, ref_features, ref_depth.clone(), ref_correction, ref_pose, ref_disp});
+    while (static_cast<int>(keyframes.size()) > cap) keyframes.pop_front();
+  }
+
+  // The displacements a keyframe is tracked from: the keyframe's own for the nodes that were in its
+  // view (their positions at that time anchor the EMDQ field), the current ones for the others
+  // (nodes seen since, or added after it).
+  std::vector<Float3> KeyframeDisplacements(const Reference& kf) const {
+    std::vector<Float3> d = disp;
+    const auto& nodes = graph->nodes();
+    const std::size_t n = std::min(kf.disp.size(), d.size());
+    for (std::size_t i = 0; i < n; ++i) {
+      const Eigen::Vector3d x =
+          kf.pose.Apply(nodes[i].cast<double>() + Eigen::Vector3d(kf.disp[i].x, kf.disp[i].y, kf.disp[i].z));
+      if (x.z() <= 0) continue;
+      const Eigen::Vector2d uv = rig.left.Project(x);
+      if (rig.left.Contains(uv.x(), uv.y())) d[i] = kf.disp[i];
+    }
+    return d;
+  }
+
+  // A frame that the last tracked frame could not place (`lost`, features detected): tracking is
+  // tried against the keyframes that share the most matches with it. Returns the first placed
+  // result (relocalised), or `lost` with the attempts added to its reason.
+  Expected<StereoSlamFrame> Relocalise(const cv::Mat& grey, const cv::Mat& colour, const cv::Mat& depth,
+                                       double valid_fraction, const StereoSlamFrame& base, StereoSlamFrame lost,
+                                       Clock::time_point first_attempt) {
+    const auto t0 = Clock::now();
+    // Ranking by a probe: every kProbeStride-th feature of this frame (host descriptors), matched
+    // against each keyframe's features (ratio test and mutual check as usual); a keyframe is a
+    // candidate when the probe's matches, scaled back by the stride, reach min_matches. Tracking
+    // against a candidate then matches all features.
+    constexpr int kProbeStride = 4;
+    FeatureSet probe;
+    const FeatureSet& cur = *frame_features;
+    if (!cur.descriptors.empty()) {
+      for (int i = 0; i < static_cast<int>(cur.keypoints.size()); i += kProbeStride) {
+        probe.keypoints.push_back(cur.keypoints[i]);
+        probe.descriptors.push_back(cur.descriptors.row(i));
+      }
+    }
+    std::vector<std::pair<std::size_t, int>> ranked;  // (probe matches, keyframe slot)
+    for (int k = static_cast<int>(keyframes.size()) - 1; k >= 0; --k) {
+      if (keyframes[k].index == ref_index) continue;
+      auto fm = features.Match(keyframes[k].features, probe);
+      if (!fm.ok()) return fm.status();
+      if (static_cast<int>(fm->xa.size()) * kProbeStride >= opt.tracking.min_matches) ranked.push_back({fm->xa.size(), k});
+    }
+    // Most matches first; among equals the newer keyframe (the loop went newest first).
+    std::stable_sort(ranked.begin(), ranked.end(), [](const auto& a, const auto& b) { return a.first > b.first; });
+    if (static_cast<int>(ranked.size()) > opt.tracking.relocalisation_candidates)
+      ranked.resize(opt.tracking.relocalisation_candidates);
+    std::string why;
+    int tried = 0;
+    for (const auto& [count, k] : ranked) {
+      // Stage "relocalise" of a placed frame: everything before the attempt that placed it (the
+      // attempt against the last tracked frame with the detection, the ranking, failed attempts).
+      const double before_ms = MsSince(first_attempt);
+      Reference saved = TakeReference();
+      const Reference& kf = keyframes[k];
+      PutReference({kf.index, kf.features, kf.depth, kf.correction, kf.pose, KeyframeDisplacements(kf)});
+      ++tried;
+      auto r = Track(grey, colour, depth, valid_fraction, base);
+      if (r.ok() && r->status != TrackingStatus::kLost) {
+        // Placed: the frame committed itself as the new reference (Track); `saved` is dropped.
+        r->relocalised = true;
+        r->keyframes_tried = tried;
+        r->timings.insert(r->timings.begin(), SlamStageTime{"relocalise", before_ms});
+        return r;
+      }
+      PutReference(std::move(saved));
+      if (!r.ok()) return r.status();
+      why += (why.empty() ? "" : "; ") + std::string("keyframe ") + std::to_string(kf.index) + ": " + r->reason;
+    }
+    lost.keyframes_tried = tried;
+    if (tried > 0) lost.reason += "; relocalisation failed against " + std::to_string(tried) + " keyframe(s) (" + why + ")";
+    else if (keyframes.size() > 1 || (keyframes.size() == 1 && keyframes[0].index != ref_index))
+      lost.reason += "; no keyframe shares about " + std::to_string(opt.tracking.min_matches) + " matches with it";
+    lost.timings.push_back({"relocalise", MsSince(t0)});
+    return lost;
   }
 
   Status Refine(std::vector<SlamMatch>& matches, Pose& next, std::vector<Float3>* d_next, SlamRefineSummary* rs) {
@@ -893,6 +1028,9 @@ Expected<StereoSlamFrame> StereoSlam::ProcessDepth(const cv::Mat& left, const cv
         im.ref_correction = {};
         im.ref_pose = im.pose;
         im.ref_disp = im.disp;
+        im.ref_index = out.index;
+        im.keyframes.clear();
+        im.MaybeAddKeyframe();
       }
       out.timings.push_back({"template", MsSince(t0)});
       if (im.initialised) NRSLAM_RETURN_IF_ERROR(im.IntegrateMosaic(left, depth, &out));
@@ -900,7 +1038,15 @@ Expected<StereoSlamFrame> StereoSlam::ProcessDepth(const cv::Mat& left, const cv
       result = std::move(out);
     }
   } else {
+    im.frame_features.reset();
+    const StereoSlamFrame base = out;
+    const auto first_attempt = Clock::now();
     result = im.Track(grey, left, depth, valid_fraction, std::move(out));
+    // Features were detected (the frame has depth) but the last tracked frame could not place it.
+    if (result.ok() && result->status == TrackingStatus::kLost && im.frame_features && !im.keyframes.empty())
+      result = im.Relocalise(grey, left, depth, valid_fraction, base, std::move(result).value(), first_attempt);
+    im.frame_features.reset();
+    if (result.ok() && result->status == TrackingStatus::kOk) im.MaybeAddKeyframe();
   }
   if (!result.ok()) return result;
   StereoSlamFrame& f = *result;
@@ -928,6 +1074,11 @@ const DeformationGraph& StereoSlam::graph() const {
 const Buffer<Float3>& StereoSlam::node_displacements() const { return impl_->disp_dev; }
 const std::vector<Eigen::Vector3f>& StereoSlam::template_points() const { return impl_->tmpl; }
 const std::vector<float>& StereoSlam::template_weights() const { return impl_->tmpl_w; }
+std::vector<int> StereoSlam::keyframe_indices() const {
+  std::vector<int> out;
+  for (const auto& k : impl_->keyframes) out.push_back(k.index);
+  return out;
+}
 cv::Mat StereoSlam::reference_depth() const {
   const Impl& im = *impl_;
   if (im.ref_depth.empty() || im.ref_correction.empty()) return im.ref_depth.clone();

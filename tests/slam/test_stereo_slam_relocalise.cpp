@@ -1,0 +1,175 @@
+// Relocalisation of StereoSlam against stored keyframes (SlamTrackingOptions::relocalisation_*).
+#include <catch2/catch.hpp>
+
+#include <cmath>
+#include <opencv2/core.hpp>
+
+#include "nrslam/sim/tissue_scene.hpp"
+#include "nrslam/slam/stereo_slam.hpp"
+#include "support/test_support.hpp"
+
+using namespace nrslam;
+
+namespace {
+
+// A close camera on the renderer's stadium scan (two 30 mm straight passes joined by 5 mm half circles, 91.4 mm per loop), 1.2 mm
+// per frame: frame 25 is at the far end of the first pass, 30 mm from frame 0, and frame 73 is on
+// the closing half circle about 3 mm from frame 0. The view is about 32 x 24 mm (40 mm away, 400 px
+// focal length), so frames 25 and 73 share a strip of at most a few mm.
+sim::TissueSceneOptions CloseScan() {
+  sim::TissueSceneOptions o;
+  o.width = 320;
+  o.height = 240;
+  o.focal_px = 400;
+  o.camera_distance_m = 0.04;
+  o.noise_sigma = 1.0;
+  o.breathing = false;
+  o.trajectory = sim::Trajectory::kScan;
+  o.camera_speed_m_per_frame = 0.0012;
+  return o;
+}
+
+StereoSlamOptions Options(int keyframes) {
+  StereoSlamOptions o = StereoSlamOptions::Default();
+  o.templ.stride = 6;
+  o.templ.cell_px = 6;
+  o.mosaic_enabled = false;
+  o.tracking.relocalisation_keyframes = keyframes;
+  return o;
+}
+
+struct Result {
+  std::vector<StereoSlamFrame> frames;
+  std::vector<SE3> gt;
+  std::vector<int> keyframes_before_jump;
+};
+
+// Frames 0..25 in order, then the jump to 73, 74, 75 (the camera was not seen in between).
+Result RunJump(const Context& ctx, int keyframes) {
+  auto scene = sim::TissueScene::Create(ctx, CloseScan());
+  REQUIRE(scene.ok());
+  auto slam = StereoSlam::Create(ctx, scene->rig(), Options(keyframes));
+  REQUIRE(slam.ok());
+  Result r;
+  std::vector<int> order;
+  for (int i = 0; i <= 25; ++i) order.push_back(i);
+  for (int i = 73; i <= 75; ++i) order.push_back(i);
+  for (const int i : order) {
+    if (i == 73) r.keyframes_before_jump = slam->keyframe_indices();
+    auto f = scene->Render(i);
+    REQUIRE(f.ok());
+    auto out = slam->ProcessDepth(f->left, f->gt_depth, f->timestamp);
+    REQUIRE(out.ok());
+    r.frames.push_back(std::move(out).value());
+    r.gt.push_back(*f->gt_T_world_camera);
+  }
+  return r;
+}
+
+}  // namespace
+
+TEST_CASE("StereoSlam relocalises on a keyframe after a jump the last tracked frame cannot bridge", "[slam]") {
+  auto ctx = test::CpuContext();
+  const Result with = RunJump(ctx, 8);
+  // The first pass is tracked, frame after frame, against the frame before it.
+  for (int i = 0; i <= 25; ++i) {
+    const auto& f = with.frames[i];
+    INFO("frame " << i << " " << ToString(f.status) << " " << f.reason);
+    REQUIRE(f.status != TrackingStatus::kLost);
+    CHECK(!f.relocalised);
+    CHECK(f.reference_index == i - 1);
+    CHECK(f.T_world_camera.DistanceTo(with.gt[i]) < 2e-3);  // frame-to-frame drift over 30 mm of travel
+  }
+  // Keyframes: the first frame, then one per >= 5 mm of camera travel (1.2 mm per frame).
+  const std::vector<int>& kf = with.keyframes_before_jump;
+  INFO("keyframes: " << kf.size());
+  REQUIRE(kf.size() >= 5);
+  CHECK(kf.size() <= 8);
+  CHECK(kf.front() <= 5);  // the oldest kept
+  for (std::size_t k = 1; k < kf.size(); ++k) CHECK(kf[k] - kf[k - 1] >= 5);
+  // The jump: placed against a keyframe of the start of the pass, in the same world frame.
+  const auto& j = with.frames[26];
+  INFO("jump frame: " << ToString(j.status) << " " << j.reason << ", reference " << j.reference_index);
+  CHECK(j.status != TrackingStatus::kLost);
+  CHECK(j.relocalised);
+  CHECK(j.keyframes_tried >= 1);
+  CHECK(j.reference_index >= 0);
+  CHECK(j.reference_index <= 10);
+  CHECK(j.T_world_camera.DistanceTo(with.gt[26]) < 1e-3);
+  CHECK(j.T_world_camera.AngleTo(with.gt[26]) < 0.5 * M_PI / 180);
+  bool has_stage = false;
+  for (const auto& t : j.timings) has_stage = has_stage || t.stage == "relocalise";
+  CHECK(has_stage);
+  // Tracking goes on from the relocalised frame.
+  for (int i = 27; i < 29; ++i) {
+    const auto& f = with.frames[i];
+    INFO("frame after the jump " << i << " " << ToString(f.status) << " " << f.reason);
+    CHECK(f.status != TrackingStatus::kLost);
+    CHECK(!f.relocalised);
+    CHECK(f.reference_index == i - 1);  // the previous call (StereoSlamFrame::index counts the calls)
+    CHECK(f.T_world_camera.DistanceTo(with.gt[i]) < 1e-3);
+  }
+
+  // Without keyframes the same jump is lost (the last tracked frame shares no surface with it),
+  // and the pose stays the last good one.
+  const Result without = RunJump(ctx, 0);
+  const auto& l = without.frames[26];
+  INFO("without keyframes: " << ToString(l.status) << " " << l.reason);
+  CHECK(l.status == TrackingStatus::kLost);
+  CHECK(!l.relocalised);
+  CHECK(l.keyframes_tried == 0);
+  CHECK(l.T_world_camera.DistanceTo(without.frames[25].T_world_camera) < 1e-12);
+  CHECK(without.keyframes_before_jump.empty());
+}
+
+TEST_CASE("StereoSlam relocalisation: a frame no reference places stays lost with the attempts in its reason",
+          "[slam]") {
+  auto ctx = test::CpuContext();
+  auto scene = sim::TissueScene::Create(ctx, CloseScan()).value();
+  StereoSlam slam = StereoSlam::Create(ctx, scene.rig(), Options(8)).value();
+  for (int i = 0; i <= 12; ++i) {
+    auto f = scene.Render(i).value();
+    REQUIRE(slam.ProcessDepth(f.left, f.gt_depth, f.timestamp).value().status != TrackingStatus::kLost);
+  }
+  auto f13 = scene.Render(13).value();
+  const SE3 last = slam.ProcessDepth(f13.left, f13.gt_depth, f13.timestamp).value().T_world_camera;
+  const std::vector<int> kf13 = slam.keyframe_indices();
+  REQUIRE(kf13.size() >= 2);
+  // Noise with the scene's depth: features, but nothing that matches any reference consistently.
+  auto f14 = scene.Render(14).value();
+  cv::Mat noise(f14.left.size(), f14.left.type());
+  cv::randu(noise, 0, 255);
+  auto r = slam.ProcessDepth(noise, f14.gt_depth, f14.timestamp).value();
+  INFO(r.reason);
+  CHECK(r.status == TrackingStatus::kLost);
+  CHECK(!r.relocalised);
+  CHECK(!r.reason.empty());
+  CHECK(r.T_world_camera.DistanceTo(last) < 1e-12);
+  CHECK(slam.keyframe_indices() == kf13);  // a lost frame adds no keyframe
+  // The next good frame is placed again (against the last tracked frame, 13).
+  auto f15 = scene.Render(15).value();
+  auto g = slam.ProcessDepth(f15.left, f15.gt_depth, f15.timestamp).value();
+  INFO(g.reason);
+  CHECK(g.status != TrackingStatus::kLost);
+  CHECK(g.reference_index == 13);
+  CHECK(g.T_world_camera.DistanceTo(*f15.gt_T_world_camera) < 1e-3);
+}
+
+TEST_CASE("StereoSlamOptions: relocalisation options are validated by name", "[slam]") {
+  auto bad = [](auto edit, const char* field) {
+    StereoSlamOptions o = StereoSlamOptions::Default();
+    edit(o);
+    const Status s = o.Validate();
+    INFO(s.message());
+    CHECK(s.code() == StatusCode::kInvalidArgument);
+    CHECK(s.message().find(field) != std::string::npos);
+  };
+  bad([](StereoSlamOptions& o) { o.tracking.relocalisation_keyframes = -1; }, "relocalisation_keyframes");
+  bad([](StereoSlamOptions& o) { o.tracking.keyframe_min_translation = 0; }, "keyframe_min_translation");
+  bad([](StereoSlamOptions& o) { o.tracking.keyframe_min_translation = std::nan(""); }, "keyframe_min_translation");
+  bad([](StereoSlamOptions& o) { o.tracking.keyframe_min_rotation_deg = -1; }, "keyframe_min_rotation_deg");
+  bad([](StereoSlamOptions& o) { o.tracking.relocalisation_candidates = 0; }, "relocalisation_candidates");
+  StereoSlamOptions ok = StereoSlamOptions::Default();
+  ok.tracking.relocalisation_keyframes = 0;  // off is valid
+  CHECK(ok.Validate().ok());
+}
