@@ -83,3 +83,48 @@ TEST_CASE("stereo slam cuda defaults: features and refinement on the device reco
     }
   }
 }
+
+TEST_CASE("stereo slam cuda relocalises on a keyframe after a jump, as the CPU does", "[cuda][slam]") {
+  // The scene of tests/slam/test_stereo_slam_relocalise.cpp: a 32 x 24 mm view on the stadium
+  // scan at 1.2 mm per frame; frames 0..25, then 73 (3 mm from frame 0, 30 mm from frame 25).
+  // Host ORB on both contexts (native ORB finds few corners on this magnified texture).
+  auto cpu = test::CpuContext();
+  auto gpu = test::CudaContext();
+  sim::TissueSceneOptions so;
+  so.width = 320;
+  so.height = 240;
+  so.focal_px = 400;
+  so.camera_distance_m = 0.04;
+  so.noise_sigma = 1.0;
+  so.breathing = false;
+  so.trajectory = sim::Trajectory::kScan;
+  so.camera_speed_m_per_frame = 0.0012;
+  sim::TissueScene scene = sim::TissueScene::Create(cpu, so).value();
+  StereoSlamOptions o = StereoSlamOptions::Default();
+  o.templ.stride = 6;
+  o.templ.cell_px = 6;
+  o.mosaic_enabled = false;
+  o.features.cuda_type.reset();
+  o.refine.solver = RefineSolver::kCeresEigenSparse;  // the same solver on both (as the first case)
+  StereoSlam a = StereoSlam::Create(cpu, scene.rig(), o).value();
+  StereoSlam b = StereoSlam::Create(gpu, scene.rig(), o).value();
+  std::vector<int> order;
+  for (int i = 0; i <= 25; ++i) order.push_back(i);
+  order.push_back(73);
+  order.push_back(74);
+  for (const int i : order) {
+    auto f = scene.Render(i).value();
+    auto ra = a.ProcessDepth(f.left, f.gt_depth, f.timestamp).value();
+    auto rb = b.ProcessDepth(f.left, f.gt_depth, f.timestamp).value();
+    INFO("frame " << i << ": cpu " << ToString(ra.status) << " " << ra.reason << "; cuda " << ToString(rb.status) << " "
+                  << rb.reason);
+    CHECK(rb.status != TrackingStatus::kLost);
+    CHECK(ra.status == rb.status);
+    CHECK(ra.relocalised == rb.relocalised);
+    CHECK(ra.reference_index == rb.reference_index);
+    CHECK(rb.relocalised == (i == 73));
+    CHECK(ra.T_world_camera.DistanceTo(rb.T_world_camera) < 1e-4);
+    CHECK(rb.T_world_camera.DistanceTo(*f.gt_T_world_camera) < 2e-3);
+  }
+  CHECK(a.keyframe_indices() == b.keyframe_indices());
+}

@@ -4,6 +4,7 @@
 #include <cmath>
 #include <opencv2/core.hpp>
 
+#include "nrslam/features/feature_matcher.hpp"
 #include "nrslam/sim/tissue_scene.hpp"
 #include "nrslam/slam/stereo_slam.hpp"
 #include "support/test_support.hpp"
@@ -120,6 +121,44 @@ TEST_CASE("StereoSlam relocalises on a keyframe after a jump the last tracked fr
   CHECK(l.keyframes_tried == 0);
   CHECK(l.T_world_camera.DistanceTo(without.frames[25].T_world_camera) < 1e-12);
   CHECK(without.keyframes_before_jump.empty());
+}
+
+// Native ORB keeps its own feature data beside the OpenCV descriptors; the ranking probe (every 4th
+// feature, descriptors only) is matched on the host against a keyframe's native set.
+TEST_CASE("Relocalisation probe: a descriptor subset matches a native ORB set on the host", "[slam]") {
+  auto ctx = test::CpuContext();
+  sim::TissueSceneOptions so;  // 640 x 480 at the default 55 mm (native ORB finds few corners on
+  so.breathing = false;        // the magnified texture of CloseScan)
+  auto scene = sim::TissueScene::Create(ctx, so).value();
+  FeatureMatcherOptions fo;
+  fo.type = FeatureType::kNativeOrb;
+  FeatureMatcher fm = FeatureMatcher::Create(ctx, fo).value();
+  auto a = fm.Detect(scene.Render(0).value().left).value();
+  auto b = fm.Detect(scene.Render(2).value().left).value();
+  REQUIRE(a.native);
+  REQUIRE(b.keypoints.size() > 200);
+  FeatureSet probe;
+  for (std::size_t i = 0; i < b.keypoints.size(); i += 4) {
+    probe.keypoints.push_back(b.keypoints[i]);
+    probe.descriptors.push_back(b.descriptors.row(static_cast<int>(i)));
+  }
+  const FeatureMatches full = fm.Match(a, b).value();
+  const FeatureMatches part = fm.Match(a, probe).value();
+  INFO("full " << full.xa.size() << ", probe " << part.xa.size());
+  REQUIRE(full.xa.size() >= 40);
+  CHECK(part.xa.size() * 4 >= full.xa.size() / 2);  // about a quarter of the full count
+  CHECK(part.xa.size() * 4 <= full.xa.size() * 2);
+  // Most probe matches pair the same keypoints as a full match. Not all: the mutual check of a probe
+  // feature runs against the probe only, which admits pairs the full set's check rejects (measured
+  // 69 of 81 shared here), and the full matching is the native matcher's.
+  int found = 0;
+  for (std::size_t k = 0; k < part.xa.size(); ++k)
+    for (std::size_t m = 0; m < full.xa.size(); ++m)
+      if ((full.xa[m] - part.xa[k]).norm() < 1e-6 && (full.xb[m] - part.xb[k]).norm() < 1e-6) {
+        ++found;
+        break;
+      }
+  CHECK(found >= static_cast<int>(0.75 * part.xa.size()));
 }
 
 TEST_CASE("StereoSlam relocalisation: a frame no reference places stays lost with the attempts in its reason",
