@@ -6,6 +6,7 @@
 //                      [--variant full|emdq-only|refine-only] [--preset default|paper]
 //                      [--solver auto|ceres-cgnr|ceres-eigen-sparse|ceres-suitesparse|gn-pcg|gn-cholesky]
 //                      [--threads N] [--quiet] [--render-every K] [--keyframes N]
+//                      [--blank-frames FIRST:LAST]
 //                      [--template-fusion on|off] [--fusion-truncation M] [--fusion-cap W]
 //                      [--fused-reference-depth on|off] [--mosaic on|off]
 //                      [--sim-frames N] [--sim-deformation breathing,heartbeat,tool|none]
@@ -66,6 +67,8 @@ void Usage() {
                "                          [--threads N] [--quiet] [--render-every K]\n"
                "                          [--keyframes N]  relocalisation keyframes kept (default 8; 0: lost frames\n"
                "                             are retried against the last tracked frame only)\n"
+               "                          [--blank-frames FIRST:LAST]  give those frames as black images\n"
+               "                             (a simulated occlusion: they are lost, tracking must resume after)\n"
                "                          [--template-fusion on|off] depth fusion into the template points (default on)\n"
                "                          [--fusion-truncation M] [--fusion-cap W]  its band (metres) and weight cap\n"
                "                          [--fused-reference-depth on|off] matches lifted with the template-corrected\n"
@@ -185,7 +188,7 @@ std::string OptionsJson(const StereoSlamOptions& o, const std::string& preset, c
 int main(int argc, char** argv) {
   std::string input, format_s = "auto", calibration, out = "out/stereo_slam", backend_s = "auto", variant_s = "full",
               preset = "default", solver_s, prior_s, features_s, sim_def = "breathing", sim_traj = "scan",
-              fusion_s, fusion_trunc_s, fusion_cap_s, fused_ref_s, mosaic_s;
+              fusion_s, fusion_trunc_s, fusion_cap_s, fused_ref_s, mosaic_s, blank_s;
   constexpr long long kUnset = std::numeric_limits<long long>::min();
   long long max_frames = -1, keyframes = kUnset, threads = 0, sim_frames = 60, sim_seed = 1, render_every = 0;
   bool quiet = false;
@@ -223,6 +226,7 @@ int main(int argc, char** argv) {
     else if (a == "--mosaic") mosaic_s = v;
     else if (a == "--sim-deformation") sim_def = v;
     else if (a == "--sim-trajectory") sim_traj = v;
+    else if (a == "--blank-frames") blank_s = v;
     else if (a == "--max-frames") num = &max_frames;
     else if (a == "--threads") num = &threads;
     else if (a == "--keyframes") num = &keyframes;
@@ -236,6 +240,17 @@ int main(int argc, char** argv) {
     }
     if (num && !ParseInt(v, num)) {
       std::cerr << "nrslam_stereo_slam: " << a << " expects an integer, got '" << v << "'\n";
+      return 2;
+    }
+  }
+  // --blank-frames FIRST:LAST: those input frames are given as black images (a simulated occlusion).
+  long long blank_first = -1, blank_last = -2;
+  if (!blank_s.empty()) {
+    const auto colon = blank_s.find(':');
+    if (colon == std::string::npos || !ParseInt(blank_s.substr(0, colon), &blank_first) ||
+        !ParseInt(blank_s.substr(colon + 1), &blank_last) || blank_first < 0 || blank_last < blank_first) {
+      std::cerr << "nrslam_stereo_slam: --blank-frames expects FIRST:LAST with 0 <= FIRST <= LAST, got '" << blank_s
+                << "'\n";
       return 2;
     }
   }
@@ -362,6 +377,10 @@ int main(int argc, char** argv) {
     auto frame = source->Read(i);
     if (!frame.ok()) return Fail("frame " + std::to_string(i) + ": " + frame.status().ToString());
     const auto t0 = std::chrono::steady_clock::now();
+    if (i >= blank_first && i <= blank_last) {
+      frame->left = cv::Mat::zeros(frame->left.size(), frame->left.type());
+      frame->right = cv::Mat::zeros(frame->right.size(), frame->right.type());
+    }
     auto r = slam->Process(frame->left, frame->right, frame->timestamp);
     const double process_ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
     if (!r.ok()) return Fail("frame " + std::to_string(i) + ": " + r.status().ToString());
