@@ -29,6 +29,13 @@ if(NRSLAM_CUDA_ENABLED)
   set_tests_properties(nrslam_cuda_tests PROPERTIES SKIP_RETURN_CODE 77 TIMEOUT 900 ENVIRONMENT "${_nrslam_test_env}")
 endif()
 
+# Command-line contract of the main example program (options, output files and fields).
+if(NRSLAM_BUILD_EXAMPLES)
+  add_test(NAME nrslam_stereo_slam_cli
+           COMMAND bash ${CMAKE_CURRENT_SOURCE_DIR}/cli/stereo_slam_cli.sh $<TARGET_FILE:nrslam_stereo_slam>)
+  set_tests_properties(nrslam_stereo_slam_cli PROPERTIES ENVIRONMENT "${_nrslam_test_env}" TIMEOUT 600)
+endif()
+
 # Every public header compiles on its own with plain g++ (no CUDA, no TBB).
 file(GLOB_RECURSE NRSLAM_PUBLIC_HEADERS RELATIVE ${PROJECT_SOURCE_DIR}/include CONFIGURE_DEPENDS
      ${PROJECT_SOURCE_DIR}/include/nrslam/*.hpp)
