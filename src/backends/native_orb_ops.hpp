@@ -14,6 +14,11 @@
 #include "nrslam/core/backend.hpp"
 #include "nrslam/core/status.hpp"
 
+namespace nrslam {
+struct NativeOrbMatches;       // nrslam/features/native_orb.hpp (not included: this header is also
+struct NativeOrbMatchOptions;  // compiled by nvcc, which needs no OpenCV)
+}  // namespace nrslam
+
 namespace nrslam::backends::orb {
 
 using kernels::orb::Keypoint;
@@ -50,6 +55,12 @@ struct BestMatch {
   int second = 0;
 };
 constexpr int kNoSecond = 1 << 20;
+
+// The matching rule shared by NativeOrb::Match and FeatureMatcher's host path for 256-bit binary
+// descriptors: Lowe's ratio test on ab[i] (best < ratio x second), the mutual check against ba
+// (when o.mutual_check; ba must then hold nb entries), then the o.max_matches smallest distances
+// (ties: lower index in A first). Options are not validated here.
+NativeOrbMatches FilterBestMatches(const BestMatch* ab, int na, const BestMatch* ba, const NativeOrbMatchOptions& o);
 
 // Workspace of one NativeOrb object on one backend (opaque; created on first use).
 struct Workspace {

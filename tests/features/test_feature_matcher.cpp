@@ -1,5 +1,6 @@
 #include <catch2/catch.hpp>
 #include <fstream>
+#include <opencv2/features2d.hpp>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 
@@ -102,4 +103,66 @@ TEST_CASE("features: ORB on the graf pair gives many matches", "[features][data]
   auto m = FeatureMatcher::Create().value().Match(a, b);
   REQUIRE(m.ok());
   CHECK(m->xa.size() >= 100u);
+}
+
+namespace {
+// The reference rule with OpenCV's brute-force matcher (the library's ORB path before the native
+// host matcher): two nearest for the ratio test, the reverse nearest for the mutual check, the
+// max_matches smallest distances kept (stable: ties in A order).
+std::vector<std::pair<int, int>> BruteForceReference(const FeatureSet& a, const FeatureSet& b,
+                                                     const FeatureMatcherOptions& o, int* rejected_ratio,
+                                                     int* rejected_mutual) {
+  cv::BFMatcher bf(cv::NORM_HAMMING, false);
+  std::vector<std::vector<cv::DMatch>> ab, ba;
+  bf.knnMatch(a.descriptors, b.descriptors, ab, 2);
+  bf.knnMatch(b.descriptors, a.descriptors, ba, 1);
+  std::vector<cv::DMatch> kept;
+  *rejected_ratio = *rejected_mutual = 0;
+  for (const auto& m : ab) {
+    if (m.size() >= 2 && !(m[0].distance < o.ratio * m[1].distance)) {
+      ++*rejected_ratio;
+      continue;
+    }
+    if (ba[m[0].trainIdx].empty() || ba[m[0].trainIdx][0].trainIdx != m[0].queryIdx) {
+      ++*rejected_mutual;
+      continue;
+    }
+    kept.push_back(m[0]);
+  }
+  std::stable_sort(kept.begin(), kept.end(), [](const cv::DMatch& x, const cv::DMatch& y) { return x.distance < y.distance; });
+  if (static_cast<int>(kept.size()) > o.max_matches) kept.resize(o.max_matches);
+  std::vector<std::pair<int, int>> out;
+  for (const auto& m : kept) out.push_back({m.queryIdx, m.trainIdx});
+  return out;
+}
+}  // namespace
+
+TEST_CASE("features: host ORB matching equals OpenCV's brute-force rule, pair for pair", "[features]") {
+  // Textures with a shift and with a stronger warp (more ambiguity: ratio and mutual rejections, ties).
+  const cv::Mat a = Texture(640, 480, 3);
+  cv::Mat b1, b2;
+  const cv::Mat M1 = (cv::Mat_<double>(2, 3) << 1, 0, 9, 0, 1, 4);
+  const cv::Mat M2 = (cv::Mat_<double>(2, 3) << 0.93, 0.2, 20, -0.18, 0.95, 30);
+  cv::warpAffine(a, b1, M1, a.size());
+  cv::warpAffine(a, b2, M2, a.size());
+  for (const cv::Mat* b : {&b1, &b2}) {
+    for (int max_matches : {500, 120}) {
+      FeatureMatcherOptions o;
+      o.max_matches = max_matches;
+      auto fm = FeatureMatcher::Create(o).value();
+      const FeatureSet fa = fm.Detect(a).value(), fb = fm.Detect(*b).value();
+      const FeatureMatches m = fm.Match(fa, fb).value();
+      int rr = 0, rm = 0;
+      const auto ref = BruteForceReference(fa, fb, o, &rr, &rm);
+      INFO("max_matches " << max_matches << ": " << m.xa.size() << " matches, reference " << ref.size());
+      REQUIRE(ref.size() >= 50);
+      REQUIRE(m.index_a.size() == ref.size());
+      int same = 0;
+      for (std::size_t i = 0; i < ref.size(); ++i) same += m.index_a[i] == ref[i].first && m.index_b[i] == ref[i].second;
+      CHECK(same == static_cast<int>(ref.size()));
+      CHECK(m.rejected_ratio == rr);
+      CHECK(m.rejected_mutual == rm);
+      for (std::size_t i = 1; i < m.distance.size(); ++i) CHECK(m.distance[i - 1] <= m.distance[i]);
+    }
+  }
 }

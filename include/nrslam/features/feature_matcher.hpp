@@ -95,6 +95,9 @@ class NRSLAM_EXPORT FeatureMatcher {
  private:
   FeatureMatcherOptions options_;
   std::shared_ptr<const NativeOrb> native_;  // kNativeOrb only
+  // Runs the host matching of 256-bit binary descriptors (ORB's, and native ORB sets without
+  // device data); empty: Context::Cpu().
+  Context host_;
 };
 
 struct LiftedMatches {

@@ -9,6 +9,7 @@
 #include <opencv2/imgproc.hpp>
 #include <string>
 
+#include "backends/native_orb_ops.hpp"
 #include "validate.hpp"
 
 namespace nrslam {
@@ -63,6 +64,7 @@ Expected<FeatureMatcher> FeatureMatcher::Create(const FeatureMatcherOptions& opt
   if (options.type == FeatureType::kNativeOrb) return Create(Context::Cpu(), options);
   FeatureMatcher m;
   m.options_ = options;
+  m.host_ = Context::Cpu();
   return m;
 }
 
@@ -71,6 +73,7 @@ Expected<FeatureMatcher> FeatureMatcher::Create(const Context& ctx, const Featur
   FeatureMatcher m;
   m.options_ = options;
   m.options_.type = ResolveFeatureType(options, ctx);
+  m.host_ = ctx.is_cuda() ? Context::Cpu(ctx.num_threads()) : ctx;
   if (m.options_.type == FeatureType::kNativeOrb) {
     NativeOrbOptions n = options.native;
     n.max_features = options.max_features;
@@ -82,6 +85,8 @@ Expected<FeatureMatcher> FeatureMatcher::Create(const Context& ctx, const Featur
   }
   return m;
 }
+
+namespace bo = backends::orb;
 
 namespace {
 
@@ -199,6 +204,37 @@ Expected<FeatureMatches> FeatureMatcher::Match(const FeatureSet& a, const Featur
     return out;
   }
   if (ka.size() < 2 || kb.size() < 2 || da.empty() || db.empty()) return out;
+  if (da.type() == CV_8U && da.cols == 32) {
+    // 256-bit binary descriptors (ORB): the native matcher's exhaustive popcount search on the host
+    // (TBB), with the same rule as the OpenCV path below (ratio test on the two nearest, mutual
+    // check, smallest distances kept, ties to the lower index); several times faster than
+    // cv::BFMatcher (docs/features.md).
+    const int na = da.rows, nb = db.rows;
+    std::vector<bo::Descriptor> a_d(na), b_d(nb);
+    for (int i = 0; i < na; ++i) std::memcpy(a_d[i].data(), da.ptr(i), 32);
+    for (int i = 0; i < nb; ++i) std::memcpy(b_d[i].data(), db.ptr(i), 32);
+    std::vector<bo::BestMatch> ab(na), ba(options_.mutual_check ? nb : 0);
+    const Context host = host_.valid() ? host_ : Context::Cpu();
+    NRSLAM_RETURN_IF_ERROR(bo::cpu::Match(host, a_d.data(), na, b_d.data(), nb, ab.data(),
+                                          options_.mutual_check ? ba.data() : nullptr));
+    NativeOrbMatchOptions mo;
+    mo.max_matches = options_.max_matches;
+    mo.ratio = options_.ratio;
+    mo.mutual_check = options_.mutual_check;
+    const NativeOrbMatches nm = bo::FilterBestMatches(ab.data(), na, options_.mutual_check ? ba.data() : nullptr, mo);
+    out.rejected_ratio = nm.rejected_ratio;
+    out.rejected_mutual = nm.rejected_mutual;
+    out.capped = nm.capped;
+    for (std::size_t i = 0; i < nm.index_a.size(); ++i) {
+      const int ia = nm.index_a[i], ib = nm.index_b[i];
+      out.xa.emplace_back(ka[ia].pt.x, ka[ia].pt.y);
+      out.xb.emplace_back(kb[ib].pt.x, kb[ib].pt.y);
+      out.distance.push_back(static_cast<float>(nm.distance[i]));
+      out.index_a.push_back(ia);
+      out.index_b.push_back(ib);
+    }
+    return out;
+  }
   const int norm = da.type() == CV_8U ? cv::NORM_HAMMING : cv::NORM_L2;
   cv::BFMatcher bf(norm, false);
   std::vector<std::vector<cv::DMatch>> ab, ba;

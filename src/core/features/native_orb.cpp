@@ -238,19 +238,28 @@ Expected<NativeOrbMatches> NativeOrb::Match(const NativeOrbFeatures& a, const Na
     NRSLAM_RETURN_IF_ERROR(bo::cpu::Match(cpu, a.descriptors.data(), na, b.descriptors.data(), nb, ab.data(),
                                           o.mutual_check ? ba.data() : nullptr));
   }
+  NativeOrbMatches f = bo::FilterBestMatches(ab.data(), na, o.mutual_check ? ba.data() : nullptr, o);
+  f.backend = out.backend;
+  return f;
+}
+
+namespace backends::orb {
+
+NativeOrbMatches FilterBestMatches(const BestMatch* ab, int na, const BestMatch* ba, const NativeOrbMatchOptions& o) {
+  NativeOrbMatches out;
   struct M {
     int a, b, d;
   };
   std::vector<M> kept;
   kept.reserve(na);
   for (int i = 0; i < na; ++i) {
-    const bo::BestMatch& m = ab[i];
+    const BestMatch& m = ab[i];
     if (m.index < 0) continue;
     if (o.ratio < 1 && !(static_cast<double>(m.best) < o.ratio * m.second)) {
       ++out.rejected_ratio;
       continue;
     }
-    if (o.mutual_check && ba[m.index].index != i) {
+    if (o.mutual_check && ba != nullptr && ba[m.index].index != i) {
       ++out.rejected_mutual;
       continue;
     }
@@ -268,5 +277,7 @@ Expected<NativeOrbMatches> NativeOrb::Match(const NativeOrbFeatures& a, const Na
   }
   return out;
 }
+
+}  // namespace backends::orb
 
 }  // namespace nrslam
