@@ -5,6 +5,7 @@
 #include <opencv2/core.hpp>
 
 #include "nrslam/features/feature_matcher.hpp"
+#include "nrslam/io/sequence.hpp"
 #include "nrslam/sim/tissue_scene.hpp"
 #include "nrslam/slam/stereo_slam.hpp"
 #include "support/test_support.hpp"
@@ -211,4 +212,46 @@ TEST_CASE("StereoSlamOptions: relocalisation options are validated by name", "[s
   StereoSlamOptions ok = StereoSlamOptions::Default();
   ok.tracking.relocalisation_keyframes = 0;  // off is valid
   CHECK(ok.Validate().ok());
+}
+
+// Real data: after frames 0-60 of the SCARED sequence (the camera moves about 37 mm away from
+// frame 15's view), frame 15 is given again. The last tracked frame cannot place it; a keyframe
+// of the first pass can, and the pose must come back to the one frame 15 had then (same image,
+// same world frame; the tissue's motion since is small). 16 keyframes keep frames back to 0 at
+// this camera speed (8 would keep 27-52 only: then frame 15 stays lost and frame 16 is placed on
+// keyframe 27, measured in docs/stereo_slam.md).
+TEST_CASE("StereoSlam on SCARED: a view seen 45 frames earlier is relocalised on its keyframe", "[slam][data]") {
+  auto dir = test::DataPath("scared_seq_camp2", "SCARED relocalisation test");
+  if (!dir) return;
+  auto ctx = test::CpuContext();
+  auto reader = io::OpenSequence(*dir);
+  REQUIRE(reader.ok());
+  StereoSlamOptions o = StereoSlamOptions::Default();
+  o.mosaic_enabled = false;
+  o.tracking.relocalisation_keyframes = 16;
+  StereoSlam slam = StereoSlam::Create(ctx, (*reader)->info().rig, o).value();
+  SE3 first_pass_15;
+  for (int i = 0; i <= 60; ++i) {
+    auto f = (*reader)->Read(i);
+    REQUIRE(f.ok());
+    auto r = slam.Process(f->left, f->right, f->timestamp);
+    REQUIRE(r.ok());
+    INFO("frame " << i << ": " << r->reason);
+    REQUIRE(r->status != TrackingStatus::kLost);
+    if (i == 15) first_pass_15 = r->T_world_camera;
+  }
+  const SE3 at_60 = slam.ProcessDepth(cv::Mat::zeros(512, 640, CV_8UC3), cv::Mat::zeros(512, 640, CV_32FC1), 99.0)
+                        .value()
+                        .T_world_camera;  // a lost frame: the pose stays frame 60's
+  REQUIRE(at_60.DistanceTo(first_pass_15) > 0.02);
+  auto f15 = (*reader)->Read(15);
+  REQUIRE(f15.ok());
+  auto r = slam.Process(f15->left, f15->right, 100.0);
+  REQUIRE(r.ok());
+  INFO("re-fed frame 15: " << ToString(r->status) << " " << r->reason << ", reference " << r->reference_index);
+  CHECK(r->status != TrackingStatus::kLost);
+  CHECK(r->relocalised);
+  CHECK(r->reference_index <= 20);
+  CHECK(r->T_world_camera.DistanceTo(first_pass_15) < 1e-3);
+  CHECK(r->T_world_camera.AngleTo(first_pass_15) < 0.5 * M_PI / 180);
 }
