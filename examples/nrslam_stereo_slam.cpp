@@ -191,7 +191,7 @@ int main(int argc, char** argv) {
               fusion_s, fusion_trunc_s, fusion_cap_s, fused_ref_s, mosaic_s, blank_s;
   constexpr long long kUnset = std::numeric_limits<long long>::min();
   long long max_frames = -1, keyframes = kUnset, threads = 0, sim_frames = 60, sim_seed = 1, render_every = 0;
-  bool quiet = false;
+  bool quiet = false, blank_given = false;
   for (int i = 1; i < argc; ++i) {
     const std::string a = argv[i];
     if (a == "-h" || a == "--help") {
@@ -226,7 +226,10 @@ int main(int argc, char** argv) {
     else if (a == "--mosaic") mosaic_s = v;
     else if (a == "--sim-deformation") sim_def = v;
     else if (a == "--sim-trajectory") sim_traj = v;
-    else if (a == "--blank-frames") blank_s = v;
+    else if (a == "--blank-frames") {
+      blank_s = v;
+      blank_given = true;
+    }
     else if (a == "--max-frames") num = &max_frames;
     else if (a == "--threads") num = &threads;
     else if (a == "--keyframes") num = &keyframes;
@@ -245,7 +248,7 @@ int main(int argc, char** argv) {
   }
   // --blank-frames FIRST:LAST: those input frames are given as black images (a simulated occlusion).
   long long blank_first = -1, blank_last = -2;
-  if (!blank_s.empty()) {
+  if (blank_given) {
     const auto colon = blank_s.find(':');
     if (colon == std::string::npos || !ParseInt(blank_s.substr(0, colon), &blank_first) ||
         !ParseInt(blank_s.substr(colon + 1), &blank_last) || blank_first < 0 || blank_last < blank_first) {

@@ -10,7 +10,7 @@ trap 'rm -rf "$tmp"' EXIT
 fail() { echo "FAIL: $*" >&2; exit 1; }
 
 for args in "--keyframes -1" "--keyframes x" "--blank-frames 5" "--blank-frames 4:2" "--blank-frames -1:3" \
-            "--blank-frames a:b" "--no-such-option 1"; do
+            "--blank-frames a:b" "--blank-frames :" "--no-such-option 1"; do
   # shellcheck disable=SC2086
   "$bin" $args --out "$tmp/bad" --quiet >"$tmp/stdout" 2>"$tmp/stderr"
   rc=$?
@@ -20,7 +20,7 @@ for args in "--keyframes -1" "--keyframes x" "--blank-frames 5" "--blank-frames 
 done
 
 out=$tmp/run
-"$bin" --sim-frames 8 --blank-frames 3:4 --keyframes 4 --mosaic off --quiet --out "$out" >"$tmp/stdout" 2>"$tmp/stderr" ||
+"$bin" --backend cpu --sim-frames 8 --blank-frames 3:4 --keyframes 4 --mosaic off --quiet --out "$out" >"$tmp/stdout" 2>"$tmp/stderr" ||
   fail "the run failed: $(cat "$tmp/stderr")"
 for f in trajectory.txt summary.json frames.csv; do [ -s "$out/$f" ] || fail "$f missing or empty"; done
 head -1 "$out/frames.csv" | grep -q '^index,timestamp,status,ms,matches,inliers,nodes,refine_initial_cost,refine_final_cost,error_mm,points_in_view,position_error_mm,reason,reference,relocalised$' ||

@@ -111,26 +111,29 @@ namespace {
 // max_matches smallest distances kept (stable: ties in A order).
 std::vector<std::pair<int, int>> BruteForceReference(const FeatureSet& a, const FeatureSet& b,
                                                      const FeatureMatcherOptions& o, int* rejected_ratio,
-                                                     int* rejected_mutual) {
+                                                     int* rejected_mutual, int* capped) {
   cv::BFMatcher bf(cv::NORM_HAMMING, false);
   std::vector<std::vector<cv::DMatch>> ab, ba;
   bf.knnMatch(a.descriptors, b.descriptors, ab, 2);
   bf.knnMatch(b.descriptors, a.descriptors, ba, 1);
   std::vector<cv::DMatch> kept;
-  *rejected_ratio = *rejected_mutual = 0;
+  *rejected_ratio = *rejected_mutual = *capped = 0;
   for (const auto& m : ab) {
-    if (m.size() >= 2 && !(m[0].distance < o.ratio * m[1].distance)) {
+    if (o.ratio < 1 && m.size() >= 2 && !(m[0].distance < o.ratio * m[1].distance)) {
       ++*rejected_ratio;
       continue;
     }
-    if (ba[m[0].trainIdx].empty() || ba[m[0].trainIdx][0].trainIdx != m[0].queryIdx) {
+    if (o.mutual_check && (ba[m[0].trainIdx].empty() || ba[m[0].trainIdx][0].trainIdx != m[0].queryIdx)) {
       ++*rejected_mutual;
       continue;
     }
     kept.push_back(m[0]);
   }
   std::stable_sort(kept.begin(), kept.end(), [](const cv::DMatch& x, const cv::DMatch& y) { return x.distance < y.distance; });
-  if (static_cast<int>(kept.size()) > o.max_matches) kept.resize(o.max_matches);
+  if (static_cast<int>(kept.size()) > o.max_matches) {
+    *capped = static_cast<int>(kept.size()) - o.max_matches;
+    kept.resize(o.max_matches);
+  }
   std::vector<std::pair<int, int>> out;
   for (const auto& m : kept) out.push_back({m.queryIdx, m.trainIdx});
   return out;
@@ -145,16 +148,26 @@ TEST_CASE("features: host ORB matching equals OpenCV's brute-force rule, pair fo
   const cv::Mat M2 = (cv::Mat_<double>(2, 3) << 0.93, 0.2, 20, -0.18, 0.95, 30);
   cv::warpAffine(a, b1, M1, a.size());
   cv::warpAffine(a, b2, M2, a.size());
+  struct Rule {
+    int max_matches;
+    double ratio;
+    bool mutual;
+  };
   for (const cv::Mat* b : {&b1, &b2}) {
-    for (int max_matches : {500, 120}) {
+    for (const Rule rule : {Rule{500, 0.8, true}, Rule{120, 0.8, true}, Rule{500, 1.0, true}, Rule{500, 0.8, false},
+                            Rule{1500, 1.0, false}}) {
       FeatureMatcherOptions o;
-      o.max_matches = max_matches;
+      o.max_matches = rule.max_matches;
+      o.ratio = rule.ratio;
+      o.mutual_check = rule.mutual;
       auto fm = FeatureMatcher::Create(o).value();
       const FeatureSet fa = fm.Detect(a).value(), fb = fm.Detect(*b).value();
       const FeatureMatches m = fm.Match(fa, fb).value();
-      int rr = 0, rm = 0;
-      const auto ref = BruteForceReference(fa, fb, o, &rr, &rm);
-      INFO("max_matches " << max_matches << ": " << m.xa.size() << " matches, reference " << ref.size());
+      int rr = 0, rm = 0, cap = 0;
+      const auto ref = BruteForceReference(fa, fb, o, &rr, &rm, &cap);
+      INFO("max_matches " << rule.max_matches << ", ratio " << rule.ratio << ", mutual " << rule.mutual << ": "
+                          << m.xa.size() << " matches, reference " << ref.size());
+      CHECK(m.capped == cap);
       REQUIRE(ref.size() >= 50);
       REQUIRE(m.index_a.size() == ref.size());
       int same = 0;

@@ -178,7 +178,8 @@ TEST_CASE("StereoSlam relocalisation: a frame no reference places stays lost wit
   // Noise with the scene's depth: features, but nothing that matches any reference consistently.
   auto f14 = scene.Render(14).value();
   cv::Mat noise(f14.left.size(), f14.left.type());
-  cv::randu(noise, 0, 255);
+  cv::RNG rng(14);
+  rng.fill(noise, cv::RNG::UNIFORM, 0, 255);
   auto r = slam.ProcessDepth(noise, f14.gt_depth, f14.timestamp).value();
   INFO(r.reason);
   CHECK(r.status == TrackingStatus::kLost);
@@ -193,6 +194,48 @@ TEST_CASE("StereoSlam relocalisation: a frame no reference places stays lost wit
   CHECK(g.status != TrackingStatus::kLost);
   CHECK(g.reference_index == 13);
   CHECK(g.T_world_camera.DistanceTo(*f15.gt_T_world_camera) < 1e-3);
+}
+
+// Keyframes that match but cannot place the frame: with max_translation_step = 4 mm the
+// 1.2 mm steps of the scan are tracked, but a jump from frame 12 to frame 20 (9.6 mm) fails
+// against the last tracked frame and against the keyframes tried (measured: too few nodes inside
+// the EMDQ field or too few matches; a step that large would be implausible anyway).
+// The failed attempts must leave the state exactly as it was: the next frame, 13, is then tracked
+// against frame 12 with the same pose and displacements as in a run that never saw frame 20.
+TEST_CASE("StereoSlam relocalisation: failed keyframe attempts leave the state as it was", "[slam]") {
+  auto ctx = test::CpuContext();
+  auto scene = sim::TissueScene::Create(ctx, CloseScan()).value();
+  StereoSlamOptions o = Options(8);
+  o.tracking.max_translation_step = 0.004;
+  StereoSlam a = StereoSlam::Create(ctx, scene.rig(), o).value();
+  StereoSlam b = StereoSlam::Create(ctx, scene.rig(), o).value();
+  for (int i = 0; i <= 12; ++i) {
+    auto f = scene.Render(i).value();
+    INFO("frame " << i);
+    REQUIRE(a.ProcessDepth(f.left, f.gt_depth, f.timestamp).value().status != TrackingStatus::kLost);
+    REQUIRE(b.ProcessDepth(f.left, f.gt_depth, f.timestamp).value().status != TrackingStatus::kLost);
+  }
+  REQUIRE(a.keyframe_indices().size() >= 2);
+  auto f20 = scene.Render(20).value();
+  auto lost = a.ProcessDepth(f20.left, f20.gt_depth, f20.timestamp).value();
+  INFO("frame 20: " << lost.reason);
+  CHECK(lost.status == TrackingStatus::kLost);
+  CHECK(lost.keyframes_tried >= 1);
+  CHECK(lost.reason.find("relocalisation failed against") != std::string::npos);
+  CHECK(lost.reference_index == 12);
+  auto f13 = scene.Render(13).value();
+  auto ra = a.ProcessDepth(f13.left, f13.gt_depth, f13.timestamp).value();
+  auto rb = b.ProcessDepth(f13.left, f13.gt_depth, f13.timestamp).value();
+  CHECK(ra.status == rb.status);
+  CHECK(ra.reference_index == 12);
+  CHECK(!ra.relocalised);
+  CHECK(ra.T_world_camera.DistanceTo(rb.T_world_camera) < 1e-12);
+  REQUIRE(ra.node_displacements.size() == rb.node_displacements.size());
+  double worst = 0;
+  for (std::size_t k = 0; k < ra.node_displacements.size(); ++k)
+    worst = std::max(worst, static_cast<double>((ra.node_displacements[k] - rb.node_displacements[k]).norm()));
+  CHECK(worst == 0.0);
+  CHECK(a.keyframe_indices() == b.keyframe_indices());
 }
 
 TEST_CASE("StereoSlamOptions: relocalisation options are validated by name", "[slam]") {
@@ -240,7 +283,8 @@ TEST_CASE("StereoSlam on SCARED: a view seen 45 frames earlier is relocalised on
     REQUIRE(r->status != TrackingStatus::kLost);
     if (i == 15) first_pass_15 = r->T_world_camera;
   }
-  const SE3 at_60 = slam.ProcessDepth(cv::Mat::zeros(512, 640, CV_8UC3), cv::Mat::zeros(512, 640, CV_32FC1), 99.0)
+  const cv::Size size((*reader)->info().width, (*reader)->info().height);
+  const SE3 at_60 = slam.ProcessDepth(cv::Mat::zeros(size, CV_8UC3), cv::Mat::zeros(size, CV_32FC1), 99.0)
                         .value()
                         .T_world_camera;  // a lost frame: the pose stays frame 60's
   REQUIRE(at_60.DistanceTo(first_pass_15) > 0.02);

@@ -119,12 +119,17 @@ struct NRSLAM_EXPORT SlamTrackingOptions {
   // Relocalisation keyframes. A frame tracked with status kOk becomes a keyframe when its camera is
   // at least keyframe_min_translation (metres) or keyframe_min_rotation_deg from the newest
   // keyframe's (the first frame is one); the oldest is dropped beyond relocalisation_keyframes.
-  // A keyframe keeps that frame's features, depth map, pose and node displacements (at 640 x 480
-  // about 1.3 MB). When a frame with depth cannot be placed against the last tracked frame, its
-  // features are matched against every keyframe but that one, and full tracking (EMDQ, rigid split,
-  // refinement, every loss check) is tried against the relocalisation_candidates keyframes with the
-  // most matches (at least min_matches); the first that places the frame becomes its reference.
-  // 0 keyframes: lost frames are retried against the last tracked frame only. >= 0
+  // A keyframe keeps that frame's features, a copy of its depth map, its pose and node
+  // displacements (at 640 x 480 about 1.3 MB on the host; native ORB sets on CUDA also keep their
+  // device descriptors). When a frame with depth cannot be placed against the last tracked frame,
+  // every 4th of its features is matched against each keyframe but that one (a ranking probe; a
+  // candidate needs 4 x its probe matches >= min_matches), and full tracking (all features, EMDQ,
+  // rigid split, refinement, every loss check) is tried against the relocalisation_candidates
+  // candidates with the most probe matches; the first that places the frame becomes its reference.
+  // Tracked nodes then start from the keyframe's displacements, the others keep their current ones.
+  // Errors (not lost frames) in an attempt propagate as on the normal path. 0 keyframes: lost frames
+  // are retried against the last tracked frame only (1 is nearly the same: the only keyframe is
+  // often the last tracked frame, which the ranking skips). >= 0
   int relocalisation_keyframes = 8;
   double keyframe_min_translation = 0.005;  // > 0
   double keyframe_min_rotation_deg = 10.0;  // > 0

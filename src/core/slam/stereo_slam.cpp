@@ -589,7 +589,9 @@ struct StereoSlam::Impl {
                   std::to_string(opt.tracking.min_matches) + ")");
 
     Pose next = ref_pose;
-    std::vector<Float3> d_next = ref_disp;
+    // Untracked nodes keep their current displacement; tracked ones are updated from the reference's
+    // (the same vector unless the reference is a relocalisation keyframe).
+    std::vector<Float3> d_next = disp;
     bool degraded = false;
     std::string degraded_why;
     const auto& nodes = graph->nodes();
@@ -672,10 +674,10 @@ struct StereoSlam::Impl {
       // Orthonormalise against round-off accumulated over frames.
       next.R = Eigen::Quaterniond(next.R).normalized().toRotationMatrix();
       for (std::size_t j = 0; j < tracked.size(); ++j) {
-        Float3& d = d_next[tracked[j]];
-        const Eigen::Vector3d dn =
-            slam::UpdateDisplacement(Eigen::Vector3d(d.x, d.y, d.z), a[j], b[j], fit->R, fit->t, {next.R, next.t});
-        d = {static_cast<float>(dn.x()), static_cast<float>(dn.y()), static_cast<float>(dn.z())};
+        const Float3 base = ref_disp[tracked[j]];
+        const Eigen::Vector3d dn = slam::UpdateDisplacement(Eigen::Vector3d(base.x, base.y, base.z), a[j], b[j],
+                                                            fit->R, fit->t, {next.R, next.t});
+        d_next[tracked[j]] = {static_cast<float>(dn.x()), static_cast<float>(dn.y()), static_cast<float>(dn.z())};
       }
       out.timings.push_back({"tracking", MsSince(t0)});
     }
@@ -797,13 +799,13 @@ struct StereoSlam::Impl {
     std::string why;
     int tried = 0;
     for (const auto& [count, k] : ranked) {
-      // Stage "relocalise" of a placed frame: everything before the attempt that placed it (the
-      // attempt against the last tracked frame with the detection, the ranking, failed attempts).
-      const double before_ms = MsSince(first_attempt);
       Reference saved = TakeReference();
       const Reference& kf = keyframes[k];
       PutReference({kf.index, kf.features, kf.depth, kf.correction, kf.pose, KeyframeDisplacements(kf)});
       ++tried;
+      // Stage "relocalise" of a placed frame: everything before the attempt that placed it (the
+      // attempt against the last tracked frame with the detection, the ranking, failed attempts).
+      const double before_ms = MsSince(first_attempt);
       auto r = Track(grey, colour, depth, valid_fraction, base);
       if (r.ok() && r->status != TrackingStatus::kLost) {
         // Placed: the frame committed itself as the new reference (Track); `saved` is dropped.
@@ -812,7 +814,9 @@ struct StereoSlam::Impl {
         r->timings.insert(r->timings.begin(), SlamStageTime{"relocalise", before_ms});
         return r;
       }
-      PutReference(std::move(saved));
+      // Track commits only a placed frame (and then consumes frame_features); an error after its
+      // commit leaves the new reference in place, as on the normal path.
+      if (frame_features) PutReference(std::move(saved));
       if (!r.ok()) return r.status();
       why += (why.empty() ? "" : "; ") + std::string("keyframe ") + std::to_string(kf.index) + ": " + r->reason;
     }
