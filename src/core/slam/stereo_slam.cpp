@@ -588,6 +588,9 @@ struct StereoSlam::Impl {
       return lost("too few matches: " + std::to_string(n) + " with depth (minimum " +
                   std::to_string(opt.tracking.min_matches) + ")");
 
+    // An error inside an earlier commit (in template growth, after nodes were added) can leave the
+    // reference's displacements shorter than the graph: complete them with the current ones.
+    for (std::size_t i = ref_disp.size(); i < disp.size(); ++i) ref_disp.push_back(disp[i]);
     Pose next = ref_pose;
     // Untracked nodes keep their current displacement; tracked ones are updated from the reference's
     // (the same vector unless the reference is a relocalisation keyframe).
