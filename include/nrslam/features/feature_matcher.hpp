@@ -71,6 +71,9 @@ struct FeatureSet {
 // The detector that `o` selects on `ctx`: o.cuda_type on a CUDA context when set, else o.type.
 NRSLAM_EXPORT FeatureType ResolveFeatureType(const FeatureMatcherOptions& o, const Context& ctx);
 
+// Threads: OpenCV's detectors and the host matching keep no state between calls, so one matcher
+// (or its copies) may serve several threads. A kNativeOrb matcher's copies share one NativeOrb,
+// whose calls must not overlap: give each thread its own Create()d matcher.
 class NRSLAM_EXPORT FeatureMatcher {
  public:
   // A matcher on the CPU (options.type); kNativeOrb then runs on a CPU context with the default
