@@ -268,43 +268,23 @@ struct StereoSlam::Impl {
   Pose pose;                           // last good pose
   BackendKind refine_backend = BackendKind::kCpu;  // where the last refinement ran
 
-  // Reference frame: the last frame that was tracked.
-  cv::Mat ref_depth;
-  FeatureSet ref_features;
-  std::vector<std::int32_t> cell_of;  // GrowTemplate's work buffer
-  std::vector<std::int32_t> fuse_cell;  // FuseDepth's work buffers
-  std::vector<float> fuse_residual;
-  DepthCorrection ref_correction;       // of ref_depth by the fused template; empty: none
-  Pose ref_pose;
-  std::vector<Float3> ref_disp;
-  int ref_index = -1;                  // frame index of the reference
-
-  // A tracking reference: a frame's features, depth (and its template correction), pose and node
-  // displacements. Relocalisation keyframes are stored as such, oldest first.
+  // A tracking reference: a frame's features, depth (and its correction by the fused template;
+  // empty: none), pose and node displacements.
   struct Reference {
-    int index = -1;
+    int index = -1;  // the frame's index
     FeatureSet features;
     cv::Mat depth;
     DepthCorrection correction;
     Pose pose;
     std::vector<Float3> disp;
   };
-  std::deque<Reference> keyframes;
+  Reference ref;                       // the last frame that was tracked
+  std::deque<Reference> keyframes;     // relocalisation keyframes, oldest first
   // This frame's features, detected once and shared by the relocalisation attempts.
   std::optional<FeatureSet> frame_features;
-
-  Reference TakeReference() {
-    return {ref_index, std::move(ref_features), std::move(ref_depth), std::move(ref_correction), ref_pose,
-            std::move(ref_disp)};
-  }
-  void PutReference(Reference r) {
-    ref_index = r.index;
-    ref_features = std::move(r.features);
-    ref_depth = std::move(r.depth);
-    ref_correction = std::move(r.correction);
-    ref_pose = r.pose;
-    ref_disp = std::move(r.disp);
-  }
+  std::vector<std::int32_t> cell_of;  // GrowTemplate's work buffer
+  std::vector<std::int32_t> fuse_cell;  // FuseDepth's work buffers
+  std::vector<float> fuse_residual;
 
   Impl(Context c, const StereoRig& r, const StereoSlamOptions& o, FeatureMatcher f, Emdq e, slam::SlamSolver s)
       : ctx(std::move(c)), rig(r), opt(o), features(std::move(f)), emdq(std::move(e)), solver(std::move(s)) {}
@@ -544,29 +524,29 @@ struct StereoSlam::Impl {
     if (valid_fraction < opt.tracking.min_depth_fraction)
       return lost("depth missing: " + std::to_string(valid_fraction * 100) + " % of the pixels have depth");
 
-    out.reference_index = ref_index;
+    out.reference_index = ref.index;
     auto t0 = Clock::now();
     if (!frame_features) {
       auto cf = features.Detect(grey);
       if (!cf.ok()) return cf.status();
       frame_features = std::move(cf).value();
     }
-    auto fm = features.Match(ref_features, *frame_features);
+    auto fm = features.Match(ref.features, *frame_features);
     if (!fm.ok()) return fm.status();
     const BackendKind feature_backend =
         frame_features->backend == BackendKind::kCuda && fm->backend == BackendKind::kCuda ? BackendKind::kCuda
                                                                                            : BackendKind::kCpu;
     out.timings.push_back({"features", MsSince(t0), feature_backend});
     t0 = Clock::now();
-    auto lifted = LiftMatchesTo3D(*fm, ref_depth, depth, rig.left, rig.left, 1.0, opt.tracking.min_depth,
+    auto lifted = LiftMatchesTo3D(*fm, ref.depth, depth, rig.left, rig.left, 1.0, opt.tracking.min_depth,
                                   opt.tracking.max_depth);
     if (!lifted.ok()) return lifted.status();
-    if (!ref_correction.empty()) {
+    if (!ref.correction.empty()) {
       // The reference end at the template-corrected depth of its pixel (the one the lift read).
       for (std::size_t i = 0; i < lifted->pa.size(); ++i) {
         const Eigen::Vector2d& x = fm->xa[lifted->match_index[i]];
         const double z = lifted->pa[i].z();
-        const double zc = ref_correction.Corrected(z, static_cast<int>(std::lround(x.x())),
+        const double zc = ref.correction.Corrected(z, static_cast<int>(std::lround(x.x())),
                                                    static_cast<int>(std::lround(x.y())), opt.tracking.min_depth,
                                                    opt.tracking.max_depth);
         if (zc != z) lifted->pa[i] *= zc / z;
@@ -590,8 +570,8 @@ struct StereoSlam::Impl {
 
     // An error inside an earlier commit (in template growth, after nodes were added) can leave the
     // reference's displacements shorter than the graph: complete them with the current ones.
-    for (std::size_t i = ref_disp.size(); i < disp.size(); ++i) ref_disp.push_back(disp[i]);
-    Pose next = ref_pose;
+    for (std::size_t i = ref.disp.size(); i < disp.size(); ++i) ref.disp.push_back(disp[i]);
+    Pose next = ref.pose;
     // Untracked nodes keep their current displacement; tracked ones are updated from the reference's
     // (the same vector unless the reference is a relocalisation keyframe).
     std::vector<Float3> d_next = disp;
@@ -630,7 +610,7 @@ struct StereoSlam::Impl {
       std::vector<int> in_view;
       for (int i = 0; i < num_nodes; ++i) {
         const Eigen::Vector3d x =
-            ref_pose.Apply(nodes[i].cast<double>() + Eigen::Vector3d(ref_disp[i].x, ref_disp[i].y, ref_disp[i].z));
+            ref.pose.Apply(nodes[i].cast<double>() + Eigen::Vector3d(ref.disp[i].x, ref.disp[i].y, ref.disp[i].z));
         if (x.z() <= 0) continue;
         const Eigen::Vector2d uv = rig.left.Project(x);
         if (!rig.left.Contains(uv.x(), uv.y())) continue;
@@ -648,7 +628,7 @@ struct StereoSlam::Impl {
         tracked.push_back(i);
         a.push_back(xc[j]);
         b.push_back((*field)[j].x_mapped);
-        fit_src.push_back(opt.tracking.anchored_split ? ref_pose.Apply(nodes[i].cast<double>()) : xc[j]);
+        fit_src.push_back(opt.tracking.anchored_split ? ref.pose.Apply(nodes[i].cast<double>()) : xc[j]);
       }
       if (static_cast<int>(tracked.size()) < opt.tracking.min_tracked_nodes)
         return lost("no nodes in view: " + std::to_string(tracked.size()) + " nodes inside the EMDQ field (minimum " +
@@ -671,13 +651,13 @@ struct StereoSlam::Impl {
           fit = std::move(refit);
         }
       }
-      const slam::WorldToCamera up = slam::UpdatePose({ref_pose.R, ref_pose.t}, fit->R, fit->t);
+      const slam::WorldToCamera up = slam::UpdatePose({ref.pose.R, ref.pose.t}, fit->R, fit->t);
       next.R = up.R;
       next.t = up.t;
       // Orthonormalise against round-off accumulated over frames.
       next.R = Eigen::Quaterniond(next.R).normalized().toRotationMatrix();
       for (std::size_t j = 0; j < tracked.size(); ++j) {
-        const Float3 base = ref_disp[tracked[j]];
+        const Float3 base = ref.disp[tracked[j]];
         const Eigen::Vector3d dn = slam::UpdateDisplacement(Eigen::Vector3d(base.x, base.y, base.z), a[j], b[j],
                                                             fit->R, fit->t, {next.R, next.t});
         d_next[tracked[j]] = {static_cast<float>(dn.x()), static_cast<float>(dn.y()), static_cast<float>(dn.z())};
@@ -687,8 +667,8 @@ struct StereoSlam::Impl {
 
     // Plausibility of the tracked step.
     {
-      const Eigen::Matrix3d dR = next.R * ref_pose.R.transpose();
-      const Eigen::Vector3d dt = next.T_world_camera().translation() - ref_pose.T_world_camera().translation();
+      const Eigen::Matrix3d dR = next.R * ref.pose.R.transpose();
+      const Eigen::Vector3d dt = next.T_world_camera().translation() - ref.pose.T_world_camera().translation();
       if (dt.norm() > opt.tracking.max_translation_step || RotationAngleDeg(dR) > opt.tracking.max_rotation_step_deg)
         return lost("implausible motion: " + std::to_string(dt.norm() * 1000) + " mm, " +
                     std::to_string(RotationAngleDeg(dR)) + " deg from the reference frame");
@@ -712,21 +692,21 @@ struct StereoSlam::Impl {
     pose = next;
     disp = std::move(d_next);
     NRSLAM_RETURN_IF_ERROR(UploadDisplacements());
-    ref_pose = pose;
-    ref_disp = disp;
-    ref_depth = depth;
-    ref_features = std::move(*frame_features);
+    ref.pose = pose;
+    ref.disp = disp;
+    ref.depth = depth;
+    ref.features = std::move(*frame_features);
     frame_features.reset();
-    ref_index = out.index;
+    ref.index = out.index;
     if (opt.templ.fuse_depth) {
       t0 = Clock::now();
-      ref_correction = {};
-      out.points_fused = FuseDepth(depth, opt.templ.fused_reference_depth ? &ref_correction : nullptr);
+      ref.correction = {};
+      out.points_fused = FuseDepth(depth, opt.templ.fused_reference_depth ? &ref.correction : nullptr);
       out.timings.push_back({"fusion", MsSince(t0)});
     }
     t0 = Clock::now();
     NRSLAM_RETURN_IF_ERROR(GrowTemplate(depth, &out));
-    ref_disp = disp;
+    ref.disp = disp;
     out.timings.push_back({"template", MsSince(t0)});
     NRSLAM_RETURN_IF_ERROR(IntegrateMosaic(colour, depth, &out));
     out.status = degraded ? TrackingStatus::kDegraded : TrackingStatus::kOk;
@@ -739,15 +719,16 @@ struct StereoSlam::Impl {
   // keyframe when its camera moved far enough from the newest keyframe's.
   void MaybeAddKeyframe() {
     const int cap = opt.tracking.relocalisation_keyframes;
-    if (cap <= 0 || ref_index < 0) return;
+    if (cap <= 0 || ref.index < 0) return;
     if (!keyframes.empty()) {
       const Reference& last = keyframes.back();
-      const Eigen::Vector3d dc = ref_pose.T_world_camera().translation() - last.pose.T_world_camera().translation();
-      const double rot = RotationAngleDeg(ref_pose.R * last.pose.R.transpose());
+      const Eigen::Vector3d dc = ref.pose.T_world_camera().translation() - last.pose.T_world_camera().translation();
+      const double rot = RotationAngleDeg(ref.pose.R * last.pose.R.transpose());
       if (dc.norm() < opt.tracking.keyframe_min_translation && rot < opt.tracking.keyframe_min_rotation_deg) return;
     }
     // The depth is copied: StereoSlamFrame::depth hands the frame's map to the caller.
-    keyframes.push_back({ref_index, ref_features, ref_depth.clone(), ref_correction, ref_pose, ref_disp});
+    keyframes.push_back(ref);
+    keyframes.back().depth = ref.depth.clone();
     while (static_cast<int>(keyframes.size()) > cap) keyframes.pop_front();
   }
 
@@ -790,7 +771,7 @@ struct StereoSlam::Impl {
     }
     std::vector<std::pair<std::size_t, int>> ranked;  // (probe matches, keyframe slot)
     for (int k = static_cast<int>(keyframes.size()) - 1; k >= 0; --k) {
-      if (keyframes[k].index == ref_index) continue;
+      if (keyframes[k].index == ref.index) continue;
       auto fm = features.Match(keyframes[k].features, probe);
       if (!fm.ok()) return fm.status();
       if (static_cast<int>(fm->xa.size()) * kProbeStride >= opt.tracking.min_matches) ranked.push_back({fm->xa.size(), k});
@@ -802,9 +783,9 @@ struct StereoSlam::Impl {
     std::string why;
     int tried = 0;
     for (const auto& [count, k] : ranked) {
-      Reference saved = TakeReference();
+      Reference saved = std::move(ref);
       const Reference& kf = keyframes[k];
-      PutReference({kf.index, kf.features, kf.depth, kf.correction, kf.pose, KeyframeDisplacements(kf)});
+      ref = {kf.index, kf.features, kf.depth, kf.correction, kf.pose, KeyframeDisplacements(kf)};
       ++tried;
       // Stage "relocalise" of a placed frame: everything before the attempt that placed it (the
       // attempt against the last tracked frame with the detection, the ranking, failed attempts).
@@ -819,13 +800,13 @@ struct StereoSlam::Impl {
       }
       // Track commits only a placed frame (and then consumes frame_features); an error after its
       // commit leaves the new reference in place, as on the normal path.
-      if (frame_features) PutReference(std::move(saved));
+      if (frame_features) ref = std::move(saved);
       if (!r.ok()) return r.status();
       why += (why.empty() ? "" : "; ") + std::string("keyframe ") + std::to_string(kf.index) + ": " + r->reason;
     }
     lost.keyframes_tried = tried;
     if (tried > 0) lost.reason += "; relocalisation failed against " + std::to_string(tried) + " keyframe(s) (" + why + ")";
-    else if (keyframes.size() > 1 || (keyframes.size() == 1 && keyframes[0].index != ref_index))
+    else if (keyframes.size() > 1 || (keyframes.size() == 1 && keyframes[0].index != ref.index))
       lost.reason += "; no keyframe shares about " + std::to_string(opt.tracking.min_matches) + " matches with it";
     lost.timings.push_back({"relocalise", MsSince(t0)});
     return lost;
@@ -836,7 +817,7 @@ struct StereoSlam::Impl {
     // Canonical positions of the matches from the reference frame (held fixed).
     std::vector<Eigen::Vector3f> world;
     std::vector<int> which;
-    const SE3 Twc_ref = ref_pose.T_world_camera();
+    const SE3 Twc_ref = ref.pose.T_world_camera();
     for (std::size_t i = 0; i < matches.size(); ++i) {
       if (!matches[i].inlier) continue;
       world.push_back((Twc_ref * matches[i].p_ref).cast<float>());
@@ -844,7 +825,7 @@ struct StereoSlam::Impl {
     }
     if (world.size() < 3) return Status::Ok();
     HostSkinning skin;
-    auto c = Canonicalise(world, ref_disp, opt.refine.canonical_iterations, &skin);
+    auto c = Canonicalise(world, ref.disp, opt.refine.canonical_iterations, &skin);
     if (!c.ok()) return c.status();
     slam::RefineProblem p;
     p.num_nodes = graph->num_nodes();
@@ -1030,12 +1011,12 @@ Expected<StereoSlamFrame> StereoSlam::ProcessDepth(const cv::Mat& left, const cv
         out.status = TrackingStatus::kOk;
         auto fs = im.features.Detect(grey);
         if (!fs.ok()) return fs.status();
-        im.ref_features = std::move(fs).value();
-        im.ref_depth = depth;
-        im.ref_correction = {};
-        im.ref_pose = im.pose;
-        im.ref_disp = im.disp;
-        im.ref_index = out.index;
+        im.ref.features = std::move(fs).value();
+        im.ref.depth = depth;
+        im.ref.correction = {};
+        im.ref.pose = im.pose;
+        im.ref.disp = im.disp;
+        im.ref.index = out.index;
         im.keyframes.clear();
         im.MaybeAddKeyframe();
       }
@@ -1088,13 +1069,13 @@ std::vector<int> StereoSlam::keyframe_indices() const {
 }
 cv::Mat StereoSlam::reference_depth() const {
   const Impl& im = *impl_;
-  if (im.ref_depth.empty() || im.ref_correction.empty()) return im.ref_depth.clone();
-  cv::Mat out = im.ref_depth.clone();
+  if (im.ref.depth.empty() || im.ref.correction.empty()) return im.ref.depth.clone();
+  cv::Mat out = im.ref.depth.clone();
   const double zmin = im.opt.tracking.min_depth, zmax = im.opt.tracking.max_depth;
   for (int v = 0; v < out.rows; ++v) {
     float* d = out.ptr<float>(v);
     for (int u = 0; u < out.cols; ++u) {
-      if (d[u] > 0) d[u] = static_cast<float>(im.ref_correction.Corrected(d[u], u, v, zmin, zmax));
+      if (d[u] > 0) d[u] = static_cast<float>(im.ref.correction.Corrected(d[u], u, v, zmin, zmax));
     }
   }
   return out;
