@@ -85,25 +85,13 @@ TEST_CASE("stereo slam cuda defaults: features and refinement on the device reco
 }
 
 TEST_CASE("stereo slam cuda relocalises on a keyframe after a jump, as the CPU does", "[cuda][slam]") {
-  // The scene of tests/slam/test_stereo_slam_relocalise.cpp: a 32 x 24 mm view on the stadium
-  // scan at 1.2 mm per frame; frames 0..25, then 73 (3 mm from frame 0, 30 mm from frame 25).
-  // Host ORB on both contexts (native ORB finds few corners on this magnified texture).
+  // The case of tests/slam/test_stereo_slam_relocalise.cpp (test::RelocalisationScan): frames
+  // 0..25, then 73 (3 mm from frame 0, 30 mm from frame 25). Host ORB on both contexts (native ORB
+  // finds few corners on this magnified texture).
   auto cpu = test::CpuContext();
   auto gpu = test::CudaContext();
-  sim::TissueSceneOptions so;
-  so.width = 320;
-  so.height = 240;
-  so.focal_px = 400;
-  so.camera_distance_m = 0.04;
-  so.noise_sigma = 1.0;
-  so.breathing = false;
-  so.trajectory = sim::Trajectory::kScan;
-  so.camera_speed_m_per_frame = 0.0012;
-  sim::TissueScene scene = sim::TissueScene::Create(cpu, so).value();
-  StereoSlamOptions o = StereoSlamOptions::Default();
-  o.templ.stride = 6;
-  o.templ.cell_px = 6;
-  o.mosaic_enabled = false;
+  sim::TissueScene scene = sim::TissueScene::Create(cpu, test::RelocalisationScan()).value();
+  StereoSlamOptions o = test::RelocalisationOptions(8);
   o.features.cuda_type.reset();
   o.refine.solver = RefineSolver::kCeresEigenSparse;  // the same solver on both (as the first case)
   StereoSlam a = StereoSlam::Create(cpu, scene.rig(), o).value();

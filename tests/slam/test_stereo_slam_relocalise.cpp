@@ -14,32 +14,6 @@ using namespace nrslam;
 
 namespace {
 
-// A close camera on the renderer's stadium scan (two 30 mm straight passes joined by 5 mm half circles, 91.4 mm per loop), 1.2 mm
-// per frame: frame 25 is at the far end of the first pass, 30 mm from frame 0, and frame 73 is on
-// the closing half circle about 3 mm from frame 0. The view is about 32 x 24 mm (40 mm away, 400 px
-// focal length), so frames 25 and 73 share a strip of at most a few mm.
-sim::TissueSceneOptions CloseScan() {
-  sim::TissueSceneOptions o;
-  o.width = 320;
-  o.height = 240;
-  o.focal_px = 400;
-  o.camera_distance_m = 0.04;
-  o.noise_sigma = 1.0;
-  o.breathing = false;
-  o.trajectory = sim::Trajectory::kScan;
-  o.camera_speed_m_per_frame = 0.0012;
-  return o;
-}
-
-StereoSlamOptions Options(int keyframes) {
-  StereoSlamOptions o = StereoSlamOptions::Default();
-  o.templ.stride = 6;
-  o.templ.cell_px = 6;
-  o.mosaic_enabled = false;
-  o.tracking.relocalisation_keyframes = keyframes;
-  return o;
-}
-
 struct Result {
   std::vector<StereoSlamFrame> frames;
   std::vector<SE3> gt;
@@ -48,9 +22,9 @@ struct Result {
 
 // Frames 0..25 in order, then the jump to 73, 74, 75 (the camera was not seen in between).
 Result RunJump(const Context& ctx, int keyframes) {
-  auto scene = sim::TissueScene::Create(ctx, CloseScan());
+  auto scene = sim::TissueScene::Create(ctx, test::RelocalisationScan());
   REQUIRE(scene.ok());
-  auto slam = StereoSlam::Create(ctx, scene->rig(), Options(keyframes));
+  auto slam = StereoSlam::Create(ctx, scene->rig(), test::RelocalisationOptions(keyframes));
   REQUIRE(slam.ok());
   Result r;
   std::vector<int> order;
@@ -129,7 +103,7 @@ TEST_CASE("StereoSlam relocalises on a keyframe after a jump the last tracked fr
 TEST_CASE("Relocalisation probe: a descriptor subset matches a native ORB set on the host", "[slam]") {
   auto ctx = test::CpuContext();
   sim::TissueSceneOptions so;  // 640 x 480 at the default 55 mm (native ORB finds few corners on
-  so.breathing = false;        // the magnified texture of CloseScan)
+  so.breathing = false;        // the magnified texture of test::RelocalisationScan)
   auto scene = sim::TissueScene::Create(ctx, so).value();
   FeatureMatcherOptions fo;
   fo.type = FeatureType::kNativeOrb;
@@ -165,8 +139,8 @@ TEST_CASE("Relocalisation probe: a descriptor subset matches a native ORB set on
 TEST_CASE("StereoSlam relocalisation: a frame no reference places stays lost with the attempts in its reason",
           "[slam]") {
   auto ctx = test::CpuContext();
-  auto scene = sim::TissueScene::Create(ctx, CloseScan()).value();
-  StereoSlam slam = StereoSlam::Create(ctx, scene.rig(), Options(8)).value();
+  auto scene = sim::TissueScene::Create(ctx, test::RelocalisationScan()).value();
+  StereoSlam slam = StereoSlam::Create(ctx, scene.rig(), test::RelocalisationOptions(8)).value();
   for (int i = 0; i <= 12; ++i) {
     auto f = scene.Render(i).value();
     REQUIRE(slam.ProcessDepth(f.left, f.gt_depth, f.timestamp).value().status != TrackingStatus::kLost);
@@ -204,8 +178,8 @@ TEST_CASE("StereoSlam relocalisation: a frame no reference places stays lost wit
 // against frame 12 with the same pose and displacements as in a run that never saw frame 20.
 TEST_CASE("StereoSlam relocalisation: failed keyframe attempts leave the state as it was", "[slam]") {
   auto ctx = test::CpuContext();
-  auto scene = sim::TissueScene::Create(ctx, CloseScan()).value();
-  StereoSlamOptions o = Options(8);
+  auto scene = sim::TissueScene::Create(ctx, test::RelocalisationScan()).value();
+  StereoSlamOptions o = test::RelocalisationOptions(8);
   o.tracking.max_translation_step = 0.004;
   StereoSlam a = StereoSlam::Create(ctx, scene.rig(), o).value();
   StereoSlam b = StereoSlam::Create(ctx, scene.rig(), o).value();

@@ -85,4 +85,26 @@ FusionFrame ToFusionFrame(const io::Frame& f) {
   return o;
 }
 
+sim::TissueSceneOptions RelocalisationScan() {
+  sim::TissueSceneOptions o;
+  o.width = 320;
+  o.height = 240;
+  o.focal_px = 400;
+  o.camera_distance_m = 0.04;
+  o.noise_sigma = 1.0;
+  o.breathing = false;
+  o.trajectory = sim::Trajectory::kScan;
+  o.camera_speed_m_per_frame = 0.0012;
+  return o;
+}
+
+StereoSlamOptions RelocalisationOptions(int keyframes) {
+  StereoSlamOptions o = StereoSlamOptions::Default();
+  o.templ.stride = 6;
+  o.templ.cell_px = 6;
+  o.mosaic_enabled = false;
+  o.tracking.relocalisation_keyframes = keyframes;
+  return o;
+}
+
 }  // namespace nrslam::test

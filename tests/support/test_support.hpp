@@ -63,4 +63,13 @@ CastingCase RenderCasting(const Context& ctx, int width, int height, double foca
 // The fusion input of a rendered frame: depth, colour, thermal and timestamp.
 FusionFrame ToFusionFrame(const io::Frame& f);
 
+// The relocalisation case of the StereoSlam tests on both backends: a close camera (40 mm, 400 px
+// focal length at 320 x 240: a view of about 32 x 24 mm) on the renderer's stadium scan (two 30 mm
+// straight passes joined by 5 mm half circles, 91.4 mm per loop) at 1.2 mm per frame, no
+// breathing. Frame 25 is at the far end of the first pass, 30 mm from frame 0; frame 73 is on the
+// closing half circle about 3 mm from frame 0; frames 25 and 73 share a strip of at most a few mm.
+sim::TissueSceneOptions RelocalisationScan();
+// StereoSlamOptions::Default() for it: template stride and cell 6 px, no mosaic.
+StereoSlamOptions RelocalisationOptions(int keyframes);
+
 }  // namespace nrslam::test
