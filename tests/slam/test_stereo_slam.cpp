@@ -62,23 +62,38 @@ double MaxDisplacement(const StereoSlamFrame& f) {
   return m;
 }
 
-}  // namespace
-
-TEST_CASE("StereoSlam: rigid motion gives ~zero displacements and the camera pose", "[slam]") {
-  auto ctx = test::CpuContext();
+// The rigid scan of the rigid-motion cases: 10 frames at 0.6 mm per frame, no breathing.
+Run RunRigidScan(const Context& ctx, const StereoSlamOptions& opt) {
   auto so = SmallScene();
   so.trajectory = sim::Trajectory::kScan;
   so.camera_speed_m_per_frame = 0.0006;
-  auto run = RunScene(ctx, so, SmallOptions(), 10);
+  return RunScene(ctx, so, opt, 10);
+}
+
+// The bounds every configuration meets on it, frame by frame; `extra(i, f)` adds checks.
+template <typename Extra>
+void CheckRigidScan(const Run& run, Extra extra) {
   for (std::size_t i = 0; i < run.frames.size(); ++i) {
     const auto& f = run.frames[i];
     INFO("frame " << i << " " << ToString(f.status) << " " << f.reason);
     CHECK(f.status == TrackingStatus::kOk);
+    extra(i, f);
     CHECK(MaxDisplacement(f) < 4e-4);  // nearest-pixel lifting of the matches
     const SE3& gt = *run.gt[i].gt_T_world_camera;
     CHECK(f.T_world_camera.DistanceTo(gt) < 3e-4);
     CHECK(f.T_world_camera.AngleTo(gt) < 0.3 * M_PI / 180);
   }
+}
+void CheckRigidScan(const Run& run) {
+  CheckRigidScan(run, [](std::size_t, const StereoSlamFrame&) {});
+}
+
+}  // namespace
+
+TEST_CASE("StereoSlam: rigid motion gives ~zero displacements and the camera pose", "[slam]") {
+  auto ctx = test::CpuContext();
+  auto run = RunRigidScan(ctx, SmallOptions());
+  CheckRigidScan(run);
   CHECK(run.frames.back().T_world_camera.DistanceTo(run.frames.front().T_world_camera) > 0.004);  // it did move
 }
 
@@ -86,48 +101,24 @@ TEST_CASE("StereoSlam: rigid motion gives ~zero displacements and the camera pos
 // here on the CPU: the oracle of the CUDA run of the same case in tests/cuda.
 TEST_CASE("StereoSlam: native ORB and GN/PCG (the CUDA defaults) recover a rigid scan on the CPU", "[slam]") {
   auto ctx = test::CpuContext();
-  auto so = SmallScene();
-  so.trajectory = sim::Trajectory::kScan;
-  so.camera_speed_m_per_frame = 0.0006;
   StereoSlamOptions o = SmallOptions();
   o.features.type = FeatureType::kNativeOrb;
   o.refine.solver = RefineSolver::kGaussNewtonPcg;
-  auto run = RunScene(ctx, so, o, 10);
-  for (std::size_t i = 0; i < run.frames.size(); ++i) {
-    const auto& f = run.frames[i];
-    INFO("frame " << i << " " << ToString(f.status) << " " << f.reason);
-    CHECK(f.status == TrackingStatus::kOk);
-    CHECK(MaxDisplacement(f) < 4e-4);
-    const SE3& gt = *run.gt[i].gt_T_world_camera;
-    CHECK(f.T_world_camera.DistanceTo(gt) < 3e-4);
-    CHECK(f.T_world_camera.AngleTo(gt) < 0.3 * M_PI / 180);
-  }
+  CheckRigidScan(RunRigidScan(ctx, o));
 }
 
 // The CPU's exact Gauss-Newton refinement (gn-cholesky) in the pipeline: same scan, same bounds.
 TEST_CASE("StereoSlam: GN/Cholesky refinement recovers a rigid scan on the CPU", "[slam]") {
   auto ctx = test::CpuContext();
-  auto so = SmallScene();
-  so.trajectory = sim::Trajectory::kScan;
-  so.camera_speed_m_per_frame = 0.0006;
   StereoSlamOptions o = SmallOptions();
   o.refine.solver = RefineSolver::kGaussNewtonCholesky;
-  auto run = RunScene(ctx, so, o, 10);
-  for (std::size_t i = 0; i < run.frames.size(); ++i) {
-    const auto& f = run.frames[i];
-    INFO("frame " << i << " " << ToString(f.status) << " " << f.reason);
-    CHECK(f.status == TrackingStatus::kOk);
-    if (i > 0) {
-      CHECK(f.refine.ran);
-      CHECK(f.refine.accepted);
-      CHECK(f.refine.solver == "gn-cholesky");
-      CHECK(f.refine.final_cost <= f.refine.initial_cost);
-    }
-    CHECK(MaxDisplacement(f) < 4e-4);
-    const SE3& gt = *run.gt[i].gt_T_world_camera;
-    CHECK(f.T_world_camera.DistanceTo(gt) < 3e-4);
-    CHECK(f.T_world_camera.AngleTo(gt) < 0.3 * M_PI / 180);
-  }
+  CheckRigidScan(RunRigidScan(ctx, o), [](std::size_t i, const StereoSlamFrame& f) {
+    if (i == 0) return;
+    CHECK(f.refine.ran);
+    CHECK(f.refine.accepted);
+    CHECK(f.refine.solver == "gn-cholesky");
+    CHECK(f.refine.final_cost <= f.refine.initial_cost);
+  });
 }
 
 // Largest error of the predicted camera-frame node positions R_t (x_i0 + d_i) + t_t against the
