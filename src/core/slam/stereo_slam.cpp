@@ -609,11 +609,8 @@ struct StereoSlam::Impl {
       std::vector<Eigen::Vector3d> xc;
       std::vector<int> in_view;
       for (int i = 0; i < num_nodes; ++i) {
-        const Eigen::Vector3d x =
-            ref.pose.Apply(nodes[i].cast<double>() + Eigen::Vector3d(ref.disp[i].x, ref.disp[i].y, ref.disp[i].z));
-        if (x.z() <= 0) continue;
-        const Eigen::Vector2d uv = rig.left.Project(x);
-        if (!rig.left.Contains(uv.x(), uv.y())) continue;
+        Eigen::Vector3d x;
+        if (!NodeInView(ref.pose, ref.disp[i], i, &x)) continue;
         xc.push_back(x);
         in_view.push_back(i);
       }
@@ -737,16 +734,20 @@ struct StereoSlam::Impl {
   // (nodes seen since, or added after it).
   std::vector<Float3> KeyframeDisplacements(const Reference& kf) const {
     std::vector<Float3> d = disp;
-    const auto& nodes = graph->nodes();
     const std::size_t n = std::min(kf.disp.size(), d.size());
-    for (std::size_t i = 0; i < n; ++i) {
-      const Eigen::Vector3d x =
-          kf.pose.Apply(nodes[i].cast<double>() + Eigen::Vector3d(kf.disp[i].x, kf.disp[i].y, kf.disp[i].z));
-      if (x.z() <= 0) continue;
-      const Eigen::Vector2d uv = rig.left.Project(x);
-      if (rig.left.Contains(uv.x(), uv.y())) d[i] = kf.disp[i];
-    }
+    Eigen::Vector3d x;
+    for (std::size_t i = 0; i < n; ++i)
+      if (NodeInView(kf.pose, kf.disp[i], static_cast<int>(i), &x)) d[i] = kf.disp[i];
     return d;
+  }
+
+  // Whether node i, displaced by d, is in front of the camera at `pose` and inside its image; *x:
+  // its camera-frame position.
+  bool NodeInView(const Pose& pose, const Float3& d, int i, Eigen::Vector3d* x) const {
+    *x = pose.Apply(graph->nodes()[i].cast<double>() + Eigen::Vector3d(d.x, d.y, d.z));
+    if (x->z() <= 0) return false;
+    const Eigen::Vector2d uv = rig.left.Project(*x);
+    return rig.left.Contains(uv.x(), uv.y());
   }
 
   // A frame that the last tracked frame could not place (`lost`, features detected): tracking is
